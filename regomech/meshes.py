@@ -135,9 +135,20 @@ class WheelGeometry(BaseModel):
         default=0.03,
         gt=0.0,
         description=(
-            "Target triangle edge length. Assumption, chosen by bench/engine_overhead.py: 0.03 m (3 982 triangles on the "
-            "MER wheel, deck 1.51x the bare bed against 2.07x at 0.01 m) still cuts the rim between "
-            "grousers into chords of at most 22 mm (sagitta < 0.5 mm)."
+            "Target (largest) triangle edge length. Assumption, chosen by "
+            "bench/engine_overhead.py: 0.03 m still cuts the MER rim between grousers into "
+            "chords of at most 22 mm (sagitta < 0.5 mm); the wheel deck's cost grows with the "
+            "triangle count."
+        ),
+    )
+    mesher: Literal["extruded", "gmsh"] = Field(
+        default="extruded",
+        description=(
+            "How the surface is triangulated. 'extruded' (default; assumption chosen by "
+            "bench/engine_overhead.py): the grousered rim profile extruded across the width "
+            "plus ring-by-ring side discs, about 1 800 triangles for the MER wheel at 0.03 m; "
+            "'gmsh': an OpenCASCADE solid meshed by gmsh (about 4 000 at 0.03 m, 17 000 at "
+            "0.01 m: grouser edges refine the side discs), needed for rim lips."
         ),
     )
 
@@ -190,6 +201,12 @@ class WheelGeometry(BaseModel):
                     "grouser_thickness_m", self.grouser_thickness_m, 0.0, 0.5 * self.width_m,
                     "it is also the lip width, and two lips must fit in width_m",
                 )
+            )
+        if self.mesher == "extruded" and self.rim_lip_height_m > 0.0:
+            raise ValueError(
+                f"wheel.rim_lip_height_m = {self.rim_lip_height_m:.6g} m needs "
+                "wheel.mesher = 'gmsh': the 'extruded' mesher builds rims without lips "
+                "(rim_lip_height_m = 0)"
             )
         low, high = self.diameter_m / 1000.0, radius
         if not low <= self.mesh_size_m <= high:
@@ -540,18 +557,153 @@ def _mesh_outward(
     return points[used], remap[triangles]
 
 
+def _loop_zipper(
+    outer: NDArray[np.int64], outer_angle: NDArray[np.float64],
+    inner: NDArray[np.int64], inner_angle: NDArray[np.float64],
+) -> list[tuple[int, int, int]]:
+    """Triangulate the band between two closed loops of a flat disc, both sorted by angle.
+
+    Walks both loops together, always advancing the one whose next point comes first in
+    angle, so every triangle joins neighbours of similar angle (no slivers across the band).
+    """
+    tris: list[tuple[int, int, int]] = []
+    n_out, n_in = len(outer), len(inner)
+    i = j = 0
+    while i < n_out or j < n_in:
+        a_next = outer_angle[(i + 1) % n_out] + (2.0 * math.pi if i + 1 >= n_out else 0.0)
+        b_next = inner_angle[(j + 1) % n_in] + (2.0 * math.pi if j + 1 >= n_in else 0.0)
+        if j >= n_in or (i < n_out and a_next <= b_next):
+            tris.append((int(outer[i % n_out]), int(outer[(i + 1) % n_out]), int(inner[j % n_in])))
+            i += 1
+        else:
+            tris.append((int(outer[i % n_out]), int(inner[(j + 1) % n_in]), int(inner[j % n_in])))
+            j += 1
+    return tris
+
+
+def _extruded_wheel(geometry: WheelGeometry) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Closed wheel surface as an extrusion of its grousered profile: few, well-shaped triangles.
+
+    The profile (x-z plane: rim arcs cut into chords of at most ``mesh_size_m`` between the
+    grousers, each grouser a rectangle or triangle standing on the rim) is extruded along the
+    axle in rows of at most ``mesh_size_m``; each side disc is filled with concentric rings
+    at most ``mesh_size_m`` apart, zipped together, and a fan to the axle. The wheel deck's cost grows
+    with the triangle count (bench/engine_overhead.py), and only the tread needs resolution.
+    Windings are made outward from the enclosed volume's sign.
+    """
+    g = geometry
+    r, w, n, s = g.radius_m, g.width_m, g.grouser_count, g.mesh_size_m
+    h, half = g.grouser_height_m, 0.5 * g.grouser_thickness_m
+    profile: list[tuple[float, float]] = []  # (x, z), angle increasing from +z towards +x
+    on_rim: list[int] = []  # profile points on the rim circle, i.e. on the side discs' edge
+    grouser_faces: list[list[int]] = []  # each grouser's end-face polygon (profile indices)
+
+    def point(angle: float, radius: float) -> tuple[float, float]:
+        return (radius * math.sin(angle), radius * math.cos(angle))
+
+    if n == 0:
+        count = max(12, math.ceil(2.0 * math.pi * r / s))
+        for k in range(count):
+            on_rim.append(len(profile))
+            profile.append(point(2.0 * math.pi * k / count, r))
+    else:
+        half_angle = math.asin(half / r)
+        base = math.sqrt(r * r - half * half)
+        gap = 2.0 * math.pi / n - 2.0 * half_angle
+        arc_segments = max(1, math.ceil(gap * r / s))
+        for k in range(n):
+            phi = 2.0 * math.pi * k / n
+            radial = np.array([math.sin(phi), math.cos(phi)])
+            tangent = np.array([math.cos(phi), -math.sin(phi)])
+            corners = [base * radial - half * tangent]
+            if g.grouser_shape == "rectangular":
+                corners += [(r + h) * radial - half * tangent, (r + h) * radial + half * tangent]
+            else:
+                corners += [(r + h) * radial]
+            corners += [base * radial + half * tangent]
+            first = len(profile)
+            profile += [(float(c[0]), float(c[1])) for c in corners]
+            grouser_faces.append(list(range(first, len(profile))))
+            on_rim += [first, len(profile) - 1]
+            for j in range(1, arc_segments):
+                on_rim.append(len(profile))
+                profile.append(point(phi + half_angle + gap * j / arc_segments, r))
+    prof = np.asarray(profile, dtype=np.float64)
+    m = len(prof)
+    rows = max(1, math.ceil(w / s))
+    ys = np.linspace(-0.5 * w, 0.5 * w, rows + 1)
+    points: list[NDArray[np.float64]] = [
+        np.column_stack([prof[:, 0], np.full(m, y), prof[:, 1]]) for y in ys
+    ]
+    tris: list[tuple[int, int, int]] = []
+    for row in range(rows):
+        o0, o1 = row * m, (row + 1) * m
+        for i in range(m):
+            j = (i + 1) % m
+            tris += [(o0 + i, o0 + j, o1 + j), (o0 + i, o1 + j, o1 + i)]
+    n_points = (rows + 1) * m
+    rim = np.asarray(on_rim, dtype=np.int64)
+    rim_angle = np.mod(np.arctan2(prof[rim, 0], prof[rim, 1]), 2.0 * math.pi)
+    if rim_angle[0] > math.pi:  # grouser 0 straddles angle 0: its first corner sits below it
+        rim_angle[0] -= 2.0 * math.pi
+    n_bands = max(1, math.ceil(r / s))  # rings evenly spaced, at most mesh_size_m apart
+    radii = [r * (1.0 - k / n_bands) for k in range(1, n_bands)]
+    for side, y in ((0, float(ys[0])), (1, float(ys[-1]))):
+        offset = 0 if side == 0 else rows * m
+        side_tris: list[tuple[int, int, int]] = []
+        for face in grouser_faces:
+            side_tris += [(offset + face[0], offset + face[k], offset + face[k + 1])
+                          for k in range(1, len(face) - 1)]
+        loop, loop_angle = rim + offset, rim_angle
+        for radius in radii:
+            count = max(6, math.ceil(2.0 * math.pi * radius / s))
+            angle = (np.arange(count) + 0.5) * 2.0 * math.pi / count
+            ring = np.arange(n_points, n_points + count, dtype=np.int64)
+            points.append(np.column_stack(
+                [radius * np.sin(angle), np.full(count, y), radius * np.cos(angle)]))
+            n_points += count
+            side_tris += _loop_zipper(loop, loop_angle, ring, angle)
+            loop, loop_angle = ring, angle
+        points.append(np.array([[0.0, y, 0.0]]))
+        centre = n_points
+        n_points += 1
+        side_tris += [(int(loop[k]), int(loop[(k + 1) % len(loop)]), centre)
+                      for k in range(len(loop))]
+        if side == 0:
+            side_tris = [(a, c, b) for a, b, c in side_tris]
+        tris += side_tris
+    all_points = np.concatenate(points)
+    triangles = np.asarray(tris, dtype=np.int64)
+    p0, p1, p2 = (all_points[triangles[:, k]] for k in range(3))
+    if float(np.einsum("ij,ij->i", p0, np.cross(p1, p2)).sum()) < 0.0:
+        triangles = triangles[:, [0, 2, 1]]
+    return all_points, triangles
+
+
 def build_wheel_stl(geometry: WheelGeometry, out_dir: Path) -> Path:
     """Build (or reuse) the closed wheel surface as ``out_dir/wheel_<hash>.stl``.
 
     The file name carries the parameter hash, so an existing file is the same wheel and is
-    returned untouched.  gmsh is initialised and finalised here, so no gmsh state survives
-    the call; it must not already be initialised by the caller (its state is global).
+    returned untouched.  ``geometry.mesher`` picks the triangulation; with 'gmsh', gmsh is
+    initialised and finalised here, so no gmsh state survives the call, and it must not
+    already be initialised by the caller (its state is global).  Either mesh is checked
+    (closed, manifold, outward, no slivers) before it is written.
     """
     out_dir = Path(out_dir)
     target = out_dir / f"wheel_{geometry.param_hash()}.stl"
     if target.is_file():
         return target
+    if geometry.mesher == "extruded":
+        points, triangles = _extruded_wheel(geometry)
+    else:
+        points, triangles = _gmsh_wheel(geometry)
+    _check_built(geometry, points, triangles)
+    _write_stl_atomic(target, points, triangles)
+    return target
 
+
+def _gmsh_wheel(geometry: WheelGeometry) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """OpenCASCADE solid meshed by gmsh, in a gmsh session of its own (its state is global)."""
     import gmsh
 
     if gmsh.isInitialized():
@@ -571,7 +723,13 @@ def build_wheel_stl(geometry: WheelGeometry, out_dir: Path) -> Path:
         raise MeshError(f"gmsh failed to build the wheel {geometry!r}: {exc}") from exc
     finally:
         gmsh.finalize()
+    return points, triangles
 
+
+def _check_built(
+    geometry: WheelGeometry, points: NDArray[np.float64], triangles: NDArray[np.int64]
+) -> None:
+    """Refuse a generated mesh that is not a closed, outward, consistently wound surface."""
     diagonal = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
     tol = _MERGE_REL_TOL * diagonal
     topo = _analyse(points, triangles, tol)
@@ -588,8 +746,6 @@ def build_wheel_stl(geometry: WheelGeometry, out_dir: Path) -> Path:
             f"{topo.n_inconsistent_edges} inconsistently wound edges, {topo.n_degenerate} "
             f"degenerate triangles, signed volume {topo.signed_volume_m3:.4g} m^3"
         )
-    _write_stl_atomic(target, points, triangles)
-    return target
 
 
 def write_rectangle_stl(path: Path, corners: ArrayLike, normal_hint: ArrayLike) -> Path:

@@ -75,7 +75,7 @@ def test_default_mer_wheel_is_closed_and_consistent(mer_stl: Path) -> None:
         g.grouser_count * g.grouser_height_m * g.grouser_thickness_m * g.width_m
     )
     assert report.signed_volume_m3 == pytest.approx(expected, rel=0.02)
-    assert report.edge_length_max <= 1.5 * g.mesh_size_m
+    assert report.edge_length_max <= 1.6 * g.mesh_size_m
 
 
 def test_default_mer_wheel_bbox(mer_stl: Path) -> None:
@@ -96,9 +96,13 @@ def test_default_mer_wheel_bbox(mer_stl: Path) -> None:
     "params",
     [
         {"grouser_shape": "triangular"},
-        {"rim_lip_height_m": 0.004},
+        {"grouser_shape": "triangular", "mesher": "gmsh"},
+        {"rim_lip_height_m": 0.004, "mesher": "gmsh"},
         {"grouser_count": 0},
-        {"grouser_count": 8, "grouser_shape": "triangular", "rim_lip_height_m": 0.012},
+        {"grouser_count": 0, "mesher": "gmsh"},
+        {"grouser_count": 8, "grouser_shape": "triangular"},
+        {"grouser_count": 8, "grouser_shape": "triangular", "rim_lip_height_m": 0.012,
+         "mesher": "gmsh"},
     ],
 )
 def test_variants_build_closed(tmp_path: Path, params: dict[str, object]) -> None:
@@ -109,7 +113,7 @@ def test_variants_build_closed(tmp_path: Path, params: dict[str, object]) -> Non
 
 
 def test_gmsh_state_does_not_leak(tmp_path: Path) -> None:
-    build_wheel_stl(WheelGeometry(mesh_size_m=COARSE, grouser_count=4), tmp_path)
+    build_wheel_stl(WheelGeometry(mesh_size_m=COARSE, grouser_count=4, mesher="gmsh"), tmp_path)
     assert not gmsh.isInitialized()
 
 
@@ -117,7 +121,9 @@ def test_refuses_when_caller_holds_gmsh(tmp_path: Path) -> None:
     gmsh.initialize(readConfigFiles=False, interruptible=False)
     try:
         with pytest.raises(MeshError, match="already initialised"):
-            build_wheel_stl(WheelGeometry(mesh_size_m=COARSE, grouser_count=5), tmp_path)
+            build_wheel_stl(
+                WheelGeometry(mesh_size_m=COARSE, grouser_count=5, mesher="gmsh"), tmp_path
+            )
     finally:
         gmsh.finalize()
 
@@ -125,7 +131,7 @@ def test_refuses_when_caller_holds_gmsh(tmp_path: Path) -> None:
 def test_cache_hit_returns_same_path_without_rebuild(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    g = WheelGeometry(mesh_size_m=COARSE, grouser_count=6)
+    g = WheelGeometry(mesh_size_m=COARSE, grouser_count=6, mesher="gmsh")
     first = build_wheel_stl(g, tmp_path)
     mtime = first.stat().st_mtime_ns
 
@@ -133,10 +139,32 @@ def test_cache_hit_returns_same_path_without_rebuild(
         raise AssertionError("gmsh was started on a cache hit")
 
     monkeypatch.setattr(gmsh, "initialize", _no_gmsh)
-    second = build_wheel_stl(WheelGeometry(mesh_size_m=COARSE, grouser_count=6), tmp_path)
+    second = build_wheel_stl(
+        WheelGeometry(mesh_size_m=COARSE, grouser_count=6, mesher="gmsh"), tmp_path
+    )
     assert second == first
     assert second.stat().st_mtime_ns == mtime
     assert sorted(p.name for p in tmp_path.iterdir()) == [first.name]  # no temp files left
+
+
+@pytest.mark.parametrize("size", [0.01, 0.03])
+def test_extruded_and_gmsh_meshes_share_the_envelope(tmp_path: Path, size: float) -> None:
+    """The default extruded mesh is the same solid as gmsh's, in fewer triangles."""
+    extruded = _check_quietly(build_wheel_stl(WheelGeometry(mesh_size_m=size), tmp_path))
+    meshed = _check_quietly(
+        build_wheel_stl(WheelGeometry(mesh_size_m=size, mesher="gmsh"), tmp_path)
+    )
+    assert extruded.n_triangles < 0.6 * meshed.n_triangles
+    assert extruded.signed_volume_m3 == pytest.approx(meshed.signed_volume_m3, rel=0.005)
+    assert np.allclose(extruded.bbox_min, meshed.bbox_min, atol=1e-6)
+    assert np.allclose(extruded.bbox_max, meshed.bbox_max, atol=1e-6)
+    assert extruded.edge_length_max <= 1.6 * size
+
+
+def test_extruded_mesher_refuses_rim_lips() -> None:
+    with pytest.raises(ValidationError) as err:
+        WheelGeometry(rim_lip_height_m=0.004)
+    assert "rim_lip_height_m = 0.004 m" in str(err.value) and "mesher = 'gmsh'" in str(err.value)
 
 
 def test_param_hash_changes_with_parameters() -> None:
@@ -144,7 +172,10 @@ def test_param_hash_changes_with_parameters() -> None:
     assert base.param_hash() == WheelGeometry().param_hash()
     assert len(base.param_hash()) == 16
     assert all(c in "0123456789abcdef" for c in base.param_hash())
-    changes = ({"grouser_height_m": 0.008}, {"grouser_shape": "triangular"}, {"mesh_size_m": 0.02})
+    changes = (
+        {"grouser_height_m": 0.008}, {"grouser_shape": "triangular"}, {"mesh_size_m": 0.02},
+        {"mesher": "gmsh"},
+    )
     for change in changes:
         assert base.model_copy(update=change).param_hash() != base.param_hash()
         assert WheelGeometry(**change).param_hash() != base.param_hash()
