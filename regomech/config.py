@@ -476,6 +476,15 @@ class Output(_Model):
     dump_every_s: float = Field(
         0.0, ge=0.0, le=1e4, description="time between particle and wheel-mesh dumps during a dig (0 = final only)"
     )
+    dump_format: Literal["binary", "text"] = Field(
+        "binary",
+        description=(
+            "format of the time-series particle dump (dump_every_s > 0): 'binary' writes LIGGGHTS' "
+            "movie/*.bin plus a .columns file, which regomech.io.read_dump reads at about half the "
+            "plain-read rate, several times faster than text (bench/parse.py); 'text' writes a "
+            "dump custom text file for tools that read only text. Final-state dumps are always text."
+        ),
+    )
 
 
 class Study(_Model):

@@ -39,15 +39,20 @@ from regomech.engine import Engine, ProgressCallback, RunResult
 from regomech.errors import ConfigError, EngineError
 from regomech.fill import RESTART_NAME, load_bed
 from regomech.io import read_dump, read_fix_print
+from regomech.io.bindump import COLUMNS_SUFFIX
 from regomech.meshes import build_wheel_stl, check_mesh, load_user_stl
 from regomech.render import RenderedDeck, render_template
-from regomech.util import write_json_atomic
+from regomech.util import write_json_atomic, write_text_atomic
 
 MESH_DIR = Path(__file__).resolve().parent.parent / "meshes"
 TIMESERIES_RAW = "wheel_raw.txt"
 TIMESERIES_COLUMNS = ["step", "Fx", "Fy", "Fz", "Tx", "Ty", "Tz", "cx", "cz", "px", "w_arm", "w_spin", "r_arm"]
 DUMP_NAME = "wheel_final.dump"
 FINAL_STL = "wheel_final_*.stl"  # LIGGGHTS puts the step in place of *
+#: Time-series particle dump (``output.dump_every_s > 0``) by ``output.dump_format``; a name
+#: ending in .bin makes LIGGGHTS write binary. Read either with regomech.io.read_dump.
+MOVIE_DUMP = {"binary": "movie/wheel_dig.bin", "text": "movie/wheel_dig.dump"}
+MOVIE_COLUMNS = ("id", "type", "x", "y", "z", "vx", "vy", "vz", "radius")
 
 
 @dataclass(frozen=True)
@@ -141,7 +146,8 @@ def plan_wheel(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path = M
             "dump_file": DUMP_NAME,
             "final_stl": FINAL_STL,
             "dump_every": int(round(study.output.dump_every_s / dt)) if study.output.dump_every_s > 0 else 0,
-            "movie_dump": "movie/wheel_dig.dump",
+            "movie_dump": MOVIE_DUMP[study.output.dump_format],
+            "movie_columns": list(MOVIE_COLUMNS),
             "movie_stl": "movie/wheel_*.stl",
         }
     )
@@ -155,6 +161,11 @@ def write_wheel_inputs(plan: WheelPlan, study: Study, run_dir: Path, bed_dir: Pa
     """Deck, wheel STL and a link to the bed restart in ``run_dir``."""
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "movie").mkdir(exist_ok=True)
+    if study.output.dump_every_s > 0 and study.output.dump_format == "binary":
+        # a binary dump carries no column names: say them beside it, for read_dump
+        write_text_atomic(
+            run_dir / (MOVIE_DUMP["binary"] + COLUMNS_SUFFIX), " ".join(MOVIE_COLUMNS) + "\n"
+        )
     shutil.copyfile(plan.wheel_stl, run_dir / "wheel.stl")
     link = run_dir / RESTART_NAME
     if link.is_symlink() or link.exists():

@@ -34,6 +34,7 @@ AVETIME = FIX / "avetime.txt"
 PRINT = FIX / "print.txt"
 BED = FIX / "bed.dump"  # all atoms, id type x y z, every 500 steps
 PROBE = FIX / "probe.dump"  # 12 atoms, every per-atom column, every 200 steps
+PROBE_BIN = FIX / "probe.bin"  # the same frames in LIGGGHTS' binary format, unsorted
 DT = 5e-5
 
 
@@ -389,6 +390,65 @@ def test_large_dump_chunked_parse(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------------- engine
 
 
+# ------------------------------------------------------------------------- binary dumps
+
+
+def _sorted_frames(df: pd.DataFrame) -> pd.DataFrame:
+    return df.sort_values(["step", "id"], kind="stable").reset_index(drop=True)
+
+
+def test_binary_dump_holds_the_text_dumps_frames() -> None:
+    """The same run's .bin and text dumps agree to the text's 6 significant digits."""
+    text, binary = read_dump(PROBE), read_dump(PROBE_BIN)
+    assert list(binary.columns) == list(text.columns)
+    assert (binary.dtypes == text.dtypes).all()
+    b = _sorted_frames(binary)  # the .bin is unsorted (one chunk per rank)
+    assert b["step"].tolist() == text["step"].tolist() and b["id"].tolist() == text["id"].tolist()
+    np.testing.assert_allclose(b.to_numpy(float), text.to_numpy(float), rtol=1e-5, atol=1e-12)
+    frames = list(iter_dump_frames(PROBE_BIN))
+    assert [f.step for f in frames] == list(range(200, 3001, 200))
+    assert all(f.n_atoms == 12 and len(f.atoms) == 12 for f in frames)
+    first_text = next(iter_dump_frames(PROBE))
+    np.testing.assert_allclose(frames[0].box, first_text.box, rtol=1e-6)
+    assert frames[0].boundary == first_text.boundary and frames[0].tilt is None
+
+
+def test_binary_dump_columns_given_or_refused(tmp_path: Path) -> None:
+    alone = tmp_path / "probe.bin"
+    shutil.copyfile(PROBE_BIN, alone)  # without its .columns file
+    with pytest.raises(ParseError, match=r"probe\.bin: a binary dump has no column names.*columns="):
+        read_dump(alone)
+    names = (FIX / "probe.bin.columns").read_text().split()
+    given = read_dump(alone, columns=names, columns_rename={"radius": "r"})
+    assert "r" in given.columns and len(given) == 15 * 12
+    with pytest.raises(ParseError, match="has 17 columns, but 3 column names"):
+        read_dump(alone, columns=["id", "x", "y"])
+    with pytest.raises(ValueError, match="columns is for binary"):
+        read_dump(PROBE, columns=names)
+
+
+@pytest.mark.parametrize("cut", [5, 100, -8])
+def test_truncated_binary_dump_drops_the_cut_frame(tmp_path: Path, cut: int) -> None:
+    data = PROBE_BIN.read_bytes()
+    frame_bytes = len(data) // 15  # every frame has 12 atoms and one header: equal sizes
+    keep = 14 * frame_bytes + (cut if cut > 0 else frame_bytes + cut)
+    path = tmp_path / "cut.bin"
+    path.write_bytes(data[:keep])
+    (tmp_path / "cut.bin.columns").write_text((FIX / "probe.bin.columns").read_text())
+    with pytest.warns(TruncatedOutputWarning, match=r"cut\.bin: byte \d+: frame 14 cut"):
+        df = read_dump(path)
+    assert df["step"].max() == 2800 and len(df) == 14 * 12
+    with pytest.warns(TruncatedOutputWarning):
+        assert len(list(iter_dump_frames(path))) == 14
+
+
+def test_text_file_named_bin_is_refused_clearly(tmp_path: Path) -> None:
+    path = tmp_path / "text.bin"
+    shutil.copyfile(PROBE, path)
+    with pytest.raises(ParseError, match=r"text\.bin: byte 0 .*not a binary dump frame header"):
+        read_dump(path, columns=["id"])
+
+
 @pytest.mark.engine
 def test_make_fixtures_script_reproduces_the_fixtures(tmp_path: Path) -> None:
     if shutil.which("liggghts") is None or shutil.which("mpirun") is None:
@@ -398,7 +458,7 @@ def test_make_fixtures_script_reproduces_the_fixtures(tmp_path: Path) -> None:
     new, old = read_log(tmp_path / "fixture.log"), read_log(LOG)
     assert [list(r.columns) for r in new.runs] == [list(r.columns) for r in old.runs]
     assert new.n_atoms == old.n_atoms
-    for name in ("bed.dump", "probe.dump"):
+    for name in ("bed.dump", "probe.dump", "probe.bin"):
         a, b = read_dump(tmp_path / name), read_dump(FIX / name)
         assert list(a.columns) == list(b.columns)
         assert a.groupby("step").size().to_dict() == b.groupby("step").size().to_dict()

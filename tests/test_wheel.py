@@ -18,6 +18,7 @@ from regomech.config import study_from_dict
 from regomech.engine import Engine
 from regomech.errors import ConfigError
 from regomech.fill import run_fill
+from regomech.io import iter_dump_frames, read_dump
 
 pytestmark = pytest.mark.engine
 
@@ -199,3 +200,39 @@ def test_carriage_moves_the_pivot_and_keeps_the_arm(engine: Engine, bed_dir: Pat
     assert slope == pytest.approx(0.02, rel=1e-6)
     assert summary["arm_radius_max_rel_error"] < 1e-6
     assert ts["centre_x_m"].iloc[-1] - ts["centre_x_m"].iloc[0] == pytest.approx(0.02 * ts["time_s"].iloc[-1], abs=0.005)
+
+
+def test_movie_dump_is_binary_and_keeps_every_grain(engine: Engine, bed_dir: Path, tmp_path: Path) -> None:
+    """output.dump_every_s writes a binary time series (the default format) read back frame by
+    frame; every frame holds every grain."""
+    d = copy.deepcopy(BASE)
+    d["wheel"]["dig_s"] = 0.1
+    d["output"] = {"dump_every_s": 0.05}
+    study = study_from_dict(d)
+    wheel_step.run(study, tmp_path, engine, None, bed_dir)
+    run_dir = tmp_path / "wheel"
+    movie = run_dir / wheel_step.MOVIE_DUMP["binary"]
+    assert (run_dir / (wheel_step.MOVIE_DUMP["binary"] + ".columns")).read_text().split() == list(
+        wheel_step.MOVIE_COLUMNS
+    )
+    frames = list(iter_dump_frames(movie))
+    final = read_dump(run_dir / wheel_step.DUMP_NAME)
+    steps = np.array([f.step for f in frames])
+    assert len(frames) >= 4 and np.all(np.diff(steps) == steps[1] - steps[0])
+    ids = np.sort(final["id"].to_numpy())
+    for f in frames:  # no grain lost or duplicated at any time
+        assert np.array_equal(np.sort(f.atoms["id"].to_numpy()), ids)
+    every = steps[1] - steps[0]
+    assert 0 <= final["step"].iloc[0] - steps[-1] < every  # frames run to the end of the dig
+    # grains move between frames (the wheel digs), but not by more than the bed is deep
+    first = frames[0].atoms.sort_values("id")
+    last = frames[-1].atoms.sort_values("id")
+    moved = np.hypot(last["x_m"].to_numpy() - first["x_m"].to_numpy(), last["z_m"].to_numpy() - first["z_m"].to_numpy())
+    assert 0.0 < moved.max() < study.bed.fill_height_m
+
+
+def test_movie_dump_text_format_on_request(bed_dir: Path, tmp_path: Path) -> None:
+    d = copy.deepcopy(BASE)
+    d["output"] = {"dump_every_s": 0.05, "dump_format": "text"}
+    deck = wheel_step.render(study_from_dict(d), tmp_path, 1, bed_dir)[0].read_text()
+    assert f"{wheel_step.MOVIE_DUMP['text']} id type x y z" in deck and ".bin" not in deck

@@ -2,7 +2,8 @@
 
 - :func:`read_log` (``log.py``): thermo blocks and loop statistics of every ``run``.
 - :func:`read_ave_time`, :func:`read_fix_print` (``avetime.py``): deck-written column files.
-- :func:`read_dump`, :func:`iter_dump_frames` (``dump.py``): ``dump custom`` snapshots.
+- :func:`read_dump`, :func:`iter_dump_frames` (``dump.py``): ``dump custom`` snapshots, text
+  or, for a ``*.bin`` file, LIGGGHTS' binary format (``bindump.py``).
 
 Columns get SI unit suffixes where the engine quantity is known (``x`` -> ``x_m``,
 ``KinEng`` -> ``ke_J``). Corrupt files raise :class:`regomech.errors.ParseError` naming the

@@ -1,5 +1,7 @@
 """Reader for LIGGGHTS ``dump custom`` text files (``ITEM: TIMESTEP`` ... ``ITEM: ATOMS``).
 
+Files named ``*.bin`` (LIGGGHTS' binary dumps) are handed to :mod:`regomech.io.bindump`.
+
 The file is memory-mapped and scanned for frame headers with ``bytes.find``; the atom rows of
 many consecutive frames are handed to pandas' C reader in one call, so the cost per number is
 C-level and the memory held at any time is one chunk (about 16 MB of text), not the file.
@@ -27,7 +29,14 @@ from regomech.io._common import (
     sanitize_name,
 )
 
-__all__ = ["DUMP_COLUMN_UNITS", "DumpFrame", "dump_column_names", "iter_dump_frames", "read_dump"]
+__all__ = [
+    "DUMP_COLUMN_UNITS",
+    "DumpFrame",
+    "dump_column_names",
+    "is_binary_dump",
+    "iter_dump_frames",
+    "read_dump",
+]
 
 #: Engine column name -> unit-suffixed column name (SI units, as ``units si`` decks write them).
 DUMP_COLUMN_UNITS: dict[str, str] = {
@@ -361,14 +370,29 @@ def _to_frame(values: np.ndarray, raw: Sequence[str], names: Sequence[str]) -> p
     return pd.DataFrame(data, copy=False)
 
 
+def is_binary_dump(path: PathLike) -> bool:
+    """LIGGGHTS' own rule: a dump file whose name ends in ``.bin`` is written in binary."""
+    return os.fspath(path).endswith(".bin")
+
+
 def iter_dump_frames(
-    path: PathLike, columns_rename: Mapping[str, str] | None = None, chunk_bytes: int = _CHUNK_BYTES
+    path: PathLike,
+    columns_rename: Mapping[str, str] | None = None,
+    chunk_bytes: int = _CHUNK_BYTES,
+    columns: Sequence[str] | None = None,
 ) -> Iterator[DumpFrame]:
     """Stream a dump frame by frame, holding about ``chunk_bytes`` of text in memory at a time.
 
-    A truncated last frame is dropped with a :class:`TruncatedOutputWarning`; a corrupt file
-    raises :class:`ParseError` naming the file and the 1-based line.
+    A ``.bin`` file is read as a binary dump (:mod:`regomech.io.bindump`; ``columns`` names
+    its columns, else its ``.columns`` file does). A truncated last frame is dropped with a
+    :class:`TruncatedOutputWarning`; a corrupt file raises :class:`ParseError` naming the file
+    and the 1-based line (the byte offset for a binary dump).
     """
+    if is_binary_dump(path):
+        from regomech.io.bindump import iter_binary_dump_frames
+
+        yield from iter_binary_dump_frames(path, columns, columns_rename)
+        return
     for frames, values in _iter_chunks(path, chunk_bytes):
         names = dump_column_names(frames[0].columns, columns_rename)
         offset = 0
@@ -385,13 +409,24 @@ def iter_dump_frames(
             )
 
 
-def read_dump(path: PathLike, columns_rename: Mapping[str, str] | None = None) -> pd.DataFrame:
+def read_dump(
+    path: PathLike,
+    columns_rename: Mapping[str, str] | None = None,
+    columns: Sequence[str] | None = None,
+) -> pd.DataFrame:
     """Read every frame of a dump into one long DataFrame: ``step`` then the per-atom columns.
 
     ``columns_rename`` maps engine names (``c_cn[1]``) or default names (``c_cn_1``) to your
     own. Frames may differ in atom count; if the columns change between frames the result
-    holds the union (missing values NaN).
+    holds the union (missing values NaN). A ``.bin`` file is read as a binary dump, whose
+    column names come from ``columns`` or its ``.columns`` file (text dumps name their own).
     """
+    if is_binary_dump(path):
+        from regomech.io.bindump import read_binary_dump
+
+        return read_binary_dump(path, columns, columns_rename)
+    if columns is not None:
+        raise ValueError("columns is for binary (.bin) dumps; a text dump names its own columns")
     parts: list[tuple[tuple[str, ...], np.ndarray, np.ndarray]] = []
     for frames, values in _iter_chunks(path, _CHUNK_BYTES):
         steps = np.repeat(
