@@ -103,15 +103,89 @@ class _Run:
         first = _INT if header[0] == "Step" else _NUM
         self.row = re.compile(rf"^\s*{first}(?:\s+{_NUM}){{{n - 1}}}\s*$", re.IGNORECASE)
         self.rows: list[str] = []
+        #: rows parsed in one piece by _fast_block (then ``rows`` stays empty)
+        self.values: np.ndarray | None = None
+
+    @property
+    def has_rows(self) -> bool:
+        return bool(self.rows) or (self.values is not None and len(self.values) > 0)
 
     def frame(self) -> pd.DataFrame:
         n = len(self.names)
-        values = np.array(" ".join(self.rows).split(), dtype=np.float64).reshape(-1, n)
+        if self.values is not None:
+            values = self.values
+        else:
+            values = np.array(" ".join(self.rows).split(), dtype=np.float64).reshape(-1, n)
         df = pd.DataFrame(values, columns=self.names)
         for name in self.names:
             if name in _INT_LOG_COLUMNS:
                 df[name] = df[name].astype(np.int64)
         return df
+
+
+_DIRTY = re.compile(rb"[^-+.0-9eE \t\n]")  # a byte that cannot be part of a numeric row
+_MESSAGE_START = (b"ERROR", b"WARNING")
+
+
+def _numbers(body: bytes) -> np.ndarray:
+    """Every number in ``body`` (numpy's C text parser); empty if anything else is in it."""
+    if not body or body.isspace():
+        return np.empty(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # older numpy warns, then stops
+        try:
+            return np.fromstring(body, dtype=np.float64, sep=" ")
+        except ValueError:  # numpy 2: text that is not all numbers
+            return np.empty(0)
+
+
+def _count_rows(body: bytes) -> int:
+    return body.count(b"\n") + (0 if body.endswith(b"\n") or not body or body.isspace() else 1)
+
+
+def _fast_block(data: bytes, start: int, run: _Run, data_out: LogData) -> int | None:
+    """Parse a thermo block's rows in one C call; return where its ``Loop time`` line starts.
+
+    The block is everything from ``start`` to the next ``Loop time of`` line. When it holds
+    only numbers (or numbers and ERROR/WARNING message lines, which are recorded) and every
+    row has the header's width, the rows are converted by ``np.fromstring`` at C speed.
+    Otherwise (no Loop line, or any other text inside) None: the caller walks the block
+    line by line.
+    """
+    end = data.find(b"\nLoop time of", start - 1)
+    if end == -1:
+        return None
+    end += 1
+    body = data[start:end]
+    n = len(run.names)
+    values = _numbers(body)
+    n_rows = _count_rows(body)
+    messages: list[bytes] = []
+    if values.size != n_rows * n and _DIRTY.search(body) is not None:
+        # not all numbers: drop ERROR/WARNING lines (recorded), keep rows with nan/inf
+        kept: list[bytes] = []
+        for line in body.split(b"\n"):
+            if _DIRTY.search(line) is None:
+                kept.append(line)
+            elif line.lstrip().startswith(_MESSAGE_START):
+                messages.append(line.strip())
+            elif run.row.match(line.decode("utf-8", "replace")):
+                kept.append(line)
+            else:
+                return None
+        body = b"\n".join(kept)
+        values = _numbers(body)
+        n_rows = _count_rows(body)
+    if values.size != n_rows * n or n_rows == 0:
+        return None
+    values = values.reshape(n_rows, n)
+    if run.header[0] == "Step" and not np.all(values[:, 0] == np.floor(values[:, 0])):
+        return None
+    run.values = values
+    for m in messages:
+        text = m.decode("utf-8", "replace")
+        (data_out.errors if text.startswith("ERROR") else data_out.warnings).append(text)
+    return end
 
 
 def read_log(path: PathLike) -> LogData:
@@ -120,61 +194,74 @@ def read_log(path: PathLike) -> LogData:
     Lines inside a thermo block that are not rows of the header's width (INFO, WARNING,
     insertion reports) are skipped. If the file ends without a newline, its last line is
     treated as cut: it is not used as a row, and a :class:`TruncatedOutputWarning` is issued.
+
+    Speed: the lines around the thermo blocks are read one by one, but a block of rows (the
+    bulk of a log) is handed whole to numpy's C parser when it holds only numbers and
+    ERROR/WARNING lines (:func:`_fast_block`); other blocks are read line by line.
     """
+    with open(path, "rb") as fh:
+        raw = fh.read()
     data = LogData()
+    cut_line: int | None = None
+    if raw and not raw.endswith(b"\n"):
+        cut_line = raw.count(b"\n") + 1
+        raw = raw[: raw.rfind(b"\n") + 1]
+    raw = raw.replace(b"\r\n", b"\n") if b"\r" in raw else raw
     runs: list[_Run] = []
     current: _Run | None = None
     after_memory = False
-    cut_line: int | None = None
-    with open(path, encoding="utf-8", errors="replace") as fh:
-        for lineno, line in enumerate(fh, start=1):
-            if not line.endswith("\n"):
-                cut_line = lineno
-                break
-            stripped = line.strip()
-            if stripped.startswith("ERROR"):
-                data.errors.append(stripped)
-            elif stripped.startswith("WARNING"):
-                data.warnings.append(stripped)
-            if current is not None:
-                if current.row.match(line):
-                    current.rows.append(line)
-                    continue
-                m = _LOOP.match(stripped)
+    pos, size = 0, len(raw)
+    while pos < size:
+        nl = raw.find(b"\n", pos)
+        line = raw[pos:nl].decode("utf-8", errors="replace")
+        pos = nl + 1
+        stripped = line.strip()
+        if stripped.startswith("ERROR"):
+            data.errors.append(stripped)
+        elif stripped.startswith("WARNING"):
+            data.warnings.append(stripped)
+        if current is not None:
+            if current.row.match(line):
+                current.rows.append(line)
+                continue
+            m = _LOOP.match(stripped)
+            if m:
+                data.loop_time_s[-1] = float(m.group(1))
+                data.n_procs[-1] = int(m.group(2))
+                data.n_steps[-1] = int(m.group(3))
+                data.n_atoms[-1] = int(m.group(4))
+                current = None
+                continue
+        else:
+            m = _NEIGH.match(stripped)
+            if m and runs:
+                data.neighbor_builds[-1] = int(m.group(1))
+                continue
+            m = _DANGER.match(stripped)
+            if m and runs:
+                data.dangerous_builds[-1] = int(m.group(1))
+                continue
+            if data.version is None:
+                m = _VERSION.match(stripped)
                 if m:
-                    data.loop_time_s[-1] = float(m.group(1))
-                    data.n_procs[-1] = int(m.group(2))
-                    data.n_steps[-1] = int(m.group(3))
-                    data.n_atoms[-1] = int(m.group(4))
-                    current = None
-                    continue
-            else:
-                m = _NEIGH.match(stripped)
-                if m and runs:
-                    data.neighbor_builds[-1] = int(m.group(1))
-                    continue
-                m = _DANGER.match(stripped)
-                if m and runs:
-                    data.dangerous_builds[-1] = int(m.group(1))
-                    continue
-                if data.version is None:
-                    m = _VERSION.match(stripped)
-                    if m:
-                        data.version = m.group(1).strip()
-            tokens = stripped.split()
-            if _is_header(tokens, after_memory, current is not None and bool(current.rows)):
-                current = _Run(tokens)
-                runs.append(current)
-                for lst in (
-                    data.loop_time_s,
-                    data.n_procs,
-                    data.n_steps,
-                    data.n_atoms,
-                    data.neighbor_builds,
-                    data.dangerous_builds,
-                ):
-                    lst.append(None)
-            after_memory = stripped.startswith(_MEMORY_LINES)
+                    data.version = m.group(1).strip()
+        tokens = stripped.split()
+        if _is_header(tokens, after_memory, current is not None and current.has_rows):
+            current = _Run(tokens)
+            runs.append(current)
+            for lst in (
+                data.loop_time_s,
+                data.n_procs,
+                data.n_steps,
+                data.n_atoms,
+                data.neighbor_builds,
+                data.dangerous_builds,
+            ):
+                lst.append(None)
+            loop_at = _fast_block(raw, pos, current, data)
+            if loop_at is not None:
+                pos = loop_at  # the Loop line is read next, closing the run
+        after_memory = stripped.startswith(_MEMORY_LINES)
     if cut_line is not None:
         warnings.warn(
             f"{os.fspath(path)}:{cut_line}: log ends mid-line (truncated); last line ignored",
@@ -182,7 +269,7 @@ def read_log(path: PathLike) -> LogData:
             stacklevel=2,
         )
     # a header-like line with no rows and no loop statistics was not a run (stray text)
-    keep = [i for i, r in enumerate(runs) if r.rows or data.loop_time_s[i] is not None]
+    keep = [i for i, r in enumerate(runs) if r.has_rows or data.loop_time_s[i] is not None]
     for name in ("loop_time_s", "n_procs", "n_steps", "n_atoms", "neighbor_builds", "dangerous_builds"):
         values = getattr(data, name)
         setattr(data, name, [values[i] for i in keep])
