@@ -13,6 +13,8 @@ Rates (MB/s of file bytes, warm page cache, median of interleaved repeats):
 - the limit: a plain read of the same bytes (``open().read()`` and ``np.fromfile(uint8)``);
 - a text-to-float reference: pyarrow's CSV reader on the same rows (what a C parser attains);
 - regomech: ``read_dump``, ``iter_dump_frames`` (all frames), ``read_log``, ``read_ave_time``;
+  and ``read_dump`` / ``iter_dump_frames`` on ``bed.bin``, the same frames written by LIGGGHTS
+  in its binary format (the package's default for time-series dumps, ``output.dump_format``);
 - PyGran's reader (``pygran-analysis``, installed into a temporary venv under bench/out/) and a
   straightforward per-line Python parser written here (for log and ave/time, which PyGran
   does not read).
@@ -21,7 +23,8 @@ Peak memory of iterating frames vs reading the whole dump is measured in fresh s
 ``ru_maxrss`` (includes the file pages mapped by mmap), the peak anonymous RSS sampled per
 frame (``RssAnon``), and tracemalloc's peak.
 
-Targets: regomech >= 10x PyGran and >= 1/3 of the plain-read rate.
+Targets: regomech >= 10x PyGran and >= 1/3 of the plain-read rate. Against PyGran the binary
+readers are compared in rows per second (PyGran reads the text dump of the same frames).
 Run: ``.venv/bin/python bench/parse.py [--quick|--full]``
 """
 from __future__ import annotations
@@ -59,6 +62,9 @@ def _bed() -> tuple[dict[str, Any], Path]:
 
 def make_dump(target_mb: float) -> Path:
     path = WORK / "dump" / "bed.dump"
+    # a binary dump names no columns: regomech reads them from <file>.columns
+    (WORK / "dump").mkdir(parents=True, exist_ok=True)
+    (WORK / "dump" / "bed.bin.columns").write_text(DUMP_COLUMNS + "\n")
     if path.is_file() and path.stat().st_size >= target_mb * 1e6 and path.with_suffix(".bin").is_file():
         return path
     base, bed_dir = _bed()
@@ -448,8 +454,9 @@ def main(argv: list[str] | None = None) -> int:
     binfile = dump.with_suffix(".bin")
     if binfile.is_file():
         files["dump (binary .bin, same frames)"] = binfile
-        readers["dump (binary .bin, same frames)"] = {"plain read": plain_read, "np.fromfile": fromfile_read,
-                                                       "numpy binary-dump reader": binary_dump_rows}
+        readers["dump (binary .bin, same frames)"] = {
+            "plain read": plain_read, "np.fromfile": fromfile_read, "numpy binary-dump reader": binary_dump_rows,
+            "regomech read_dump (.bin)": regomech_read_dump, "regomech iter_dump_frames (.bin)": regomech_iter_frames}
         once["dump (binary .bin, same frames)"] = {}
     for kind, path in files.items():
         size_mb = path.stat().st_size / 1e6
@@ -492,16 +499,20 @@ def main(argv: list[str] | None = None) -> int:
                                    ("spread", "spread", ".2f"), ("rows", "rows", "d"), ("Mrows", "M rows/s", ".3f"),
                                    ("of_plain", "/ plain read", ".3f")]))
         for o in ours:
-            base = "PyGran (pygran-analysis)" if "PyGran (pygran-analysis)" in rates else "per-line Python"
-            if base not in rates:
+            pool = rates
+            if kind.startswith("dump (binary") and "dump" in results:
+                pool = results["dump"]["rates_MBs"]  # PyGran reads the text dump of the same frames
+            base = "PyGran (pygran-analysis)" if "PyGran (pygran-analysis)" in pool else "per-line Python"
+            if base not in pool:
                 continue
-            sp = rates[o]["median"] / rates[base]["median"]
+            # rows per second: the binary file holds the same frames in fewer bytes than the text
+            sp = rates[o]["Mrows_per_s"] / pool[base]["Mrows_per_s"]
             results[kind].setdefault("targets", {})[o] = {
-                f"x {base}": sp, "meets_10x": sp >= 10.0,
+                f"x {base} (rows/s)": sp, "meets_10x": sp >= 10.0,
                 "of_plain_read": rates[o]["median"] / plain, "meets_third_of_plain": rates[o]["median"] >= plain / 3,
                 "of_np_fromfile": rates[o]["median"] / rates["np.fromfile"]["median"],
             }
-            print(f"  {o}: {sp:.1f}x {base}; {rates[o]['median'] / plain:.3f} of the plain read")
+            print(f"  {o}: {sp:.1f}x {base} (rows/s); {rates[o]['median'] / plain:.3f} of the plain read")
     print("\npeak memory, fresh subprocess per mode, on the dump and on its first half ...", flush=True)
     half = half_dump(dump)
     mems = {"full": memory(dump), "half": memory(half)}
