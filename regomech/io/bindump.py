@@ -74,6 +74,8 @@ class _BinaryScanner:
         self.n_columns = n_columns
         self.pos = 0
         self.index = 0
+        #: (file offset, number of values) of every atom-data chunk seen by frames(load=False)
+        self.chunk_spans: list[tuple[int, int]] = []
 
     def _err(self, at: int, msg: str) -> ParseError:
         return ParseError(f"{self.path}: byte {at} (frame {self.index}): {msg}")
@@ -139,6 +141,7 @@ class _BinaryScanner:
             if n_chunks < 0:
                 raise self._err(start, f"negative chunk count {n_chunks}")
             parts: list[np.ndarray] = []
+            spans: list[tuple[int, int]] = []
             n_total = 0
             for _ in range(n_chunks):
                 n_values = self._take(_INT32, 1)
@@ -155,9 +158,12 @@ class _BinaryScanner:
                         self._cut(start, "atom data")
                         return
                     parts.append(chunk)
-                elif not self._skip(n):
-                    self._cut(start, "atom data")
-                    return
+                else:
+                    at = self.pos
+                    if not self._skip(n):
+                        self._cut(start, "atom data")
+                        return
+                    spans.append((at, n))
             if n_total != n_atoms * n_columns:
                 raise self._err(
                     start, f"frame of step {step} declares {n_atoms} atoms but holds "
@@ -177,6 +183,7 @@ class _BinaryScanner:
                 _BOUNDARY_CODES[codes[2 * k]] + _BOUNDARY_CODES[codes[2 * k + 1]] for k in range(3)
             )
             self.index += 1
+            self.chunk_spans.extend(spans)  # only the chunks of complete frames
             yield step, n_atoms, box, tilt, boundary, values
 
 
@@ -210,18 +217,25 @@ def read_binary_dump(
     raw = binary_dump_columns(path, columns)
     names = dump_column_names(raw, columns_rename)
     with open(path, "rb") as fh:
-        # pass 1 seeks over the data to count rows, pass 2 transposes each frame (which fits
-        # in cache, unlike the file) straight into its slice of the column-major result
-        sizes = [(step, n) for step, n, *_ in _BinaryScanner(path, fh, len(raw)).frames(load=False)]
-        by_column = np.empty((len(raw), sum(n for _, n in sizes)), dtype=np.float64)
-        fh.seek(0)
-        offset = 0
+        # pass 1 reads the headers and seeks over the data; pass 2 reads each chunk of rows
+        # into one reused buffer and transposes it (it fits in cache, unlike the file)
+        # straight into its slice of the column-major result
         scanner = _BinaryScanner(path, fh, len(raw))
-        for (_, n_atoms), frame in zip(sizes, scanner.frames()):
-            values = frame[-1]
-            assert values is not None and values.shape[0] == n_atoms
-            by_column[:, offset : offset + n_atoms] = values.T
-            offset += n_atoms
+        sizes = [(step, n) for step, n, *_ in scanner.frames(load=False)]
+        n_columns = len(raw)
+        by_column = np.empty((n_columns, sum(n for _, n in sizes)), dtype=np.float64)
+        spans = scanner.chunk_spans
+        largest = max((n for _, n in spans), default=0)
+        buffer = np.empty(largest, dtype=np.float64)
+        offset = 0
+        for at, n in spans:
+            fh.seek(at)
+            view = buffer[:n]
+            if fh.readinto(memoryview(view).cast("B")) != 8 * n:
+                raise ParseError(f"{os.fspath(path)}: byte {at}: the file shrank while being read")
+            rows = n // n_columns
+            by_column[:, offset : offset + rows] = view.reshape(rows, n_columns).T
+            offset += rows
     df = _to_frame(by_column.T, raw, names)  # _to_frame's transpose of this view is free
     df.insert(0, "step", np.repeat(np.array([st for st, _ in sizes], dtype=np.int64),
                                    [n for _, n in sizes]))
