@@ -352,6 +352,26 @@ def _slurm_task_id() -> str | None:
     return os.environ.get("SLURM_JOB_ID")
 
 
+@contextmanager
+def _recording_end(rec: dict[str, Any], path: Path, t0: float) -> Iterator[None]:
+    """Record how the work inside ends, unless it ends well (the caller records that).
+
+    Interrupted (SIGINT, or SIGTERM as SystemExit): 'pending', written at once, re-raised, so
+    a resumed sweep runs it again. Any other failure: 'failed' with its reason and LIGGGHTS
+    excerpt, not raised: one failure never stops a sweep.
+    """
+    try:
+        yield
+    except (KeyboardInterrupt, SystemExit) as err:
+        what = "SIGTERM" if isinstance(err, SystemExit) else "SIGINT"
+        _finish(rec, "pending", t0, reason=f"interrupted ({what}) after {time.monotonic() - t0:.1f} s; will run again")
+        write_json_atomic(path, rec)
+        raise
+    except Exception as err:  # noqa: BLE001 - every failure is recorded, none stops the sweep
+        reason, excerpt = _failure(err)
+        _finish(rec, "failed", t0, reason=reason, excerpt=excerpt)
+
+
 def _finish(record: dict[str, Any], state: str, t0: float, reason: str | None = None, excerpt: str | None = None) -> None:
     record.update(state=state, reason=reason, excerpt=excerpt, finished_at=now_iso(), run_s=round(time.monotonic() - t0, 3))
 
@@ -401,7 +421,7 @@ def run_case(cdir: Path, bed_dir: Path | None = None, engine: Engine | None = No
         stop_stale_engines(cdir, [study.engine.executable])
         write_json_atomic(path, _start(rec))
         t0 = time.monotonic()
-        try:
+        with _recording_end(rec, path, t0):
             if bed is not None and not fill_done(bed, fill_key(study)):
                 state = read_record(bed.parent / BED_STATE_JSON) or {}
                 why = f": {state['reason']}" if state.get("reason") else ""
@@ -422,14 +442,6 @@ def run_case(cdir: Path, bed_dir: Path | None = None, engine: Engine | None = No
                     outputs[step] = SUMMARIES_JSON
             rec["outputs"] = outputs
             _finish(rec, "done", t0)
-        except (KeyboardInterrupt, SystemExit) as err:
-            what = "SIGTERM" if isinstance(err, SystemExit) else "SIGINT"
-            _finish(rec, "pending", t0, reason=f"interrupted ({what}) after {time.monotonic() - t0:.1f} s; will run again")
-            write_json_atomic(path, rec)
-            raise
-        except Exception as err:  # noqa: BLE001 - every failure is recorded, none stops the sweep
-            reason, excerpt = _failure(err)
-            _finish(rec, "failed", t0, reason=reason, excerpt=excerpt)
         write_json_atomic(path, rec)
         return rec
     finally:
@@ -460,19 +472,11 @@ def run_bed(root: Path, engine: Engine | None = None, force: bool = False) -> di
         stop_stale_engines(root, [study.engine.executable])
         write_json_atomic(path, _start(rec))
         t0 = time.monotonic()
-        try:
+        with _recording_end(rec, path, t0):
             report = run_fill(study, root, engine or Engine.from_config(study.engine))
             rec["outputs"] = {"fill": STEP_OUTPUTS["fill"]}
             rec["n_grains"] = report.get("n_grains")
             _finish(rec, "done", t0)
-        except (KeyboardInterrupt, SystemExit) as err:
-            what = "SIGTERM" if isinstance(err, SystemExit) else "SIGINT"
-            _finish(rec, "pending", t0, reason=f"interrupted ({what}); will run again")
-            write_json_atomic(path, rec)
-            raise
-        except Exception as err:  # noqa: BLE001
-            reason, excerpt = _failure(err)
-            _finish(rec, "failed", t0, reason=reason, excerpt=excerpt)
         write_json_atomic(path, rec)
         return rec
     finally:

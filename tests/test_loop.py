@@ -201,20 +201,22 @@ def test_compaction_is_attributed_to_the_soil_not_the_rig(compaction: dict[str, 
 
 @pytest.mark.engine
 @pytest.mark.slow
-def test_triaxial_rolling_resistance_is_found(triax: dict[str, Any]) -> None:
-    mu_r = truth("triax_rolling")["effects"]["rolling_resistance"]["rolling_friction"]
-    assert _added(triax)[0] == "rolling_resistance"
-    assert _value(triax, "rolling_resistance", "rolling_friction") == pytest.approx(mu_r, abs=ROLLING_FRICTION_ABS_TOL)
-    assert triax["final_error"] <= 0.5 * triax["baseline_error"]
-
-
-@pytest.mark.engine
-@pytest.mark.slow
-def test_triaxial_cohesion_is_found(triax_cohesion: dict[str, Any]) -> None:
-    c = truth("triax_cohesion")["effects"]["cohesion"]["energy_density_Jm3"]
-    assert _added(triax_cohesion)[0] == "cohesion"
-    assert _value(triax_cohesion, "cohesion", "energy_density_Jm3") == pytest.approx(c, rel=COHESION_REL_TOL)
-    assert triax_cohesion["final_error"] <= 0.5 * triax_cohesion["baseline_error"]
+@pytest.mark.parametrize(
+    ("fixture", "dataset", "effect", "parameter", "tolerance"),
+    [
+        ("triax", "triax_rolling", "rolling_resistance", "rolling_friction", {"abs": ROLLING_FRICTION_ABS_TOL}),
+        ("triax_cohesion", "triax_cohesion", "cohesion", "energy_density_Jm3", {"rel": COHESION_REL_TOL}),
+    ],
+)
+def test_triaxial_effect_is_found(
+    request: pytest.FixtureRequest, fixture: str, dataset: str, effect: str, parameter: str,
+    tolerance: dict[str, float],
+) -> None:
+    summary = request.getfixturevalue(fixture)
+    injected = truth(dataset)["effects"][effect][parameter]
+    assert _added(summary)[0] == effect
+    assert _value(summary, effect, parameter) == pytest.approx(injected, **tolerance)
+    assert summary["final_error"] <= 0.5 * summary["baseline_error"]
 
 
 @pytest.mark.engine
