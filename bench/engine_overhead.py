@@ -4,7 +4,7 @@ The limit is a *bare bed*: the same restart, contact model, time step, neighbour
 ranks, with the box walls, gravity and ``nve/sphere`` only (no mesh, no variables, no prints),
 just ``run N``. Each deck variant differs from the rendered deck in one thing, so the ratios
 attribute the overhead: output (fix print, thermo), the arm proxy atom and its neighbour
-exclusion, the wheel mesh resolution (gmsh ``mesh_size_m`` and a bench-built extruded "lean"
+exclusion, the wheel mesh (gmsh at ``mesh_size_m`` and 3x it, and the package's extruded
 wheel STL of the same envelope), the neighbour skin, a static mesh (mesh contact without
 movers or per-step variables). Every case runs ``--repeats`` times, interleaved; the figure is
 the median of per-round ratios to the bare bed of the same round (target <= 1.10), on both
@@ -382,6 +382,7 @@ def all_cases(base: dict[str, Any]) -> dict[str, dict[str, Any]]:
     mesh = st.wheel.geometry.mesh_size_m
     m2, m3 = round(2 * mesh, 6), round(3 * mesh, 6)
     coarse = {"wheel": {"geometry": {"mesh_size_m": m3}}}
+    extruded3 = {"wheel": {"geometry": {"mesh_size_m": m3, "mesher": "extruded"}}}
     return {
         "bare": {"bare": True, "what": "restart + walls + gravity + nve/sphere, run N (the limit)"},
         "deck": {"what": "wheel deck as rendered (package defaults)"},
@@ -400,30 +401,24 @@ def all_cases(base: dict[str, Any]) -> dict[str, dict[str, Any]]:
         "skin_1.0r_deck": {"edits": [set_skin(1.0 * rmin)], "what": "deck, skin = r_min (default 0.5 r_min)"},
         "skin_0.25r_bare": {"bare": True, "edits": [set_skin(0.25 * rmin)], "what": "bare bed, skin = 0.25 r_min"},
         "skin_0.25r_deck": {"edits": [set_skin(0.25 * rmin)], "what": "deck, skin = 0.25 r_min"},
-        "lean_mesh": {"study": {"wheel": {"stl_file": str(lean_mesh(st, 4))}},
-                      "what": "bench-built extruded wheel STL, same envelope (4 rows across the width)"},
-        "lean_mesh_8": {"study": {"wheel": {"stl_file": str(lean_mesh(st, 8))}},
-                        "what": "bench-built extruded wheel STL, 8 rows across the width"},
-        "static_lean_mesh": {"study": {"wheel": {"stl_file": str(lean_mesh(st, 4))}}, "edits": [static_mesh],
-                             "what": "static lean mesh: no movers, arm force, variables or print"},
-        "combined": {"study": {"wheel": {"stl_file": str(lean_mesh(st, 4))}}, "edits": [drop_lines("fix ts ")],
-                     "what": "lean mesh + no fix print"},
+        "extruded_mesh": {"study": {"wheel": {"geometry": {"mesher": "extruded"}}},
+                          "what": f"package's extruded mesher at the study's mesh_size_m {mesh:g}"},
+        f"extruded_{m3:g}": {"study": extruded3,
+                             "what": f"package's extruded mesher, mesh_size_m {m3:g} (the package default)"},
+        f"static_extruded_{m3:g}": {"study": extruded3, "edits": [static_mesh],
+                                    "what": f"static extruded mesh {m3:g}: no movers, arm force, variables or print"},
+        "combined": {"study": extruded3, "edits": [drop_lines("fix ts ")],
+                     "what": f"extruded mesh {m3:g} + no fix print"},
     }
 
 
-def lean_mesh(st: Study, rows: int) -> Path:
-    path, _ = C.lean_wheel_stl(st.wheel.geometry, C.OUT / "meshes" / f"lean_{st.wheel.geometry.param_hash()}_{rows}.stl",
-                               width_segments=rows)
-    return path
-
-
 MODE_CASES = {
-    "quick": ["bare", "deck", "static_mesh", "mesh_{m3}", "lean_mesh"],
-    "default": ["bare", "deck", "static_mesh", "mesh_{m3}", "lean_mesh", "static_lean_mesh", "no_fix_print",
-                "quasi_static_arm"],
-    "full": ["bare", "deck", "static_mesh", "mesh_{m2}", "mesh_{m3}", "static_mesh_{m3}", "lean_mesh", "lean_mesh_8",
-             "static_lean_mesh", "no_fix_print", "thermo_10", "no_exclude", "quasi_static_arm", "skin_1.0r_bare",
-             "skin_1.0r_deck", "skin_0.25r_bare", "skin_0.25r_deck", "combined"],
+    "quick": ["bare", "deck", "static_mesh", "mesh_{m3}", "extruded_{m3}"],
+    "default": ["bare", "deck", "static_mesh", "mesh_{m3}", "extruded_mesh", "extruded_{m3}", "static_extruded_{m3}",
+                "no_fix_print", "quasi_static_arm"],
+    "full": ["bare", "deck", "static_mesh", "mesh_{m2}", "mesh_{m3}", "static_mesh_{m3}", "extruded_mesh",
+             "extruded_{m3}", "static_extruded_{m3}", "no_fix_print", "thermo_10", "no_exclude", "quasi_static_arm",
+             "skin_1.0r_bare", "skin_1.0r_deck", "skin_0.25r_bare", "skin_0.25r_deck", "combined"],
 }
 
 
