@@ -232,7 +232,51 @@ class Contact(_Model):
     def _rolling(self) -> "Contact":
         if self.rolling_model == "off" and self.rolling_friction != 0.0:
             raise ValueError("rolling_friction must be 0 when rolling_model = 'off'")
+        check_cohesion(self, "contact.cohesion_energy_density_Jm3")
         return self
+
+
+#: Largest overlap / radius at which SJKR cohesion alone may hold two grains (see check_cohesion).
+MAX_COHESIVE_OVERLAP = 0.075
+
+
+def cohesive_overlap_ratio(energy_density_Jm3: float, youngs_Pa: float, poisson: float) -> float:
+    """Overlap / radius at which SJKR cohesion balances Hertz repulsion for two equal spheres.
+
+    SJKR pulls with k pi a^2 over the contact radius a; Hertz pushes with (4/3) E* a^3 / R*
+    (R* = r/2, E* = E / (2 (1 - nu^2))), so they balance at a/R* = 3 pi k / (4 E*), i.e. an
+    overlap delta = a^2 / R* of delta / r = (3 pi k / (4 E*))^2 / 2.
+    """
+    e_star = youngs_Pa / (2.0 * (1.0 - poisson**2))
+    return 0.5 * (3.0 * math.pi * energy_density_Jm3 / (4.0 * e_star)) ** 2
+
+
+def max_cohesion_energy_density(youngs_Pa: float, poisson: float) -> float:
+    """The SJKR energy density whose cohesive equilibrium overlap is MAX_COHESIVE_OVERLAP r."""
+    e_star = youngs_Pa / (2.0 * (1.0 - poisson**2))
+    return 4.0 * e_star * math.sqrt(2.0 * MAX_COHESIVE_OVERLAP) / (3.0 * math.pi)
+
+
+def check_cohesion(contact: "Contact", field: str) -> None:
+    """Refuse a cohesion so strong for the grains' stiffness that grains pull deep into each other.
+
+    Beyond an equilibrium overlap of MAX_COHESIVE_OVERLAP radii Hertz contact is far outside
+    its small-strain range and fills no longer settle: 5e5 J/m3 on E = 5 MPa grains (overlap
+    0.09 r by this estimate) gave dangerous neighbour builds and an unsettled bed, 3e5 J/m3
+    (0.03 r) runs well; the limit sits between them.
+    """
+    k = contact.cohesion_energy_density_Jm3
+    if k <= 0.0:
+        return
+    limit = max_cohesion_energy_density(contact.youngs_modulus_Pa, contact.poisson_ratio)
+    if k > limit:
+        raise ValueError(
+            f"{field} = {k:.4g} J/m3 is too strong for grains of youngs_modulus_Pa = "
+            f"{contact.youngs_modulus_Pa:.4g}: cohesion alone would hold contacts at an overlap of "
+            f"{cohesive_overlap_ratio(k, contact.youngs_modulus_Pa, contact.poisson_ratio):.2f} radii "
+            f"(allowed up to {MAX_COHESIVE_OVERLAP}); allowed range [0, {limit:.4g}] J/m3 at this "
+            "stiffness (stiffer grains allow more)"
+        )
 
 
 class ContactOverride(_Model):
@@ -526,6 +570,8 @@ class Study(_Model):
                     f"{limit:.4g} s ({MAX_RAYLEIGH_FRACTION} x the Rayleigh time of the smallest grain); "
                     f"allowed range (0, {limit:.4g}] s"
                 )
+        for layer, contact in zip(self.bed.layers, self.layer_contacts()):
+            check_cohesion(contact, f"bed.layers[{layer.name}].contact.cohesion_energy_density_Jm3")
         if "fill" not in self.steps:
             raise ValueError("steps must include 'fill' (every other step uses the filled bed)")
         order = ["fill", "wheel", "triaxial", "time_scaling"]

@@ -287,6 +287,7 @@ CATALOGUE: dict[str, Effect] = {
             kinds=("wheel", "triaxial"),
             params=(Param("energy_density_Jm3", "J/m3", 0.0, 4.0e5, 0.0, "SJKR cohesion energy density",
                            design=(0.35, 0.8)),),  # 5e5 J/m3 on 5 MPa grains no longer settles in the fill
+            # (config.check_cohesion refuses it: above 4.5e5 J/m3 at 5 MPa)
             apply=_apply_cohesion,
             declared_by=("contact.cohesion_energy_density_Jm3",),
         ),

@@ -145,3 +145,16 @@ def test_extends_merges_over_the_base(tmp_path: Path) -> None:
 def test_all_shipped_studies_validate() -> None:
     for path in sorted(STUDIES.glob("*.toml")):
         load_study(path)
+
+
+def test_cohesion_too_strong_for_the_stiffness_is_refused() -> None:
+    """5e5 J/m3 on 5 MPa grains did not settle in a fill; 4e5 (the loop's upper bound) runs."""
+    with pytest.raises(ConfigError, match=r"contact\.cohesion_energy_density_Jm3 = 5e\+05 J/m3 .*allowed range \[0, 4\.5"):
+        study_from_dict({"contact": {"cohesion_energy_density_Jm3": 5e5}})
+    study_from_dict({"contact": {"cohesion_energy_density_Jm3": 4e5}})
+    study_from_dict({"contact": {"cohesion_energy_density_Jm3": 5e5, "youngs_modulus_Pa": 5e7}})
+    layered = {"bed": {"length_m": 0.3, "width_m": 0.1, "fill_height_m": 0.04, "layers": [
+        {"name": "crust", "thickness_m": 0.02, "contact": {"cohesion_energy_density_Jm3": 9e5}},
+        {"name": "base", "thickness_m": 0.02}]}}
+    with pytest.raises(ConfigError, match=r"bed\.layers\[crust\]\.contact\.cohesion_energy_density_Jm3"):
+        study_from_dict(layered)
