@@ -463,3 +463,33 @@ def test_make_fixtures_script_reproduces_the_fixtures(tmp_path: Path) -> None:
         assert list(a.columns) == list(b.columns)
         assert a.groupby("step").size().to_dict() == b.groupby("step").size().to_dict()
     assert read_log(tmp_path / "error.log").errors
+
+
+# ------------------------------------------------------------------ large numeric blocks
+
+
+def _rows_like_the_engine(n: int, trailing: bool) -> bytes:
+    rng = np.random.default_rng(7)
+    values = rng.normal(size=(n, 5)) * 10.0 ** rng.integers(-20, 3, size=(n, 5))
+    end = " \n" if trailing else "\n"
+    return "".join(f"{i + 1} " + " ".join(f"{v:g}" for v in row) + end for i, row in enumerate(values)).encode()
+
+
+@pytest.mark.parametrize("trailing", [True, False], ids=["dump_rows", "column_file_rows"])
+def test_big_blocks_parse_the_same_by_either_c_reader(monkeypatch: pytest.MonkeyPatch, trailing: bool) -> None:
+    """Blocks big enough for the pyarrow reader give exactly what pandas' reader gives."""
+    from regomech.io import _common
+
+    buf = _rows_like_the_engine(5000, trailing)
+    fast = _common.parse_numeric_block(buf, 6, 5000, "big.txt", 1)
+    monkeypatch.setattr(_common, "_ARROW_MIN_ROWS", 10**9)
+    slow = _common.parse_numeric_block(buf, 6, 5000, "big.txt", 1)
+    np.testing.assert_array_equal(fast, slow)
+    assert fast[-1, 0] == 5000
+    # padded fields and a corrupt row still take the careful paths
+    padded = buf.replace(b"\n1234 ", b"\n   1234  ", 1)
+    np.testing.assert_array_equal(_common.parse_numeric_block(padded, 6, 5000, "big.txt", 1), slow)
+    lines = buf.split(b"\n")
+    lines[2499] = lines[2499].replace(b" ", b" x ", 1)
+    with pytest.raises(ParseError, match=r"big\.txt:2500: "):
+        _common.parse_numeric_block(b"\n".join(lines), 6, 5000, "big.txt", 1)

@@ -5,6 +5,7 @@ import io
 import os
 import re
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -26,6 +27,9 @@ __all__ = [
 class TruncatedOutputWarning(UserWarning):
     """An output file ends mid-record (engine killed or still writing); the partial record was dropped."""
 
+
+#: Below this many rows pandas' reader is as fast as pyarrow's (which has a fixed start-up cost).
+_ARROW_MIN_ROWS = 2000
 
 _BRACKET = re.compile(r"\[(\d+)\]")
 
@@ -102,6 +106,51 @@ def _read(buf: bytes, ncols: int, sep: str, extra: int) -> np.ndarray | None:
     return arr
 
 
+def _read_arrow(buf: bytes, ncols: int, n_rows: int) -> np.ndarray | None:
+    """pyarrow's multithreaded C reader for rows of single-space-separated numbers.
+
+    LIGGGHTS writes dump rows as ``value `` per field (one trailing space) and column files
+    without it; rows of any other shape (padding, a missing field) make this return None and
+    the pandas paths take over. Returns a column-major block (``(n_rows, ncols)`` view of a
+    ``(ncols, n_rows)`` array): the DataFrame built from it needs no transpose.
+    """
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    first = buf[: buf.find(b"\n")]
+    trailing = first.endswith(b" ")
+    names = [f"c{i}" for i in range(ncols + (1 if trailing else 0))]
+    types: dict[str, Any] = {n: pa.float64() for n in names[:ncols]}
+    if trailing:
+        types[names[-1]] = pa.string()
+    try:
+        table = pacsv.read_csv(
+            pa.py_buffer(buf),
+            read_options=pacsv.ReadOptions(column_names=names, block_size=4 << 20),
+            parse_options=pacsv.ParseOptions(delimiter=" ", quote_char=False, double_quote=False),
+            convert_options=pacsv.ConvertOptions(
+                column_types=types, strings_can_be_null=False, quoted_strings_can_be_null=False
+            ),
+        )
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+        return None
+    if table.num_rows != n_rows:
+        return None
+    if trailing:
+        import pyarrow.compute as pc
+
+        extra = table.column(ncols)
+        if extra.null_count or not pc.all(pc.equal(extra, "")).as_py():
+            return None
+    out = np.empty((ncols, n_rows), dtype=np.float64)
+    for j in range(ncols):
+        col = table.column(j)
+        if col.null_count:
+            return None  # an empty field: not this file's shape
+        out[j] = col.to_numpy()
+    return out.T
+
+
 def parse_numeric_block(
     buf: bytes,
     ncols: int,
@@ -112,9 +161,10 @@ def parse_numeric_block(
 ) -> np.ndarray:
     """Parse ``n_rows`` lines of ``ncols`` whitespace-separated numbers into a float64 array.
 
-    Vectorised on purpose: pandas' C reader with a single-space separator handles LIGGGHTS'
-    output (one space between fields plus a trailing space) at a few hundred MB/s; any other
-    spacing falls back to the whitespace reader. Only when both disagree with the expected
+    Vectorised on purpose: pyarrow's C reader (2-4x pandas' here, bench/parse.py) takes
+    LIGGGHTS' output (one space between fields, a trailing space on dump rows); then pandas'
+    C reader with a single-space separator; any other spacing falls back to the whitespace
+    reader. Only when both disagree with the expected
     shape is the block scanned line by line, to name the offending line in the ParseError.
     ``buf`` must end with a newline (or be empty).
     """
@@ -122,6 +172,9 @@ def parse_numeric_block(
         if buf.strip():
             _locate_bad_row(buf, 0, path, first_line, line_numbers)
         return np.empty((0, ncols), dtype=np.float64)
+    arr = _read_arrow(buf, ncols, n_rows) if n_rows >= _ARROW_MIN_ROWS else None
+    if arr is not None and not np.isnan(arr).any():
+        return arr
     arr = _read(buf, ncols, " ", 1)
     if arr is not None and arr.shape[0] == n_rows and not np.isnan(arr).any():
         return arr

@@ -7,6 +7,7 @@ dropped with a :class:`TruncatedOutputWarning`.
 from __future__ import annotations
 
 import os
+import re
 import warnings
 from collections.abc import Mapping, Sequence
 
@@ -26,6 +27,9 @@ from regomech.io._common import (
 __all__ = ["read_ave_time", "read_fix_print"]
 
 
+_LATER_COMMENT_OR_BLANK = re.compile(rb"\n[ \t]*(?:#|\n)")
+
+
 class _Table:
     """A column file split into its leading comment lines and its data rows."""
 
@@ -42,29 +46,35 @@ class _Table:
                 stacklevel=3,
             )
             data = data[:cut]
-        lines = data.split(b"\n")[:-1] if data else []
+        # header: leading blank and comment lines, read one by one (there are few)
         self.comments: list[tuple[int, str]] = []
-        i = 0
-        while i < len(lines) and (not lines[i].strip() or lines[i].lstrip().startswith(b"#")):
-            if lines[i].strip():
-                self.comments.append((i + 1, lines[i].decode("utf-8", "replace").strip()))
-            i += 1
-        self.first_data_line = i + 1
-        rest = lines[i:]
-        # comment or blank lines further down (a restarted deck appending) are skipped
-        if any(not ln.strip() or ln.lstrip().startswith(b"#") for ln in rest):
+        pos, lineno = 0, 1
+        while pos < len(data):
+            end = data.index(b"\n", pos)
+            line = data[pos:end]
+            if line.strip() and not line.lstrip().startswith(b"#"):
+                break
+            if line.strip():
+                self.comments.append((lineno, line.decode("utf-8", "replace").strip()))
+            pos, lineno = end + 1, lineno + 1
+        self.first_data_line = lineno
+        body = data[pos:]
+        self.line_numbers: list[int] | None = None
+        # comment or blank lines further down (a restarted deck appending) are skipped; the
+        # body is split into lines only then (the common file is one block of rows)
+        if body and (_LATER_COMMENT_OR_BLANK.search(body) or body.startswith(b"\n")):
+            rest = body.split(b"\n")[:-1]
             keep = [
-                (i + 1 + k, ln)
+                (lineno + k, ln)
                 for k, ln in enumerate(rest)
                 if ln.strip() and not ln.lstrip().startswith(b"#")
             ]
-            self.line_numbers: list[int] | None = [k for k, _ in keep]
-            rest = [ln for _, ln in keep]
-        else:
-            self.line_numbers = None
-        self.n_rows = len(rest)
-        self.body = b"".join(ln + b"\n" for ln in rest)
-        self.first_width = len(rest[0].split()) if rest else 0
+            self.line_numbers = [k for k, _ in keep]
+            body = b"".join(ln + b"\n" for _, ln in keep)
+        self.body = body
+        self.n_rows = body.count(b"\n")
+        first = body[: body.find(b"\n")] if body else b""
+        self.first_width = len(first.split())
 
     def values(self, ncols: int) -> np.ndarray:
         """The data rows as a float64 array of ``ncols`` columns (ParseError names the line)."""
