@@ -154,7 +154,6 @@ class Engine:
         run_dir = deck.parent
         log = run_dir / "log.liggghts"
         screen = run_dir / "screen.txt"
-        version = self.version()
         cmd = self.command(deck, log)
         deck_sha = hashlib.sha256(deck.read_bytes()).hexdigest()
         limit = walltime_s if walltime_s is not None else self.walltime_s
@@ -181,6 +180,9 @@ class Engine:
                 raise
         wall = time.monotonic() - t0
         rc = proc.returncode if proc.returncode is not None else -9
+        # the version the run itself printed (no separate `-h` probe per run: it cost about
+        # half a second of every sweep case); asked of the executable only if the run died first
+        version = _printed_version(screen) or _printed_version(log) or self.version()
         _write_provenance(
             run_dir / "provenance.json",
             {
@@ -309,6 +311,17 @@ def failure_excerpt(log: Path, screen: Path, context: int = 3, max_lines: int = 
                 parts.append(f"[{path.name}, last lines]\n" + "\n".join(lines[-20:]))
                 break
     return "\n".join(parts) if parts else "(no output was written)"
+
+
+def _printed_version(path: Path) -> str | None:
+    """The version on the banner line LIGGGHTS prints first, if the file has it."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            head = fh.read(4096)
+    except OSError:
+        return None
+    m = _VERSION_RE.search(head)
+    return m.group(1).strip() if m else None
 
 
 def _write_provenance(path: Path, record: dict[str, Any]) -> None:
