@@ -515,17 +515,21 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {o}: {sp:.1f}x {base} (rows/s); {rates[o]['median'] / plain:.3f} of the plain read")
     print("\npeak memory, fresh subprocess per mode, on the dump and on its first half ...", flush=True)
     half = half_dump(dump)
-    mems = {"full": memory(dump), "half": memory(half)}
-    results["memory"] = {k: {"file_MB": (dump if k == "full" else half).stat().st_size / 1e6, **v} for k, v in mems.items()}
+    sources = {"full": dump, "half": half}
+    if binfile.is_file():
+        sources["binary"] = binfile
+    mems = {k: memory(p) for k, p in sources.items()}
+    results["memory"] = {k: {"file_MB": sources[k].stat().st_size / 1e6, **v} for k, v in mems.items()}
     mrows = []
-    for (size_key, mode_) in [(a, b) for a in ("half", "full") for b in ("baseline", "iter", "read")]:
+    for (size_key, mode_) in [(a, b) for a in sources for b in ("baseline", "iter", "read")]:
         mem = mems[size_key]
         m = mem[mode_]
-        if mode_ == "baseline" and size_key == "full":
+        if mode_ == "baseline" and size_key != "half":
             continue
-        fsize = (dump if size_key == "full" else half).stat().st_size / 1e6
-        mrows.append({"mode": {"baseline": "import only", "iter": f"iter_dump_frames, {fsize:.0f} MB file",
-                                "read": f"read_dump, {fsize:.0f} MB file"}[mode_],
+        fsize = sources[size_key].stat().st_size / 1e6
+        kind_ = "binary " if size_key == "binary" else ""
+        mrows.append({"mode": {"baseline": "import only", "iter": f"iter_dump_frames, {fsize:.0f} MB {kind_}file",
+                                "read": f"read_dump, {fsize:.0f} MB {kind_}file"}[mode_],
                       "anon": m["peak_anon_MiB"], "anon_delta": m["peak_anon_MiB"] - mem["baseline"]["peak_anon_MiB"],
                       "hwm": m["vmhwm_MiB"], "hwm_delta": m["vmhwm_MiB"] - mem["baseline"]["vmhwm_MiB"],
                       "tm": m["tracemalloc_peak_MiB"]})
