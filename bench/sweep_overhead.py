@@ -11,15 +11,16 @@ even for the tiniest cases (real cases run for minutes to hours).
 from __future__ import annotations
 
 import json
-import platform
 import shutil
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402
+
+REPO = C.REPO
 
 from regomech.executors import SlurmSettings, run_local, run_slurm  # noqa: E402
 from regomech.results import collect  # noqa: E402
@@ -64,14 +65,16 @@ def measure(executor: str, out: Path) -> dict[str, float]:
 
 
 def main() -> int:
-    rows = {}
+    mach = C.machine()
+    print(f"sweep_overhead on {C.machine_line(mach)}", flush=True)
+    rows: dict[str, object] = {}
     with tempfile.TemporaryDirectory(prefix="regomech-sweep-bench-") as tmp:
         rows["local"] = measure("local", Path(tmp) / "local")
         if slurm_available():
             rows["slurm"] = measure("slurm", Path(tmp) / "slurm")
         else:
             rows["slurm"] = None
-    print(f"machine: {platform.node()} {platform.processor() or platform.machine()}, sweep {STUDY.name}")
+    print(f"sweep {STUDY.name}")
     print(f"{'executor':8s} {'cases':>5s} {'plan s':>7s} {'run s':>7s} {'collect s':>9s} {'engine s/case':>13s} "
           f"{'overhead s/case':>15s} {'overhead/engine':>15s}")
     for name, r in rows.items():
@@ -80,9 +83,8 @@ def main() -> int:
             continue
         print(f"{name:8s} {r['cases']:5d} {r['plan_s']:7.2f} {r['run_wall_s']:7.2f} {r['collect_s']:9.3f} "
               f"{r['per_case_engine_s']:13.2f} {r['per_case_overhead_s']:15.2f} {r['overhead_ratio']:15.2f}")
-    res = REPO / "bench" / "results"
-    res.mkdir(parents=True, exist_ok=True)
-    (res / "sweep_overhead.json").write_text(json.dumps(rows, indent=2))
+    path = C.write_results("sweep_overhead", {**rows, "machine": mach, "loadavg_at_end": C.loadavg()})
+    print(f"wrote {path.relative_to(REPO)}")
     return 0
 
 
