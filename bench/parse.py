@@ -61,10 +61,16 @@ def _bed() -> tuple[dict[str, Any], Path]:
 
 
 def make_dump(target_mb: float) -> Path:
+    """The text dump (and the same frames in bed.bin, with its bed.bin.columns)."""
+    path = _make_dump(target_mb)
+    # a binary dump names no columns: regomech reads them from <file>.columns (written after
+    # the run, whose directory the deck writer may have recreated)
+    path.with_suffix(".bin.columns").write_text(DUMP_COLUMNS + "\n")
+    return path
+
+
+def _make_dump(target_mb: float) -> Path:
     path = WORK / "dump" / "bed.dump"
-    # a binary dump names no columns: regomech reads them from <file>.columns
-    (WORK / "dump").mkdir(parents=True, exist_ok=True)
-    (WORK / "dump" / "bed.bin.columns").write_text(DUMP_COLUMNS + "\n")
     if path.is_file() and path.stat().st_size >= target_mb * 1e6 and path.with_suffix(".bin").is_file():
         return path
     base, bed_dir = _bed()
@@ -479,7 +485,9 @@ def main(argv: list[str] | None = None) -> int:
                 try:
                     t, n = allr[name](path)
                 except Exception as err:
-                    results.setdefault("failures", []).append(f"{kind} {name}: {type(err).__name__}: {err}")
+                    what = f"{kind} {name}: {type(err).__name__}: {str(err)[:300]}"
+                    results.setdefault("failures", []).append(what)
+                    print(f"  FAILED {what}", flush=True)
                     continue
                 times[name].append(t)
                 rows[name] = n
@@ -541,6 +549,9 @@ def main(argv: list[str] | None = None) -> int:
                     "loadavg_at_end": C.loadavg()})
     path = C.write_results("parse" + ("_quick" if mode == "quick" else ""), results)
     print(f"\nwrote {path.relative_to(C.REPO)}")
+    if results.get("failures"):
+        print(f"{len(results['failures'])} reader run(s) failed (listed above)", file=sys.stderr)
+        return 1
     return 0
 
 
