@@ -381,7 +381,7 @@ def all_cases(base: dict[str, Any]) -> dict[str, dict[str, Any]]:
     rmin = min(g.min_radius_m() for g in st.layer_grains())
     mesh = st.wheel.geometry.mesh_size_m
     m2, m3 = round(2 * mesh, 6), round(3 * mesh, 6)
-    coarse = {"wheel": {"geometry": {"mesh_size_m": m3}}}
+    coarse = {"wheel": {"geometry": {"mesh_size_m": m3, "mesher": "gmsh"}}}
     extruded3 = {"wheel": {"geometry": {"mesh_size_m": m3, "mesher": "extruded"}}}
     return {
         "bare": {"bare": True, "what": "restart + walls + gravity + nve/sphere, run N (the limit)"},
@@ -393,10 +393,10 @@ def all_cases(base: dict[str, Any]) -> dict[str, dict[str, Any]]:
         "quasi_static_arm": {"study": {"wheel": {"arm_model": "quasi_static"}},
                              "what": "arm_model quasi_static: no proxy atom, no exclusion"},
         "static_mesh": {"edits": [static_mesh], "what": "mesh + wall/gran only: no movers, arm force, variables or print"},
-        f"mesh_{m2:g}": {"study": {"wheel": {"geometry": {"mesh_size_m": m2}}},
-                         "what": f"wheel.geometry.mesh_size_m {m2:g} (default {mesh:g})"},
-        f"mesh_{m3:g}": {"study": coarse, "what": f"wheel.geometry.mesh_size_m {m3:g}"},
-        f"static_mesh_{m3:g}": {"study": coarse, "edits": [static_mesh], "what": f"static mesh, mesh_size_m {m3:g}"},
+        f"mesh_{m2:g}": {"study": {"wheel": {"geometry": {"mesh_size_m": m2, "mesher": "gmsh"}}},
+                         "what": f"gmsh mesh, mesh_size_m {m2:g} (the study's: {mesh:g})"},
+        f"mesh_{m3:g}": {"study": coarse, "what": f"gmsh mesh, mesh_size_m {m3:g}"},
+        f"static_mesh_{m3:g}": {"study": coarse, "edits": [static_mesh], "what": f"static gmsh mesh, mesh_size_m {m3:g}"},
         "skin_1.0r_bare": {"bare": True, "edits": [set_skin(1.0 * rmin)], "what": "bare bed, skin = r_min"},
         "skin_1.0r_deck": {"edits": [set_skin(1.0 * rmin)], "what": "deck, skin = r_min (default 0.5 r_min)"},
         "skin_0.25r_bare": {"bare": True, "edits": [set_skin(0.25 * rmin)], "what": "bare bed, skin = 0.25 r_min"},
