@@ -26,7 +26,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from regomech.config import Study, read_study_dict, study_from_dict  # noqa: E402
-from regomech.engine import Engine, RunResult  # noqa: E402
+from regomech.engine import Engine  # noqa: E402
 from regomech.errors import EngineError  # noqa: E402
 from regomech.io import read_log  # noqa: E402
 
@@ -390,11 +390,17 @@ def table(rows: Sequence[Mapping[str, Any]], columns: Sequence[tuple[str, str, s
     return "\n".join(lines)
 
 
-def write_results(name: str, data: Mapping[str, Any]) -> Path:
+def write_results(name: str, data: Mapping[str, Any], mode: str | None = None) -> Path:
+    """Write ``bench/results/<name>.json`` (``<name>_quick.json`` for ``mode == "quick"``).
+
+    With a ``mode`` (the scripts' closing call) the path written is also printed.
+    """
     from regomech.util import write_json_atomic
 
-    path = RESULTS / f"{name}.json"
+    path = RESULTS / f"{name}{'_quick' if mode == 'quick' else ''}.json"
     write_json_atomic(path, data)
+    if mode is not None:
+        print(f"\nwrote {path.relative_to(REPO)}", flush=True)
     return path
 
 

@@ -20,8 +20,6 @@ Run: ``.venv/bin/python bench/engine_overhead.py [--quick|--full]``
 """
 from __future__ import annotations
 
-import json
-import math
 import re
 import shutil
 import subprocess
@@ -34,7 +32,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
 from regomech.config import Study  # noqa: E402
-from regomech.fill import load_bed  # noqa: E402
 
 TARGET = 1.10
 # the wheel starts touching the bed (0.5 mm gap instead of 2 mm) so that a short warm-up
@@ -269,7 +266,6 @@ def _grid(ranks: int, box: Any) -> tuple[int, int, int]:
 def triaxial_overhead(base: dict[str, Any], run_root: Path, ranks: int, repeats: int, n_cap: int) -> dict[str, Any]:
     """Shear phase of the triaxial deck vs the same specimen held by fixed primitive walls."""
     try:
-        from regomech import triaxial  # noqa: F401
         from regomech.triaxial import _write_cell, plan_cell
     except Exception as err:  # module absent or mid-edit
         return {"skipped": f"regomech.triaxial not importable: {type(err).__name__}: {err}"}

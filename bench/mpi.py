@@ -120,8 +120,7 @@ def main(argv: list[str] | None = None) -> int:
            "other_over_auto_loop_time": auto_vs_other, "target": TARGET,
            "target_met": speed["deck 2 ranks auto"]["median"] >= TARGET, "rows": rows, "runs": runs,
            "loadavg_at_end": C.loadavg()}
-    path = C.write_results("mpi" + ("_quick" if mode == "quick" else ""), res)
-    print(f"wrote {path.relative_to(C.REPO)}")
+    C.write_results("mpi", res, mode)
     return 0
 
 

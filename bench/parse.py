@@ -31,10 +31,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
-import textwrap
 import time
 import venv
 from pathlib import Path
@@ -213,7 +211,6 @@ def binary_dump_rows(path: Path) -> int:
     pos, parts = 0, []
     size = len(buf)
     while pos < size:
-        natoms = int(np.frombuffer(mv[pos + 8:pos + 16], dtype=np.int64)[0])
         tri = int(np.frombuffer(mv[pos + 16:pos + 20], dtype=np.int32)[0])
         pos += 16 + 4 + 24 + (72 if tri else 48)
         ncol, nchunk = (int(x) for x in np.frombuffer(mv[pos:pos + 8], dtype=np.int32))
@@ -547,8 +544,7 @@ def main(argv: list[str] | None = None) -> int:
                           ("tm", "tracemalloc peak MiB", ".0f")]))
     results.update({"mode": mode, "machine": mach, "target_MB": target, "repeats": repeats,
                     "loadavg_at_end": C.loadavg()})
-    path = C.write_results("parse" + ("_quick" if mode == "quick" else ""), results)
-    print(f"\nwrote {path.relative_to(C.REPO)}")
+    C.write_results("parse", results, mode)
     if results.get("failures"):
         print(f"{len(results['failures'])} reader run(s) failed (listed above)", file=sys.stderr)
         return 1

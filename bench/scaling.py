@@ -130,8 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {k}: exponent {f['exponent']:.3f} (R^2 {f['r2']:.4f})")
     res = {"mode": mode, "machine": mach, "dt_s": dt, "timed_steps": n_dig, "warmup_steps": warm, "repeats": repeats,
            "depth_m": DEPTH_M, "rows": rows, "fits": fits, "runs": runs, "loadavg_at_end": C.loadavg()}
-    path = C.write_results("scaling" + ("_quick" if mode == "quick" else ""), res)
-    print(f"wrote {path.relative_to(C.REPO)}")
+    C.write_results("scaling", res, mode)
     return 0
 
 

@@ -11,7 +11,6 @@ even for the tiniest cases (real cases run for minutes to hours).
 from __future__ import annotations
 
 import json
-import shutil
 import sys
 import tempfile
 import time

@@ -21,7 +21,6 @@ Run: ``.venv/bin/python bench/timestep.py [--quick|--full]``
 """
 from __future__ import annotations
 
-import json
 import math
 import sys
 from pathlib import Path
@@ -285,8 +284,7 @@ def main(argv: list[str] | None = None) -> int:
            "digs_own_bed": own, "scatter": {"density": sc_rho, "sinkage": sc_sink, "torque": sc_torque},
            "tolerances": tol, "verdict": verdict, "largest_passing": largest, "recommendation": rec_text,
            "loadavg_at_end": C.loadavg()}
-    path = C.write_results("timestep" + ("_quick" if mode == "quick" else ""), res)
-    print(f"wrote {path.relative_to(C.REPO)}")
+    C.write_results("timestep", res, mode)
     return 0
 
 

@@ -252,9 +252,9 @@ def cohesive_overlap_ratio(energy_density_Jm3: float, youngs_Pa: float, poisson:
 
 
 def max_cohesion_energy_density(youngs_Pa: float, poisson: float) -> float:
-    """The SJKR energy density whose cohesive equilibrium overlap is MAX_COHESIVE_OVERLAP r."""
-    e_star = youngs_Pa / (2.0 * (1.0 - poisson**2))
-    return 4.0 * e_star * math.sqrt(2.0 * MAX_COHESIVE_OVERLAP) / (3.0 * math.pi)
+    """The SJKR energy density whose cohesive equilibrium overlap is MAX_COHESIVE_OVERLAP r
+    (the overlap grows as the square of the energy density)."""
+    return math.sqrt(MAX_COHESIVE_OVERLAP / cohesive_overlap_ratio(1.0, youngs_Pa, poisson))
 
 
 def check_cohesion(contact: "Contact", field: str) -> None:

@@ -205,7 +205,7 @@ class Evaluator:
     ``backend = "executor"`` runs them through :func:`regomech.executors.run_local` (one process
     per case, shared fills, ``cache_dir`` laid out as a sweep's study directory); ``"pool"`` uses a
     thread pool calling :func:`regomech.study.run_study` (``cache_dir/cases/<hash>/``). ``"auto"``
-    takes the executor when it can be imported.
+    is the executor.
     """
 
     def __init__(self, cache_dir: Path, jobs: int | None = None, backend: str = "auto",
@@ -213,24 +213,12 @@ class Evaluator:
         self.cache_dir = Path(cache_dir).absolute()
         self.cache_dir.mkdir(parents=True, exist_ok=True)
         if jobs is None:
-            try:
-                from regomech.executors import available_cores
+            from regomech.executors import available_cores
 
-                jobs = available_cores()
-            except ImportError:  # pragma: no cover
-                import os
-
-                jobs = os.cpu_count() or 1
-            jobs = max(1, min(2, jobs))
+            jobs = max(1, min(2, available_cores()))
         self.jobs = int(jobs)
         if backend == "auto":
-            try:
-                from regomech import executors  # noqa: F401
-                from regomech.sweep import Case, SweepPlan  # noqa: F401
-
-                backend = "executor"
-            except ImportError:  # pragma: no cover - the executor is optional
-                backend = "pool"
+            backend = "executor"
         if backend not in ("executor", "pool"):
             raise ConfigError(f"unknown evaluation backend {backend!r} (executor, pool)")
         self.backend = backend

@@ -36,9 +36,10 @@ __all__ = ["COLUMNS_SUFFIX", "binary_dump_columns", "iter_binary_dump_frames", "
 COLUMNS_SUFFIX = ".columns"
 
 _BOUNDARY_CODES = "pfsm"  # LAMMPS' boundary style codes 0..3
-_FIXED = np.dtype([("step", "<i8"), ("n_atoms", "<i8"), ("triclinic", "<i4"), ("boundary", "<i4", (6,))])
-_INT32 = np.dtype("<i4")
-_FLOAT64 = np.dtype("<f8")
+# native byte order, as the engine writes (a file is read on the kind of machine that wrote it)
+_FIXED = np.dtype([("step", "=i8"), ("n_atoms", "=i8"), ("triclinic", "=i4"), ("boundary", "=i4", (6,))])
+_INT32 = np.dtype("=i4")
+_FLOAT64 = np.dtype("=f8")
 
 
 def binary_dump_columns(path: PathLike, columns: Sequence[str] | None = None) -> tuple[str, ...]:
