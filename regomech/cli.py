@@ -47,11 +47,11 @@ def _engine(study_engine: Any, ranks: int | None) -> Engine:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from regomech.study import run_study
+    from regomech.study import run_study_exclusive
 
     study = load_study(args.study)
     engine = _engine(study.engine, args.ranks)
-    results = run_study(study, Path(args.out), engine, _progress_factory(args.quiet), resume=args.resume)
+    results = run_study_exclusive(study, Path(args.out), engine, _progress_factory(args.quiet), resume=args.resume)
     if not args.quiet:
         for step, summary in results.items():
             print(f"{step}: {_one_line(step, summary)}")

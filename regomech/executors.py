@@ -182,14 +182,25 @@ class FileLock:
                 self._fd = None
 
     def holder(self) -> str:
+        """Who holds the lock, as written by the holder: ``"HOST PID START"`` (or ``"?"``)."""
         try:
-            return self.path.read_text().strip()
+            return self.path.read_text().strip() or "?"
         except OSError:
             return "?"
 
+    def holder_text(self) -> str:
+        """The holder in words: ``pid 123 on host vm, started 2026-...``."""
+        parts = self.holder().split()
+        if len(parts) == 3:
+            host, pid, start = parts
+            return f"pid {pid} on host {host}, started {start}"
+        return f"an unknown process ({self.holder()})"
+
     def __enter__(self) -> "FileLock":
         if not self.acquire():
-            raise ExecutorError(f"{self.path.parent} is in use by another runner (lock {self.path} held by {self.holder()})")
+            raise ExecutorError(
+                f"{self.path.parent} is in use by another runner: {self.holder_text()} (lock {self.path})"
+            )
         return self
 
     def __exit__(self, *exc: object) -> None:

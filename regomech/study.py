@@ -100,3 +100,26 @@ def run_study(
         results[name] = step_registry.run_step(name, study, out_dir, engine, progress(name), Path(bed_dir))
         _mark_done(out_dir, name, study, results[name])
     return results
+
+
+def run_study_exclusive(
+    study: Study,
+    out_dir: Path,
+    engine: Engine,
+    progress_factory: ProgressFactory | None = None,
+    resume: bool = False,
+) -> dict[str, Any]:
+    """:func:`run_study` holding ``out_dir/.lock``, the lock a sweep runner takes.
+
+    A second runner on the same directory (``run`` or ``sweep``) is refused with an
+    ExecutorError naming the holder (pid, host, start time). The lock is an ``flock``, so a
+    holder that died (even by SIGKILL) leaves no stale lock. Engines a killed runner left
+    working in ``out_dir`` are stopped before anything runs.
+    """
+    from regomech.executors import stop_stale_engines, study_lock
+
+    out_dir = Path(out_dir)
+    with study_lock(out_dir):
+        stop_stale_engines(out_dir, [engine.executable])
+        return run_study(study, out_dir, engine, progress_factory, resume=resume)
+
