@@ -49,6 +49,12 @@ def _engine(study_engine: Any, ranks: int | None) -> Engine:
 def cmd_run(args: argparse.Namespace) -> int:
     from regomech.study import run_study_exclusive
 
+    import signal
+
+    def _sigterm(signum: int, frame: Any) -> None:  # noqa: ARG001 - handler signature
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, _sigterm)  # unwind like Ctrl-C: the engine is stopped too
     study = load_study(args.study)
     engine = _engine(study.engine, args.ranks)
     results = run_study_exclusive(study, Path(args.out), engine, _progress_factory(args.quiet), resume=args.resume)
@@ -89,6 +95,10 @@ def cmd_info(args: argparse.Namespace) -> int:
     info["executable"] = engine.resolved_executable()
     info["liggghts_version"] = engine.version()
     info["ranks"] = engine.ranks
+    from regomech.engine import engine_settings, user_config_path
+
+    info["engine_config"] = str(user_config_path())
+    info["settings_from"] = dict(engine_settings().sources)
     try:
         import shutil
 
@@ -129,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=cmd_info)
     from regomech.cli_sweep import add_subcommands; add_subcommands(sub)
     from regomech.cli_loop import add_subcommands as add_loop; add_loop(sub)
+    from regomech.paraview import add_subcommand as add_paraview; add_paraview(sub)
     return p
 
 
@@ -139,8 +150,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         # headless: let VTK (pyvista renders) use its off-screen OSMesa window directly
         os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkOSOpenGLRenderWindow")
     args = build_parser().parse_args(argv)
-    if getattr(args, "ranks", None) is not None and args.ranks < 1:
-        print("regomech: --ranks must be >= 1", file=sys.stderr)
+    if getattr(args, "ranks", None) is not None and not 1 <= args.ranks <= 4096:
+        print(f"regomech: --ranks = {args.ranks} is out of range: 1-4096 MPI ranks", file=sys.stderr)
         return EXIT_CONFIG
     with warnings.catch_warnings():
         warnings.simplefilter("default")

@@ -1,9 +1,11 @@
 """Running LIGGGHTS: one run = one directory, one deck, captured log and screen.
 
 ASE-calculator style: the caller writes the deck, :meth:`Engine.run` runs it and
-checks the outcome, parsers read the files. The executable is named explicitly
-(study ``[engine]``, overridden by ``REGOMECH_LIGGGHTS``); nothing searches the
-disk for it. Output is line-buffered (``stdbuf -oL``) because LIGGGHTS error
+checks the outcome, parsers read the files. Which programs run (LIGGGHTS, mpirun and
+its options) is trusted configuration: the environment (``REGOMECH_LIGGGHTS``,
+``REGOMECH_MPIRUN``, ``REGOMECH_MPIRUN_ARGS``) or the user's
+``~/.config/regomech/engine.toml``, never a study (see :func:`engine_settings`);
+nothing searches the disk for it. Output is line-buffered (``stdbuf -oL``) because LIGGGHTS error
 messages from one rank can vanish from a block-buffered pipe.
 """
 from __future__ import annotations
@@ -15,6 +17,7 @@ import re
 import shutil
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -24,9 +27,12 @@ from typing import Any
 
 from regomech import __version__
 from regomech.config import EngineConfig
-from regomech.errors import EngineError
+from regomech.errors import ConfigError, EngineError
 
 ENV_EXECUTABLE = "REGOMECH_LIGGGHTS"
+#: Set in every engine's environment to its run directory: how leftover engines are found.
+ENV_ENGINE_DIR = "REGOMECH_ENGINE_DIR"
+_SUPERVISOR = Path(__file__).with_name("_supervise.py")
 ProgressCallback = Callable[[int, int], None]
 
 _VERSION_RE = re.compile(r"LIGGGHTS \(Version ([^,)]+)")
@@ -36,6 +42,173 @@ _BAD_LINE_RE = re.compile(
     r"Signal: |exited on signal|MPI_ABORT|Out of range atoms)",
     re.IGNORECASE,
 )
+
+
+ENV_MPIRUN = "REGOMECH_MPIRUN"
+ENV_MPIRUN_ARGS = "REGOMECH_MPIRUN_ARGS"
+#: Names of the trusted engine settings: never taken from a study.
+TRUSTED_KEYS = ("executable", "mpirun", "mpirun_args")
+MAX_RANKS = 4096
+#: mpirun options that may be given (``REGOMECH_MPIRUN_ARGS`` / user config): placement and
+#: reporting only. Options that run programs, set the environment or read files are refused.
+MPIRUN_FLAGS = frozenset(
+    {"--report-bindings", "--display-map", "--display-allocation", "--use-hwthread-cpus", "--tag-output",
+     "--timestamp-output", "-q", "--quiet", "-v", "--verbose"}
+)
+MPIRUN_VALUED = frozenset(
+    {"--bind-to", "--map-by", "--rank-by", "--cpus-per-proc", "--cpus-per-rank", "--npernode", "--npersocket",
+     "--mca", "-mca"}
+)
+#: MCA parameters ``--mca NAME VALUE`` may set (names or name prefixes ending in ``_``).
+MCA_ALLOWED = ("btl", "btl_", "pml", "pml_", "mtl", "mtl_", "osc", "osc_", "coll", "coll_", "hwloc_base_",
+               "rmaps_base_", "mpi_yield_when_idle", "orte_base_help_aggregate", "opal_warn_on_missing_libcuda",
+               "oob_tcp_if_include", "oob_tcp_if_exclude", "shmem_", "pmix_base_")
+_MPI_VALUE_RE = re.compile(r"[A-Za-z0-9_.,:^/-]+")
+
+
+def check_mpirun_args(args: Sequence[str], where: str) -> tuple[str, ...]:
+    """``args`` if every option is on the allow-list, else ConfigError naming ``where``."""
+    out = tuple(args)
+    i = 0
+    while i < len(out):
+        opt = out[i]
+        name, eq, inline = opt.partition("=")
+        if name in MPIRUN_FLAGS and not eq:
+            i += 1
+            continue
+        if name not in MPIRUN_VALUED:
+            raise ConfigError(
+                f"{where}: mpirun option {opt!r} is not allowed (allowed: {', '.join(sorted(MPIRUN_FLAGS | MPIRUN_VALUED))}"
+                f"; --mca only for {', '.join(MCA_ALLOWED)})"
+            )
+        n_values = 2 if name in ("--mca", "-mca") else 1
+        values = [inline] if eq else list(out[i + 1:i + 1 + n_values])
+        if eq and n_values == 2:
+            raise ConfigError(f"{where}: give --mca as separate words: --mca NAME VALUE (got {opt!r})")
+        if len(values) != n_values or any(not _MPI_VALUE_RE.fullmatch(v) for v in values):
+            raise ConfigError(f"{where}: mpirun option {name} needs {n_values} plain value(s) (got {values!r})")
+        if n_values == 2 and not any(
+            values[0] == a or (a.endswith("_") and values[0].startswith(a)) for a in MCA_ALLOWED
+        ):
+            raise ConfigError(
+                f"{where}: MCA parameter {values[0]!r} is not allowed (allowed: {', '.join(MCA_ALLOWED)})"
+            )
+        i += 1 + (0 if eq else n_values)
+    return out
+
+
+def check_ranks(ranks: int, where: str = "ranks") -> int:
+    """``ranks`` if it is an int in 1-4096, else ConfigError naming ``where``."""
+    if isinstance(ranks, bool) or not isinstance(ranks, int) or not 1 <= ranks <= MAX_RANKS:
+        raise ConfigError(f"{where} = {ranks!r} is out of range: 1-{MAX_RANKS} MPI ranks")
+    return ranks
+
+
+def user_config_path(environ: Mapping[str, str] | None = None) -> Path:
+    """The user's engine configuration: ``$XDG_CONFIG_HOME/regomech/engine.toml`` (``~/.config``)."""
+    env = os.environ if environ is None else environ
+    base = env.get("XDG_CONFIG_HOME") or os.path.join(env.get("HOME") or os.path.expanduser("~"), ".config")
+    return Path(base) / "regomech" / "engine.toml"
+
+
+@dataclass(frozen=True)
+class EngineSettings:
+    """The trusted part of the engine: which programs run. From the environment or the user's
+    configuration file, never from a study. ``sources`` says where each value came from."""
+
+    executable: str = "liggghts"
+    mpirun: str = "mpirun"
+    mpirun_args: tuple[str, ...] = ()
+    sources: Mapping[str, str] = field(default_factory=dict)
+
+
+def _plain_program(value: Any, where: str) -> str:
+    if not isinstance(value, str) or not value or any(c in value for c in "\0\n\r") or value != value.strip():
+        raise ConfigError(f"{where}: expected one program (a name on PATH or an absolute path), got {value!r}")
+    return value
+
+
+def engine_settings(environ: Mapping[str, str] | None = None) -> EngineSettings:
+    """The engine programs: ``REGOMECH_LIGGGHTS`` / ``REGOMECH_MPIRUN`` / ``REGOMECH_MPIRUN_ARGS``,
+    else the user's ``engine.toml`` (keys ``executable``, ``mpirun``, ``mpirun_args``), else the
+    defaults (``liggghts``, ``mpirun``, no arguments). ConfigError names the bad source."""
+    import shlex
+    import tomllib
+
+    env = os.environ if environ is None else environ
+    values: dict[str, Any] = {}
+    sources: dict[str, str] = {k: "default" for k in TRUSTED_KEYS}
+    path = user_config_path(env)
+    if path.is_file():
+        try:
+            data = tomllib.loads(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
+            raise ConfigError(f"{path}: cannot read the engine configuration ({err})") from None
+        unknown = sorted(set(data) - set(TRUSTED_KEYS))
+        if unknown:
+            raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)} (allowed: {', '.join(TRUSTED_KEYS)})")
+        for key in TRUSTED_KEYS:
+            if key in data:
+                values[key] = data[key]
+                sources[key] = str(path)
+    for key, var in (("executable", ENV_EXECUTABLE), ("mpirun", ENV_MPIRUN), ("mpirun_args", ENV_MPIRUN_ARGS)):
+        if env.get(var):
+            try:
+                values[key] = shlex.split(env[var]) if key == "mpirun_args" else env[var]
+            except ValueError as err:
+                raise ConfigError(f"{var}: cannot split {env[var]!r} into words ({err})") from None
+            sources[key] = var
+    exe = _plain_program(values.get("executable", "liggghts"), sources["executable"])
+    mpirun = _plain_program(values.get("mpirun", "mpirun"), sources["mpirun"])
+    args = values.get("mpirun_args", ())
+    if not isinstance(args, (list, tuple)) or not all(isinstance(a, str) for a in args):
+        raise ConfigError(f"{sources['mpirun_args']}: mpirun_args must be a list of strings, got {args!r}")
+    return EngineSettings(exe, mpirun, check_mpirun_args(args, sources["mpirun_args"]), sources)
+
+
+_VERSION_CACHE: dict[str, str] = {}
+
+
+def _version_cache_file() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "regomech" / "engine-versions.json"
+
+
+def _exe_key(exe: str) -> str:
+    st = os.stat(exe)
+    return f"{os.path.realpath(exe)}|{st.st_size}|{st.st_mtime_ns}|{st.st_ino}"
+
+
+def _cached_version(key: str) -> str | None:
+    if key in _VERSION_CACHE:
+        return _VERSION_CACHE[key]
+    try:
+        found = json.loads(_version_cache_file().read_text()).get(key)
+    except (OSError, ValueError, AttributeError):
+        return None
+    if isinstance(found, str):
+        _VERSION_CACHE[key] = found
+        return found
+    return None
+
+
+def _remember_version(key: str, version: str) -> None:
+    _VERSION_CACHE[key] = version
+    path = _version_cache_file()
+    try:
+        try:
+            known = json.loads(path.read_text())
+            if not isinstance(known, dict):
+                known = {}
+        except (OSError, ValueError):
+            known = {}
+        known[key] = version
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(known, indent=1, sort_keys=True))
+        tmp.replace(path)
+    except OSError:
+        pass
 
 
 @dataclass(frozen=True)
@@ -64,17 +237,22 @@ class Engine:
     walltime_s: float = 4 * 3600.0
     _version: str | None = field(default=None, repr=False)
 
+    def __post_init__(self) -> None:
+        check_ranks(self.ranks)
+        self.mpirun_args = check_mpirun_args(self.mpirun_args, "mpirun_args")
+
     @classmethod
     def from_config(
         cls, cfg: EngineConfig, ranks: int | None = None, environ: Mapping[str, str] | None = None
     ) -> "Engine":
-        env = os.environ if environ is None else environ
-        exe = env.get(ENV_EXECUTABLE) or cfg.executable
+        """The engine of a study: ranks and wall time from ``cfg`` (the study, or ``ranks``,
+        e.g. ``--ranks``), the programs from :func:`engine_settings` only."""
+        trusted = engine_settings(environ)
         return cls(
-            executable=exe,
-            ranks=ranks if ranks is not None else cfg.ranks,
-            mpirun=cfg.mpirun,
-            mpirun_args=tuple(cfg.mpirun_args),
+            executable=trusted.executable,
+            ranks=check_ranks(ranks, "--ranks") if ranks is not None else cfg.ranks,
+            mpirun=trusted.mpirun,
+            mpirun_args=trusted.mpirun_args,
             walltime_s=cfg.walltime_s,
         )
 
@@ -94,9 +272,22 @@ class Engine:
         return found
 
     def version(self) -> str:
-        """The engine's version string, e.g. 'LIGGGHTS-PUBLIC 3.8.0'."""
+        """The engine's version string, e.g. 'LIGGGHTS-PUBLIC 3.8.0'.
+
+        Asks ``EXE -h`` for its banner once per executable file (cached by path, size and
+        mtime, also across processes in ``~/.cache/regomech``); an executable that prints no
+        LIGGGHTS banner is refused with a one-line EngineError.
+        """
         if self._version is None:
             exe = self.resolved_executable()
+            try:
+                key: str | None = _exe_key(exe)
+            except OSError:
+                key = None
+            cached = _cached_version(key) if key else None
+            if cached is not None:
+                self._version = cached
+                return cached
             try:
                 with tempfile.TemporaryDirectory(prefix="regomech-version-") as scratch:
                     proc = subprocess.run(
@@ -104,12 +295,21 @@ class Engine:
                         stdin=subprocess.DEVNULL, cwd=scratch,
                     )
             except subprocess.TimeoutExpired:
-                raise EngineError(f"{exe} -h did not answer within 60 s") from None
+                raise EngineError(f"{exe} is not a working LIGGGHTS: `{exe} -h` did not answer within 60 s") from None
+            except OSError as err:
+                raise EngineError(f"{exe} cannot be started: {err.strerror}") from None
             text = proc.stdout.decode(errors="replace") + proc.stderr.decode(errors="replace")
             m = _VERSION_RE.search(text)
             if m is None:
-                raise EngineError(f"{exe} -h printed no LIGGGHTS version line", excerpt=text[:2000])
+                first = next((ln.strip() for ln in text.splitlines() if ln.strip()), "no output")
+                raise EngineError(
+                    f"{exe} is not LIGGGHTS: `{exe} -h` printed no LIGGGHTS version banner "
+                    f"(exit code {proc.returncode}; {first[:120]}); set {ENV_EXECUTABLE} or 'executable' in "
+                    f"{user_config_path()}"
+                )
             self._version = m.group(1).strip()
+            if key:
+                _remember_version(key, self._version)
         return self._version
 
     def mpi_launcher(self) -> str | None:
@@ -155,6 +355,7 @@ class Engine:
         log = run_dir / "log.liggghts"
         screen = run_dir / "screen.txt"
         cmd = self.command(deck, log)
+        self.version()  # the executable is LIGGGHTS (its banner), checked before the first run
         deck_sha = hashlib.sha256(deck.read_bytes()).hexdigest()
         limit = walltime_s if walltime_s is not None else self.walltime_s
         env = dict(os.environ)
@@ -163,10 +364,11 @@ class Engine:
         env["OMPI_ALLOW_RUN_AS_ROOT_CONFIRM"] = "1"
         for stale in (log, screen):
             stale.unlink(missing_ok=True)
+        env[ENV_ENGINE_DIR] = str(run_dir)
         t0 = time.monotonic()
         with open(screen, "wb") as out:
             proc = subprocess.Popen(
-                cmd, cwd=run_dir, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                supervised(cmd), cwd=run_dir, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                 env=env, start_new_session=True,
             )
             timed_out = False
@@ -215,6 +417,18 @@ class Engine:
             )
         warn = tuple(line for line in _read_lines(screen) if line.startswith("WARNING"))
         return RunResult(run_dir, deck, log, screen, rc, wall, version, deck_sha, warn[:50])
+
+
+def supervised(cmd: Sequence[str]) -> list[str]:
+    """``cmd`` wrapped in the engine supervisor (Linux), so it cannot outlive this process.
+
+    See :mod:`regomech._supervise`: parent-death signal, child subreaper, and every descendant
+    (``setsid`` ones included) stopped when the engine ends or the runner dies. Elsewhere the
+    command is returned as it is.
+    """
+    if not (sys.platform.startswith("linux") and os.path.isdir("/proc")):  # pragma: no cover
+        return list(cmd)
+    return [sys.executable, "-I", "-S", str(_SUPERVISOR), str(os.getpid()), "--", *cmd]
 
 
 def _watch(

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,21 @@ def render_study(study: Study, out_dir: Path, ranks: int | None = None) -> list[
 
 
 DONE_MARKER = "step_done.json"
+
+
+@contextmanager
+def _outputs_expected(step_dir: Path) -> Iterator[None]:
+    """An output the engine should have written but did not is an EngineError, not a traceback."""
+    try:
+        yield
+    except FileNotFoundError as err:
+        missing = err.filename
+        if not missing or step_dir.resolve().parent not in Path(missing).resolve().parents:
+            raise
+        raise EngineError(
+            f"LIGGGHTS run in {step_dir} ended without writing {missing}",
+            run_dir=str(step_dir),
+        ) from None
 
 
 def _done(out_dir: Path, step: str, study: Study) -> dict[str, Any] | None:
@@ -80,7 +96,8 @@ def run_study(
         if earlier is not None:
             results: dict[str, Any] = {"fill": earlier}
         else:
-            results = {"fill": run_fill(study, out_dir, engine, progress("fill"))}
+            with _outputs_expected(out_dir / "fill"):
+                results = {"fill": run_fill(study, out_dir, engine, progress("fill"))}
             _mark_done(out_dir, "fill", study, results["fill"])
         bed_dir = out_dir / "fill"
     else:
@@ -97,7 +114,8 @@ def run_study(
         if earlier is not None:
             results[name] = earlier
             continue
-        results[name] = step_registry.run_step(name, study, out_dir, engine, progress(name), Path(bed_dir))
+        with _outputs_expected(out_dir / name):
+            results[name] = step_registry.run_step(name, study, out_dir, engine, progress(name), Path(bed_dir))
         _mark_done(out_dir, name, study, results[name])
     return results
 
@@ -119,6 +137,7 @@ def run_study_exclusive(
     from regomech.executors import stop_stale_engines, study_lock
 
     out_dir = Path(out_dir)
+    engine.version()  # the executable is LIGGGHTS before anything is written or locked
     with study_lock(out_dir):
         stop_stale_engines(out_dir, [engine.executable])
         return run_study(study, out_dir, engine, progress_factory, resume=resume)

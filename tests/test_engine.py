@@ -83,18 +83,23 @@ def test_walltime_limit_stops_the_run(engine: Engine, tmp_path: Path) -> None:
 
 
 def test_missing_executable_is_explicit(tmp_path: Path) -> None:
-    eng = Engine.from_config(EngineConfig(executable="/nonexistent/liggghts"))
+    eng = Engine.from_config(EngineConfig(), environ={"REGOMECH_LIGGGHTS": "/nonexistent/liggghts"})
     with pytest.raises(EngineError, match="does not exist"):
         eng.version()
-    eng = Engine.from_config(EngineConfig(executable="no-such-liggghts-xyz"))
+    eng = Engine.from_config(EngineConfig(), environ={"REGOMECH_LIGGGHTS": "no-such-liggghts-xyz"})
     with pytest.raises(EngineError, match="not on PATH"):
         eng.version()
 
 
-def test_environment_overrides_config() -> None:
-    eng = Engine.from_config(EngineConfig(executable="liggghts"), environ={"REGOMECH_LIGGGHTS": "/opt/lig/bin/lmp"})
+def test_environment_overrides_user_config(tmp_path: Path) -> None:
+    conf = tmp_path / "regomech" / "engine.toml"
+    conf.parent.mkdir()
+    conf.write_text('executable = "/opt/lig/bin/liggghts"\nmpirun = "/opt/mpi/bin/mpirun"\n')
+    eng = Engine.from_config(EngineConfig(), environ={"XDG_CONFIG_HOME": str(tmp_path)})
+    assert eng.executable == "/opt/lig/bin/liggghts" and eng.mpirun == "/opt/mpi/bin/mpirun"
+    eng = Engine.from_config(EngineConfig(), environ={"XDG_CONFIG_HOME": str(tmp_path), "REGOMECH_LIGGGHTS": "/opt/lig/bin/lmp"})
     assert eng.executable == "/opt/lig/bin/lmp"
-    eng = Engine.from_config(EngineConfig(executable="liggghts", ranks=2), ranks=1, environ={})
+    eng = Engine.from_config(EngineConfig(ranks=2), ranks=1, environ={})
     assert eng.executable == "liggghts" and eng.ranks == 1
 
 

@@ -126,3 +126,103 @@ def test_stale_lock_file_is_taken_over(tmp_path: Path) -> None:
     assert lock.acquire()
     assert str(os.getpid()) in lock.holder()
     lock.release()
+
+
+# ---------------------------------------------------------------- no orphan engines
+FAKE_FORKER = """#!/bin/bash
+# a fake engine: prints the banner, leaves a setsid grandchild behind, then {end}
+echo "LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0, fake)"
+setsid sleep 300 < /dev/null > /dev/null 2>&1 &
+{end}
+"""
+
+
+def _fake(tmp_path: Path, end: str) -> Path:
+    exe = tmp_path / "fake_liggghts"
+    exe.write_text(FAKE_FORKER.format(end=end))
+    exe.chmod(0o755)
+    return exe
+
+
+def _gone(pids: list[int], timeout_s: float = 15.0) -> bool:
+    from regomech.executors import _alive
+
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if not any(_alive(p) for p in pids):
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def test_setsid_grandchild_of_an_engine_is_stopped(tmp_path: Path) -> None:
+    """An engine that detaches a grandchild and exits: the grandchild does not survive the run."""
+    from regomech.engine import Engine
+    from regomech.errors import EngineError
+    from regomech.executors import engine_processes_in
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "x.in").write_text("# nothing\n")
+    eng = Engine(executable=str(_fake(tmp_path, "exit 0")))
+    try:
+        eng.run(run_dir / "x.in")
+    except EngineError:
+        pass
+    assert engine_processes_in(run_dir) == []
+
+
+def test_runner_sigkill_stops_fake_engine_and_grandchild(tmp_path: Path) -> None:
+    from regomech.executors import engine_processes_in
+
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "x.in").write_text("# nothing\n")
+    exe = _fake(tmp_path, "sleep 300")
+    code = (f"from pathlib import Path\nfrom regomech.engine import Engine\n"
+            f"Engine(executable={str(exe)!r}).run(Path({str(run_dir / 'x.in')!r}))\n")
+    runner = subprocess.Popen([sys.executable, "-c", code])
+    t_end = time.monotonic() + 30
+    while len(engine_processes_in(run_dir)) < 3 and time.monotonic() < t_end:  # supervisor, bash, sleep
+        time.sleep(0.05)
+    pids = engine_processes_in(run_dir)
+    assert len(pids) >= 3, pids
+    runner.kill()
+    runner.wait()
+    assert _gone(pids), [p for p in pids if Path(f"/proc/{p}").exists()]
+
+
+@pytest.mark.engine
+def test_resume_stops_a_leftover_engine_first(engine, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """A process still marked as an engine of --out (left by some earlier runner) is ended first."""
+    from regomech.engine import ENV_ENGINE_DIR
+
+    study = _fill_study(tmp_path)
+    out = tmp_path / "out"
+    (out / "fill").mkdir(parents=True)
+    env = dict(os.environ)
+    env[ENV_ENGINE_DIR] = str((out / "fill").resolve())
+    orphan = subprocess.Popen(["sleep", "300"], env=env, start_new_session=True, cwd=out / "fill")
+    try:
+        proc = _cli("run", str(study), "--out", str(out), "-q", "--resume")
+        assert proc.returncode == 0, proc.stderr
+        assert orphan.wait(timeout=15) != 0
+    finally:
+        if orphan.poll() is None:
+            orphan.kill()
+
+
+@pytest.mark.engine
+def test_sigkilled_runner_leaves_no_liggghts_and_resume_completes(engine, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    study = _fill_study(tmp_path)
+    out = tmp_path / "out"
+    runner = _start("run", str(study), "--out", str(out), "-q")
+    pids = _wait_for_engine(out)
+    runner.kill()  # SIGKILL, the runner only: nothing of it can clean up
+    runner.communicate()
+    assert _gone(pids), "LIGGGHTS outlived its SIGKILLed runner"
+    assert _liggghts_in(out) == []
+    assert not (out / "fill" / "step_done.json").exists()
+    done = _cli("run", str(study), "--out", str(out), "-q", "--resume")
+    assert done.returncode == 0, done.stderr
+    assert json.loads((out / "fill" / "bed.json").read_text())["lost_grains"] == 0
