@@ -366,12 +366,14 @@ def test_dump_row_count_mismatch_mid_file(tmp_path: Path) -> None:
         read_dump(path)
 
 
-def test_empty_dump_gives_empty_frame(tmp_path: Path) -> None:
+def test_empty_dump_gives_empty_frame_with_a_warning(tmp_path: Path) -> None:
+    from regomech.io import EmptyOutputWarning
+
     path = tmp_path / "empty.dump"
     path.write_text("")
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
+    with pytest.warns(EmptyOutputWarning, match="empty.dump: file is empty"):
         assert read_dump(path).empty
+    with pytest.warns(EmptyOutputWarning):
         assert list(iter_dump_frames(path)) == []
 
 
@@ -493,3 +495,76 @@ def test_big_blocks_parse_the_same_by_either_c_reader(monkeypatch: pytest.Monkey
     lines[2499] = lines[2499].replace(b" ", b" x ", 1)
     with pytest.raises(ParseError, match=r"big\.txt:2500: "):
         _common.parse_numeric_block(b"\n".join(lines), 6, 5000, "big.txt", 1)
+
+
+# ---------------------------------------------------------------- refusing what cannot be read
+def test_nan_row_in_a_dump_is_refused_with_its_line(tmp_path: Path) -> None:
+    lines = PROBE.read_text().splitlines(keepends=True)
+    i = next(k for k, ln in enumerate(lines) if ln.startswith("ITEM: ATOMS")) + 3  # third atom row
+    ncols = len(lines[i].split())
+    lines[i] = " ".join(["nan"] * ncols) + " \n"
+    path = tmp_path / "nan.dump"
+    path.write_text("".join(lines))
+    with pytest.raises(ParseError, match=rf"nan.dump:{i + 1}: non-finite value nan in column"):
+        read_dump(path)
+    with pytest.raises(ParseError, match=rf"nan.dump:{i + 1}:"):
+        list(iter_dump_frames(path))
+
+
+def test_inf_in_a_dump_is_refused(tmp_path: Path) -> None:
+    lines = PROBE.read_text().splitlines(keepends=True)
+    i = next(k for k, ln in enumerate(lines) if ln.startswith("ITEM: ATOMS")) + 1
+    tokens = lines[i].split()
+    tokens[-1] = "inf"
+    lines[i] = " ".join(tokens) + " \n"
+    path = tmp_path / "inf.dump"
+    path.write_text("".join(lines))
+    with pytest.raises(ParseError, match=rf"inf.dump:{i + 1}: non-finite value inf"):
+        read_dump(path)
+
+
+def test_random_bytes_are_not_a_log(tmp_path: Path) -> None:
+    import random
+
+    path = tmp_path / "log.liggghts"
+    rng = random.Random(1)
+    path.write_bytes(bytes(rng.randrange(256) for _ in range(6000)))
+    with pytest.raises(ParseError, match=r"log.liggghts:\d+: not a LIGGGHTS log"):
+        read_log(path)
+
+
+def test_corrupt_thermo_number_is_refused_with_its_line(tmp_path: Path) -> None:
+    lines = LOG.read_text().splitlines(keepends=True)
+    rows = [k for k, ln in enumerate(lines) if re.match(r"^\s*\d+\s+\d+\s+[-+0-9.eE]+", ln)]
+    i = rows[len(rows) // 2]
+    tokens = lines[i].split()
+    tokens[2] = "1.2.3"
+    lines[i] = "   " + " ".join(tokens) + "\n"
+    path = tmp_path / "bad.log"
+    path.write_text("".join(lines))
+    with pytest.raises(ParseError, match=rf"bad.log:{i + 1}: corrupt thermo row"):
+        read_log(path)
+
+
+def test_short_thermo_row_is_refused(tmp_path: Path) -> None:
+    lines = LOG.read_text().splitlines(keepends=True)
+    rows = [k for k, ln in enumerate(lines) if re.match(r"^\s*\d+\s+\d+\s+[-+0-9.eE]+", ln)]
+    i = rows[1]
+    lines[i] = " ".join(lines[i].split()[:-1]) + "\n"
+    path = tmp_path / "short.log"
+    path.write_text("".join(lines))
+    with pytest.raises(ParseError, match=rf"short.log:{i + 1}:"):
+        read_log(path)
+
+
+def test_empty_log_and_binary_dump_warn(tmp_path: Path) -> None:
+    from regomech.io import EmptyOutputWarning
+
+    log = tmp_path / "log.liggghts"
+    log.write_bytes(b"")
+    with pytest.warns(EmptyOutputWarning, match="log.liggghts: file is empty"):
+        assert read_log(log).runs == []
+    binary = tmp_path / "x.bin"
+    binary.write_bytes(b"")
+    with pytest.warns(EmptyOutputWarning, match="x.bin: file is empty"):
+        assert read_dump(binary, columns=["id", "type", "x"]).empty

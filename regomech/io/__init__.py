@@ -8,11 +8,13 @@
 Columns get SI unit suffixes where the engine quantity is known (``x`` -> ``x_m``,
 ``KinEng`` -> ``ke_J``). Corrupt files raise :class:`regomech.errors.ParseError` naming the
 file and the 1-based line; a record cut at the end of a file (engine killed or still writing)
-is dropped with a :class:`TruncatedOutputWarning`.
+is dropped with a :class:`TruncatedOutputWarning`. An empty (0-byte) dump or log gives an empty
+result with an :class:`EmptyOutputWarning`. A dump row holding nan or inf (the engine's state
+blew up) and a log that is not text raise ParseError too.
 """
 from __future__ import annotations
 
-from regomech.io._common import TruncatedOutputWarning
+from regomech.io._common import EmptyOutputWarning, TruncatedOutputWarning
 from regomech.io.avetime import read_ave_time, read_fix_print
 from regomech.io.dump import DUMP_COLUMN_UNITS, DumpFrame, iter_dump_frames, read_dump
 from regomech.io.log import LOG_COLUMN_UNITS, LogData, read_log
@@ -21,6 +23,7 @@ __all__ = [
     "DUMP_COLUMN_UNITS",
     "LOG_COLUMN_UNITS",
     "DumpFrame",
+    "EmptyOutputWarning",
     "LogData",
     "TruncatedOutputWarning",
     "iter_dump_frames",

@@ -4,6 +4,7 @@ from __future__ import annotations
 import io
 import os
 import re
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -17,6 +18,7 @@ PathLike = str | os.PathLike[str]
 __all__ = [
     "PathLike",
     "TruncatedOutputWarning",
+    "EmptyOutputWarning",
     "apply_rename",
     "dedupe",
     "parse_numeric_block",
@@ -26,6 +28,19 @@ __all__ = [
 
 class TruncatedOutputWarning(UserWarning):
     """An output file ends mid-record (engine killed or still writing); the partial record was dropped."""
+
+
+class EmptyOutputWarning(UserWarning):
+    """An output file is empty (0 bytes): the engine wrote nothing into it; the result is empty."""
+
+
+def warn_if_empty(path: PathLike, size: int, stacklevel: int = 3) -> bool:
+    """Warn (:class:`EmptyOutputWarning`) and return True when the file is 0 bytes."""
+    if size:
+        return False
+    warnings.warn(f"{os.fspath(path)}: file is empty (0 bytes); nothing to read", EmptyOutputWarning,
+                  stacklevel=stacklevel)
+    return True
 
 
 #: Below this many rows pandas' reader is as fast as pyarrow's (which has a fixed start-up cost).

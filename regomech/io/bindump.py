@@ -25,7 +25,7 @@ import numpy as np
 import pandas as pd
 
 from regomech.errors import ParseError
-from regomech.io._common import PathLike, TruncatedOutputWarning
+from regomech.io._common import PathLike, TruncatedOutputWarning, warn_if_empty
 
 if TYPE_CHECKING:
     from regomech.io.dump import DumpFrame
@@ -72,6 +72,7 @@ class _BinaryScanner:
         self.path = os.fspath(path)
         self.fh = fh
         self.size = os.fstat(fh.fileno()).st_size
+        warn_if_empty(path, self.size, stacklevel=5)
         self.n_columns = n_columns
         self.pos = 0
         self.index = 0

@@ -27,6 +27,7 @@ from regomech.io._common import (
     dedupe,
     parse_numeric_block,
     sanitize_name,
+    warn_if_empty,
 )
 
 __all__ = [
@@ -295,7 +296,7 @@ class _Scanner:
 def _open_map(path: PathLike) -> tuple[BinaryIO, mmap.mmap | bytes]:
     fh = open(path, "rb")
     try:
-        if os.fstat(fh.fileno()).st_size == 0:
+        if warn_if_empty(path, os.fstat(fh.fileno()).st_size, stacklevel=5):
             return fh, b""
         return fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
     except BaseException:
@@ -306,9 +307,24 @@ def _open_map(path: PathLike) -> tuple[BinaryIO, mmap.mmap | bytes]:
 def _parse_chunk(path: PathLike, mm: mmap.mmap | bytes, frames: list[_RawFrame]) -> np.ndarray:
     buf = b"".join(mm[f.start : f.end] for f in frames)
     n_rows = sum(f.n_atoms for f in frames)
-    return parse_numeric_block(
-        buf, len(frames[0].columns), n_rows, path, frames[0].row_line, line_numbers=_Lines(frames)
-    )
+    lines = _Lines(frames)
+    values = parse_numeric_block(buf, len(frames[0].columns), n_rows, path, frames[0].row_line, line_numbers=lines)
+    finite = np.isfinite(values)
+    if not finite.all():  # nan/inf in an atom row: the engine's state blew up, not data
+        row, col = (int(i) for i in np.argwhere(~finite)[0])
+        raise ParseError(
+            f"{os.fspath(path)}:{lines[row]}: non-finite value {values[row, col]} in column "
+            f"{frames[0].columns[col]!r} (frame of step {_frame_of(frames, row).step})"
+        )
+    return values
+
+
+def _frame_of(frames: Sequence[_RawFrame], row: int) -> _RawFrame:
+    for f in frames:
+        if row < f.n_atoms:
+            return f
+        row -= f.n_atoms
+    return frames[-1]
 
 
 def _parse_pending(

@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from regomech.io._common import PathLike, TruncatedOutputWarning, dedupe
+from regomech.errors import ParseError
+from regomech.io._common import PathLike, TruncatedOutputWarning, dedupe, warn_if_empty
 
 __all__ = ["LOG_COLUMN_UNITS", "LogData", "read_log"]
 
@@ -188,12 +189,48 @@ def _fast_block(data: bytes, start: int, run: _Run, data_out: LogData) -> int | 
     return end
 
 
+_NUMBERISH = re.compile(r"^[-+.0-9eE]+$|^[-+]?(nan|inf(inity)?)$", re.IGNORECASE)
+
+
+def _looks_like_row(stripped: str, run: _Run) -> bool:
+    """A line inside a thermo block that was meant as a row but is not one (a corrupt number):
+    it starts with a step number and its words are number-like, or it has the row's width
+    with all but one word numeric. INFO/WARNING text does not look like this."""
+    tokens = stripped.split()
+    if not tokens or not re.fullmatch(_INT if run.header[0] == "Step" else _NUM, tokens[0], re.IGNORECASE):
+        return False
+    if all(_NUMBERISH.match(t) for t in tokens):
+        return True
+    n = len(run.names)
+    return n >= 3 and len(tokens) == n and sum(bool(_NUMERIC_TOKEN.match(t)) for t in tokens) >= n - 1
+
+
+def _check_text(path: PathLike, raw: bytes) -> None:
+    """A log is text: NUL bytes or bytes that are not UTF-8 mean it is not a LIGGGHTS log."""
+    bad: int | None = raw.find(b"\0")
+    if bad == -1:
+        bad = None
+        try:
+            raw.decode("utf-8")
+        except UnicodeDecodeError as err:
+            bad = err.start
+    if bad is not None:
+        lineno = raw.count(b"\n", 0, bad) + 1
+        raise ParseError(
+            f"{os.fspath(path)}:{lineno}: not a LIGGGHTS log: binary data (byte {bad} is not text)"
+        )
+
+
 def read_log(path: PathLike) -> LogData:
     """Parse a LIGGGHTS log into one DataFrame per ``run`` plus per-run loop statistics.
 
     Lines inside a thermo block that are not rows of the header's width (INFO, WARNING,
     insertion reports) are skipped. If the file ends without a newline, its last line is
     treated as cut: it is not used as a row, and a :class:`TruncatedOutputWarning` is issued.
+
+    A line inside a thermo block that looks like a row but is not one (``1.2.3`` for a
+    number), and a file that is not text, raise :class:`ParseError` naming the file and line.
+    An empty file gives an empty :class:`LogData` with an :class:`EmptyOutputWarning`.
 
     Speed: the lines around the thermo blocks are read one by one, but a block of rows (the
     bulk of a log) is handed whole to numpy's C parser when it holds only numbers and
@@ -202,6 +239,9 @@ def read_log(path: PathLike) -> LogData:
     with open(path, "rb") as fh:
         raw = fh.read()
     data = LogData()
+    if warn_if_empty(path, len(raw)):
+        return data
+    _check_text(path, raw)
     cut_line: int | None = None
     if raw and not raw.endswith(b"\n"):
         cut_line = raw.count(b"\n") + 1
@@ -224,6 +264,12 @@ def read_log(path: PathLike) -> LogData:
             if current.row.match(line):
                 current.rows.append(line)
                 continue
+            if _looks_like_row(stripped, current):
+                lineno = raw.count(b"\n", 0, pos)
+                raise ParseError(
+                    f"{os.fspath(path)}:{lineno}: corrupt thermo row (expected {len(current.names)} numbers "
+                    f"under {' '.join(current.header)}): {stripped[:80]!r}"
+                )
             m = _LOOP.match(stripped)
             if m:
                 data.loop_time_s[-1] = float(m.group(1))
