@@ -13,6 +13,7 @@ from regomech import __version__
 from regomech.config import load_study
 from regomech.engine import Engine, ProgressCallback
 from regomech.errors import ConfigError, EngineError, RegomechError
+from regomech.util import ensure_output_dir
 
 EXIT_OK = 0
 EXIT_ERROR = 1
@@ -57,6 +58,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _sigterm)  # unwind like Ctrl-C: the engine is stopped too
     study = load_study(args.study)
     engine = _engine(study.engine, args.ranks)
+    engine.version()  # the executable is LIGGGHTS, before anything is written
+    ensure_output_dir(Path(args.out))
     results = run_study_exclusive(study, Path(args.out), engine, _progress_factory(args.quiet), resume=args.resume)
     if not args.quiet:
         for step, summary in results.items():
@@ -80,6 +83,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     from regomech.study import render_study
 
     study = load_study(args.study)
+    ensure_output_dir(Path(args.out))
     paths = render_study(study, Path(args.out), args.ranks)
     for p in paths:
         print(p)
@@ -165,6 +169,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_ENGINE
         except RegomechError as err:
             print(f"regomech: {err}", file=sys.stderr)
+            return EXIT_ERROR
+        except OSError as err:  # a file that cannot be read or written: one line, not a traceback
+            where = f"{err.filename}: " if err.filename else ""
+            print(f"regomech: {where}{err.strerror or err}", file=sys.stderr)
             return EXIT_ERROR
         except KeyboardInterrupt:
             print("regomech: interrupted", file=sys.stderr)

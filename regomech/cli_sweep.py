@@ -92,8 +92,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from regomech import executors
     from regomech.sweep import load_sweep
 
+    from regomech.util import ensure_output_dir
+
     plan = load_sweep(args.study)
-    out_dir = _out_dir(args.study, args.out)
+    out_dir = ensure_output_dir(_out_dir(args.study, args.out))
     on_event = None if args.quiet else _print_event
     _exit_on_sigterm()
     if args.executor == "local":

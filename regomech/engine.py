@@ -49,6 +49,8 @@ ENV_MPIRUN_ARGS = "REGOMECH_MPIRUN_ARGS"
 #: Names of the trusted engine settings: never taken from a study.
 TRUSTED_KEYS = ("executable", "mpirun", "mpirun_args")
 MAX_RANKS = 4096
+#: Free space below which a run directory's disk counts as full after a run.
+DISK_FULL_BYTES = 64 << 10
 #: mpirun options that may be given (``REGOMECH_MPIRUN_ARGS`` / user config): placement and
 #: reporting only. Options that run programs, set the environment or read files are refused.
 MPIRUN_FLAGS = frozenset(
@@ -291,8 +293,8 @@ class Engine:
             try:
                 with tempfile.TemporaryDirectory(prefix="regomech-version-") as scratch:
                     proc = subprocess.run(
-                        [exe, "-log", "none", "-h"], capture_output=True, timeout=60,
-                        stdin=subprocess.DEVNULL, cwd=scratch,
+                        supervised([exe, "-log", "none", "-h"]), capture_output=True, timeout=60,
+                        stdin=subprocess.DEVNULL, cwd=scratch, start_new_session=True,
                     )
             except subprocess.TimeoutExpired:
                 raise EngineError(f"{exe} is not a working LIGGGHTS: `{exe} -h` did not answer within 60 s") from None
@@ -382,6 +384,14 @@ class Engine:
                 raise
         wall = time.monotonic() - t0
         rc = proc.returncode if proc.returncode is not None else -9
+        free = _free_bytes(run_dir)
+        if free is not None and free < DISK_FULL_BYTES:
+            # LIGGGHTS does not report failed writes: a full disk shows only as truncated files
+            raise EngineError(
+                f"the disk holding {run_dir} is full ({free} bytes free) after the LIGGGHTS run: its restart "
+                f"and dump files may be truncated; free some space and run again",
+                run_dir=str(run_dir),
+            )
         # the version the run itself printed (no separate `-h` probe per run: it cost about
         # half a second of every sweep case); asked of the executable only if the run died first
         version = _printed_version(screen) or _printed_version(log) or self.version()
@@ -538,7 +548,19 @@ def _printed_version(path: Path) -> str | None:
     return m.group(1).strip() if m else None
 
 
+def _free_bytes(path: Path) -> int | None:
+    try:
+        st = os.statvfs(path)
+    except OSError:
+        return None
+    return st.f_bavail * st.f_frsize
+
+
 def _write_provenance(path: Path, record: dict[str, Any]) -> None:
     tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(record, indent=2, sort_keys=True, default=str))
-    tmp.replace(path)
+    try:
+        tmp.write_text(json.dumps(record, indent=2, sort_keys=True, default=str))
+        tmp.replace(path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise EngineError(f"cannot write {path}: {err.strerror}", run_dir=str(path.parent)) from None

@@ -36,5 +36,9 @@ class FitError(RegomechError, ValueError):
     """A fit cannot be made from the given data (too few points, degenerate data)."""
 
 
+class OutputError(RegomechError):
+    """An output directory cannot be used: it is a file, read-only, unwritable or its disk is full."""
+
+
 class ExecutorError(RegomechError):
     """A batch system (Slurm) or local pool failed to run cases."""

@@ -1,4 +1,4 @@
-"""Small shared helpers: atomic writes, hashing."""
+"""Small shared helpers: atomic writes, hashing, output directories."""
 from __future__ import annotations
 
 import json
@@ -7,6 +7,12 @@ import os
 import tempfile
 from pathlib import Path
 from typing import Any
+
+from regomech.errors import OutputError
+
+#: Below this much free space an output directory counts as full (a restart of a small bed
+#: is about 0.1 MB; LIGGGHTS does not report failed writes itself).
+MIN_FREE_BYTES = 8 << 20
 
 
 def _clean(obj: Any) -> Any:
@@ -48,3 +54,39 @@ def write_json_atomic(path: Path, obj: Any) -> Path:
 
 def write_text_atomic(path: Path, text: str) -> Path:
     return write_bytes_atomic(path, text.encode())
+
+
+def free_bytes(path: Path) -> int:
+    """Free space (for unprivileged users) on the filesystem holding ``path``."""
+    st = os.statvfs(path)
+    return st.f_bavail * st.f_frsize
+
+
+def ensure_output_dir(path: Path, min_free_bytes: int = MIN_FREE_BYTES) -> Path:
+    """Create ``path`` (with parents) and check it can take outputs; OutputError otherwise.
+
+    Refused: a path that exists but is not a directory, one that cannot be created, one that
+    is read-only or not writable (checked by creating and removing a probe file), and one on
+    a filesystem with less than ``min_free_bytes`` free.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"output directory {path} exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputError(f"cannot create output directory {path}: {err.strerror}") from None
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".regomech-probe-", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise OutputError(f"output directory {path} is not writable: {err.strerror}") from None
+    free = free_bytes(path)
+    if free < min_free_bytes:
+        raise OutputError(
+            f"output directory {path} is on a full disk: {free / 1e6:.2f} MB free, at least "
+            f"{min_free_bytes / 1e6:.0f} MB needed"
+        )
+    return path
+

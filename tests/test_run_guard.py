@@ -132,6 +132,7 @@ def test_stale_lock_file_is_taken_over(tmp_path: Path) -> None:
 FAKE_FORKER = """#!/bin/bash
 # a fake engine: prints the banner, leaves a setsid grandchild behind, then {end}
 echo "LIGGGHTS (Version LIGGGHTS-PUBLIC 3.8.0, fake)"
+case " $* " in *" -h "*) exit 0 ;; esac
 setsid sleep 300 < /dev/null > /dev/null 2>&1 &
 {end}
 """
