@@ -1,7 +1,8 @@
 """Sweep subcommands of the CLI: plan, sweep, status, collect, and the per-task case / bed.
 
 Wired into ``regomech.cli.build_parser`` by ``add_subcommands(sub)``. Handlers return exit
-codes (0 ok, 2 bad study, 3 some case or fill failed) and are the only sweep code that prints.
+codes (0 ok, 1 error, e.g. a --out in use or holding another sweep, 2 bad study, 3 some case or
+fill failed, 4 cases still running elsewhere or pending) and are the only sweep code that prints.
 """
 from __future__ import annotations
 
@@ -17,6 +18,10 @@ from typing import Any
 EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_FAILED = 3
+#: ``sweep`` ended with cases still running (in another runner) or pending.
+EXIT_UNFINISHED = 4
+#: Written next to results.parquet/csv while the table includes unfinished cases.
+UNFINISHED_MARKER = "results.UNFINISHED.txt"
 
 
 def _terminate_as_exit(signum: int, frame: Any) -> None:  # noqa: ARG001 - signal handler signature
@@ -92,10 +97,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from regomech import executors
     from regomech.sweep import load_sweep
 
+    from regomech.sweep import check_out_dir_reuse
     from regomech.util import ensure_output_dir
 
     plan = load_sweep(args.study)
     out_dir = ensure_output_dir(_out_dir(args.study, args.out))
+    if not args.replace_sweep:
+        check_out_dir_reuse(plan, out_dir)
     on_event = None if args.quiet else _print_event
     _exit_on_sigterm()
     if args.executor == "local":
@@ -126,6 +134,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if counts.get("failed"):
         print(f"failed cases are listed by: regomech status {args.study} --out {out_dir}")
         return EXIT_FAILED
+    unfinished = counts.get("running", 0) + counts.get("pending", 0)
+    if unfinished:
+        print(f"regomech: {unfinished} case(s) not finished ({counts.get('running', 0)} running elsewhere, "
+              f"{counts.get('pending', 0)} pending); run `regomech sweep` again once they are done "
+              f"(exit code {EXIT_UNFINISHED})", file=sys.stderr)
+        return EXIT_UNFINISHED
     return EXIT_OK
 
 
@@ -158,6 +172,20 @@ def cmd_collect(args: argparse.Namespace) -> int:
     out_dir = _out_dir(args.study, args.out)
     df, parquet, csv = collect(out_dir)
     print(f"{len(df)} case(s), {len(df.columns)} columns -> {parquet}, {csv}")
+    marker = Path(parquet).parent / UNFINISHED_MARKER
+    states = df["state"] if "state" in df.columns else None
+    unfinished = df[~states.isin(["done", "failed"])] if states is not None else df.iloc[0:0]
+    if len(unfinished):
+        lines = [f"{cid}\t{state}" for cid, state in zip(unfinished["case_id"], unfinished["state"])]
+        marker.write_text(
+            f"results.parquet/results.csv of {out_dir} include {len(unfinished)} unfinished case(s) "
+            f"(column 'state' is not 'done'):\n" + "\n".join(lines) + "\n"
+        )
+        counts = unfinished["state"].value_counts().to_dict()
+        print(f"regomech: warning: the table includes {len(unfinished)} unfinished case(s) ("
+              + ", ".join(f"{n} {k}" for k, n in counts.items()) + f"); marked by {marker}", file=sys.stderr)
+    else:
+        marker.unlink(missing_ok=True)
     return EXIT_OK
 
 
@@ -209,6 +237,8 @@ def add_subcommands(subparsers: Any) -> None:
     s.add_argument("--poll", type=float, default=2.0, help="slurm: seconds between squeue polls")
     s.add_argument("--timeout", type=float, default=None, help="slurm: give up waiting after this many seconds")
     s.add_argument("-q", "--quiet", action="store_true", help="no per-case lines")
+    s.add_argument("--replace-sweep", action="store_true",
+                   help="sweep into a --out that holds another sweep (its sweep.json is replaced)")
     s.set_defaults(func=cmd_sweep)
 
     st = subparsers.add_parser("status", help="done/running/failed/pending cases of a sweep")

@@ -374,3 +374,32 @@ def plan_sweep(study: Study, source: str = "<study>") -> SweepPlan:
 def load_sweep(path: str | Path) -> SweepPlan:
     """Read a study file and expand its sweep."""
     return plan_sweep(load_study(path), source=str(path))
+
+
+def check_out_dir_reuse(plan: SweepPlan, out_dir: Path | str) -> None:
+    """Refuse to sweep ``plan`` into a study directory that holds another sweep.
+
+    Another sweep is one whose ``sweep.json`` lists cases this plan does not have (another
+    study, or other parameter values): sweeping into it would replace ``sweep.json`` and hide
+    those cases from ``status`` and ``collect``. A plan that only adds cases (an extended
+    sweep) is accepted. Raises ExecutorError naming both studies.
+    """
+    from regomech.errors import ExecutorError
+
+    path = Path(out_dir) / "sweep.json"
+    try:
+        old = json.loads(path.read_text())
+    except FileNotFoundError:
+        return
+    except (OSError, ValueError) as err:
+        raise ExecutorError(f"{path}: cannot read the sweep already in this directory ({err})") from None
+    old_ids = {c.get("case_id") for c in old.get("cases", []) if isinstance(c, dict)}
+    new_ids = {c.case_id for c in plan.cases}
+    dropped = old_ids - new_ids
+    if dropped:
+        raise ExecutorError(
+            f"{Path(out_dir)} holds another sweep (study {old.get('study')!r} from {old.get('source')}, "
+            f"{len(old_ids)} case(s), {len(old_ids & new_ids)} in common with this {plan.base.name!r} sweep): "
+            f"use another --out, or pass --replace-sweep to make this the directory's sweep"
+        )
+
