@@ -56,8 +56,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise SystemExit(128 + signum)
 
     signal.signal(signal.SIGTERM, _sigterm)  # unwind like Ctrl-C: the engine is stopped too
+    from regomech.cost import check_cost, estimate_cost
+
     study = load_study(args.study)
     engine = _engine(study.engine, args.ranks)
+    cost = estimate_cost(study, engine.ranks)
+    if not args.no_cost_limits:
+        check_cost(cost, what=str(args.study))
+    if not args.quiet:
+        print(f"estimated cost: {cost.summary()}", flush=True)
     engine.version()  # the executable is LIGGGHTS, before anything is written
     ensure_output_dir(Path(args.out))
     results = run_study_exclusive(study, Path(args.out), engine, _progress_factory(args.quiet), resume=args.resume)
@@ -82,11 +89,14 @@ def _one_line(step: str, summary: dict[str, Any]) -> str:
 def cmd_render(args: argparse.Namespace) -> int:
     from regomech.study import render_study
 
+    from regomech.cost import estimate_cost
+
     study = load_study(args.study)
     ensure_output_dir(Path(args.out))
     paths = render_study(study, Path(args.out), args.ranks)
     for p in paths:
         print(p)
+    print(f"estimated cost: {estimate_cost(study, args.ranks).summary()}")
     return EXIT_OK
 
 
@@ -128,6 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--ranks", type=int, default=None, help="MPI ranks (overrides [engine] ranks)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
     r.add_argument("--resume", action="store_true", help="keep the steps a killed or earlier run of this same study finished")
+    r.add_argument("--no-cost-limits", action="store_true",
+                   help="run even above the cost caps (grains, steps, core hours, memory; see README Reliability)")
     r.set_defaults(func=cmd_run)
 
     d = sub.add_parser("render", help="write the decks of a study without running them")

@@ -84,6 +84,12 @@ def cmd_plan(args: argparse.Namespace) -> int:
     print("beds (filled once, then shared):")
     for key, cases in beds.items():
         print(f"  {key}: {len(cases)} case(s): {', '.join(c.case_id for c in cases)}")
+    from regomech.cost import estimate_cost
+
+    costs = [estimate_cost(c.study, c.ranks) for c in plan.cases]
+    worst = max(range(len(costs)), key=lambda i: costs[i].core_hours)
+    print(f"estimated cost: {sum(c.core_hours for c in costs):.3g} core-hours for {len(costs)} case(s); "
+          f"largest case {plan.cases[worst].case_id}: {costs[worst].summary()}")
     return EXIT_OK
 
 
@@ -101,6 +107,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from regomech.util import ensure_output_dir
 
     plan = load_sweep(args.study)
+    if not args.no_cost_limits:
+        from regomech.cost import check_cost, cost_caps, estimate_cost
+
+        caps = cost_caps()
+        for case in plan.cases:
+            check_cost(estimate_cost(case.study, case.ranks), caps, what=f"{args.study}: case {case.index} ({case.case_id})")
     out_dir = ensure_output_dir(_out_dir(args.study, args.out))
     if not args.replace_sweep:
         check_out_dir_reuse(plan, out_dir)
@@ -237,6 +249,7 @@ def add_subcommands(subparsers: Any) -> None:
     s.add_argument("--poll", type=float, default=2.0, help="slurm: seconds between squeue polls")
     s.add_argument("--timeout", type=float, default=None, help="slurm: give up waiting after this many seconds")
     s.add_argument("-q", "--quiet", action="store_true", help="no per-case lines")
+    s.add_argument("--no-cost-limits", action="store_true", help="run cases even above the cost caps")
     s.add_argument("--replace-sweep", action="store_true",
                    help="sweep into a --out that holds another sweep (its sweep.json is replaced)")
     s.set_defaults(func=cmd_sweep)

@@ -146,9 +146,9 @@ def engine_settings(environ: Mapping[str, str] | None = None) -> EngineSettings:
             data = tomllib.loads(path.read_text(encoding="utf-8"))
         except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
             raise ConfigError(f"{path}: cannot read the engine configuration ({err})") from None
-        unknown = sorted(set(data) - set(TRUSTED_KEYS))
+        unknown = sorted(set(data) - set(TRUSTED_KEYS) - {"limits"})
         if unknown:
-            raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)} (allowed: {', '.join(TRUSTED_KEYS)})")
+            raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)} (allowed: {', '.join(TRUSTED_KEYS)}, [limits])")
         for key in TRUSTED_KEYS:
             if key in data:
                 values[key] = data[key]

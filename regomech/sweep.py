@@ -335,12 +335,36 @@ def _fmt_params(params: dict[str, Any]) -> str:
     return ", ".join(f"{k}={v!r}" for k, v in params.items())
 
 
-def plan_sweep(study: Study, source: str = "<study>") -> SweepPlan:
-    """Expand and validate the sweep of ``study``; raises ConfigError naming each bad case."""
+def count_cases(spec: SweepSpec) -> int:
+    """How many cases ``spec`` expands to, without expanding it."""
+    lengths = [len(v) for v in spec.parameters.values()]
+    if spec.mode == "lhs":
+        return int(spec.samples or 0)
+    if spec.mode == "grid":
+        return math.prod(lengths)
+    return min(lengths, default=0)
+
+
+def plan_sweep(study: Study, source: str = "<study>", max_cases: int | None = None) -> SweepPlan:
+    """Expand and validate the sweep of ``study``; raises ConfigError naming each bad case.
+
+    A sweep of more than ``max_cases`` cases (default: the ``max_cases`` cap of
+    :func:`regomech.cost.cost_caps`, 5000) is refused with its count before any case is built.
+    """
     spec = parse_sweep(study.sweep, source)
     base = study.model_copy(update={"sweep": None})
     if spec is None:
         return SweepPlan(base, None, (Case(0, case_id(base), {}, base, fill_key(base)),), source, ())
+    if max_cases is None:
+        from regomech.cost import cost_caps
+
+        max_cases = int(cost_caps()["max_cases"])
+    n_cases = count_cases(spec)
+    if n_cases > max_cases:
+        raise ConfigError(
+            f"{source}: the sweep has {n_cases} cases, above max_cases = {max_cases} (raise it with "
+            f"REGOMECH_MAX_CASES or [limits] max_cases in ~/.config/regomech/engine.toml)"
+        )
     base_dict = base.model_dump(mode="json", exclude={"sweep"})
     cases: list[Case] = []
     problems: list[str] = []
