@@ -1,7 +1,7 @@
 """Sweep subcommands of the CLI: plan, sweep, status, collect, and the per-task case / bed.
 
 Wired into ``regomech.cli.build_parser`` by ``add_subcommands(sub)``. Handlers return exit
-codes (0 ok, 1 error, e.g. a --out in use or holding another sweep, 2 bad study, 3 some case or
+codes (0 ok, 1 error, e.g. a --out in use or holding another sweep, 2 bad study or option, 3 some case or
 fill failed, 4 cases still running elsewhere or pending) and are the only sweep code that prints.
 """
 from __future__ import annotations
@@ -17,6 +17,7 @@ from typing import Any
 
 EXIT_OK = 0
 EXIT_ERROR = 1
+EXIT_CONFIG = 2
 EXIT_FAILED = 3
 #: ``sweep`` ended with cases still running (in another runner) or pending.
 EXIT_UNFINISHED = 4
@@ -106,6 +107,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from regomech.sweep import check_out_dir_reuse
     from regomech.util import ensure_output_dir
 
+    if args.jobs is not None and args.jobs < 1:
+        print(f"regomech: --jobs = {args.jobs} is out of range: at least 1 core slot", file=sys.stderr)
+        return EXIT_CONFIG
     plan = load_sweep(args.study)
     if not args.no_cost_limits:
         from regomech.cost import check_cost, cost_caps, estimate_cost
@@ -119,9 +123,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     on_event = None if args.quiet else _print_event
     _exit_on_sigterm()
     if args.executor == "local":
-        if args.jobs is not None and args.jobs < 1:
-            print("regomech: --jobs must be >= 1", file=sys.stderr)
-            return EXIT_ERROR
         outcome = executors.run_local(plan, out_dir, jobs=args.jobs, retry_failed=args.retry_failed, on_event=on_event)
     else:
         settings = executors.SlurmSettings(
