@@ -24,7 +24,8 @@ from pydantic import (
 )
 
 from regomech.errors import ConfigError
-from regomech.meshes import WheelGeometry
+from regomech.wheel_geometry import WheelGeometry
+from regomech.numerics import rayleigh_time_s
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -49,30 +50,41 @@ class _Model(BaseModel):
 
 # ---------------------------------------------------------------- engine
 class EngineConfig(_Model):
-    """How to start LIGGGHTS. The engine is named explicitly, never searched for on disk."""
+    """What a study may say about the engine: MPI ranks and the wall-time limit of one run.
 
-    executable: str = Field(
-        "liggghts",
-        description="LIGGGHTS executable: a name on PATH or an absolute path; "
-        "REGOMECH_LIGGGHTS overrides it",
-        pattern=r"^[A-Za-z0-9_./+-]+$",
-    )
+    Which programs run is not study data: ``executable``, ``mpirun`` and ``mpirun_args`` come
+    only from the environment (``REGOMECH_LIGGGHTS``, ``REGOMECH_MPIRUN``,
+    ``REGOMECH_MPIRUN_ARGS``) or the user's ``~/.config/regomech/engine.toml``
+    (:func:`regomech.engine.engine_settings`). The three fields stay here at their defaults only
+    so that resolved studies (``study.json``) and their hashes are unchanged; a study (or a sweep
+    parameter) that sets any of them to another value is refused.
+    """
+
+    executable: str = Field("liggghts", description="fixed; set REGOMECH_LIGGGHTS or the user engine.toml")
     ranks: int = Field(1, ge=1, le=4096, description="MPI ranks per run")
-    mpirun: str = Field("mpirun", pattern=r"^[A-Za-z0-9_./+-]+$")
-    mpirun_args: tuple[str, ...] = Field(
-        (), description="extra mpirun arguments (root flags are added automatically)"
-    )
+    mpirun: str = Field("mpirun", description="fixed; set REGOMECH_MPIRUN or the user engine.toml")
+    mpirun_args: tuple[str, ...] = Field((), description="fixed; set REGOMECH_MPIRUN_ARGS or the user engine.toml")
     walltime_s: float = Field(4 * 3600.0, gt=0, le=30 * 86400, description="wall-time limit of one run")
 
-    @field_validator("mpirun_args")
+    @model_validator(mode="before")
     @classmethod
-    def _safe_args(cls, v: tuple[str, ...]) -> tuple[str, ...]:
-        import re
-
-        for a in v:
-            if not re.fullmatch(r"[A-Za-z0-9_.,:=/+-]+", a):
-                raise ValueError(f"mpirun argument {a!r} has characters outside [A-Za-z0-9_.,:=/+-]")
-        return v
+    def _no_programs(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        defaults = {"executable": "liggghts", "mpirun": "mpirun", "mpirun_args": []}
+        where = {"executable": "REGOMECH_LIGGGHTS", "mpirun": "REGOMECH_MPIRUN", "mpirun_args": "REGOMECH_MPIRUN_ARGS"}
+        for key, default in defaults.items():
+            if key not in data:
+                continue
+            value = data[key]
+            same = list(value) == default if isinstance(value, (list, tuple)) else value == default
+            if not same:
+                raise ValueError(
+                    f"engine.{key} = {value!r}: a study cannot choose which programs run (a study file is "
+                    f"data); set {where[key]} in the environment or '{key}' in "
+                    f"~/.config/regomech/engine.toml ($XDG_CONFIG_HOME/regomech/engine.toml)"
+                )
+        return data
 
 
 # ---------------------------------------------------------------- grains
@@ -401,10 +413,17 @@ class Bed(_Model):
 
 # ---------------------------------------------------------------- time step
 class Timestep(_Model):
-    """Automatic (a fraction of the smallest grain's Rayleigh time) or explicit."""
+    """Automatic or explicit. Automatic: per experiment, the smaller of a fraction of the smallest
+    grain's Rayleigh time and a fraction of the Hertz collision time at the experiment's largest
+    expected overlap (regomech.numerics). An explicit step must not exceed either cap."""
 
     mode: Literal["auto", "explicit"] = "auto"
     rayleigh_fraction: float = Field(DEFAULT_RAYLEIGH_FRACTION, gt=0.0, le=MAX_RAYLEIGH_FRACTION)
+    collision_fraction: float = Field(
+        0.05, gt=0.0, le=0.07,
+        description="fraction of the Hertz collision time at the experiment's peak overlap (converged "
+        "up to 0.07 at 40 kPa on E = 5 MPa grains; bench/timestep.py)",
+    )
     dt_s: float | None = Field(None, gt=0.0, lt=1.0)
 
     @model_validator(mode="after")
@@ -413,6 +432,24 @@ class Timestep(_Model):
             raise ValueError("mode = 'explicit' needs dt_s")
         if self.mode == "auto" and self.dt_s is not None:
             raise ValueError("dt_s is only used with mode = 'explicit'")
+        return self
+
+
+class OverlapLimits(_Model):
+    """Mean contact overlap / grain radius, estimated before a run at each experiment's stress
+    and measured after it from the final dump (regomech.numerics): warned above ``warn_ratio``,
+    refused above ``max_ratio``. Soft grains (a common DEM speed-up) overlap more under load;
+    raising ``max_ratio`` accepts that explicitly."""
+
+    warn_ratio: float = Field(0.01, gt=0.0, le=0.4)
+    max_ratio: float = Field(
+        0.05, gt=0.0, le=0.4, description="refusal limit; above 0.05 a study opts in to soft contacts explicitly"
+    )
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "OverlapLimits":
+        if self.warn_ratio > self.max_ratio:
+            raise ValueError(f"warn_ratio = {self.warn_ratio} must not exceed max_ratio = {self.max_ratio}")
         return self
 
 
@@ -471,6 +508,139 @@ class TimeScalingConfig(_Model):
         if len(set(v)) != len(v):
             raise ValueError("factors must be distinct")
         return tuple(sorted(v))
+
+
+# ---------------------------------------------------------------- single-wheel testbed
+DEFAULT_TESTBED_LOAD_N = 25.0
+
+
+def _testbed_wheel() -> WheelGeometry:
+    """The reference testbed wheel: a small grousered wheel (58 mm rim radius, 50 mm wide)."""
+    return WheelGeometry(
+        diameter_m=0.116, width_m=0.05, grouser_count=12, grouser_height_m=0.006,
+        grouser_thickness_m=0.003, mesh_size_m=0.01,
+    )
+
+
+class TestbedConfig(_Model):
+    """A single-wheel testbed: the wheel on a free vertical slide (no arm) carries a constant
+    load, a carriage drives it along +x at ``carriage_speed_ms`` while it spins about its
+    (yawed) axle at the rate that gives the requested ``slip``.
+
+    Slip i = 1 - v_x / (omega r), with v_x = v cos(beta) the carriage speed along the wheel's
+    heading and r the radius named by ``slip_radius``; i < 0 is a braked wheel. The vertical
+    degree of freedom follows Newton's law (soil force + load), so sinkage is an outcome.
+    Protocol: settle under the load with carriage and spin off until the slide carries the
+    load within ``load_tolerance`` at rest, then spin and drive. Validation refuses a travel
+    that does not fit before the far wall (check_testbed_fits, called by Study validation).
+    """
+
+    __test__ = False  # not a pytest test class despite its name
+
+    geometry: WheelGeometry = Field(default_factory=_testbed_wheel)
+    stl_file: str | None = Field(
+        None, pattern=r"^[A-Za-z0-9_./+-]+\.stl$", description="a user STL (axle along y, centred) instead of the generated wheel"
+    )
+    normal_load_N: float | None = Field(
+        None, gt=0.0, le=1e5, description="vertical load carried by the slide; its mass is normal_load_N / g "
+        "(default 25 N when neither this nor effective_mass_kg is given)"
+    )
+    effective_mass_kg: float | None = Field(
+        None, gt=0.0, le=1e4, description="instead of normal_load_N: the slide's mass (load = m g)"
+    )
+    slip: float = Field(0.2, ge=-1.0, le=0.95, description="commanded slip i = 1 - v_x/(omega r); negative = braked")
+    slip_angle_deg: float = Field(
+        0.0, ge=-60.0, le=60.0, description="yaw beta of the wheel about +z; the carriage keeps moving along +x"
+    )
+    slip_radius: Literal["rim", "grouser_tip"] = Field(
+        "grouser_tip", description="radius r in the slip definition: the grouser tips (default: at i = 0 the "
+        "lowest grouser tip does not slide over the ground; on the rim radius i = 0 already sweeps the tips "
+        "backward by h/r) or the rim; the slip on both radii is recorded"
+    )
+    carriage_speed_ms: float = Field(0.05, gt=0.0, le=5.0, description="carriage speed along +x")
+    travel_m: float = Field(0.2, gt=0.0, le=50.0, description="carriage travel while driving")
+    start_gap_m: float = Field(0.002, ge=0.0, le=0.5, description="gap between the lowest grouser and the bed surface at the start")
+    wall_margin_diameters: float = Field(
+        3.0, ge=0.0, le=100.0, description="clearance from the end walls at start and end of travel, in largest grain diameters"
+    )
+    load_tolerance: float = Field(
+        0.05, gt=0.0, le=0.5, description="settled when the vertical soil force over a settle chunk is within this fraction of the load"
+    )
+    rest_speed_ms: float = Field(0.002, gt=0.0, le=1.0, description="settled when the slide speed is below this")
+    settle_chunk_s: float = Field(0.02, gt=0.0, le=10.0, description="settle check interval (forces averaged over it)")
+    settle_min_s: float = Field(0.1, ge=0.0, le=100.0, description="settle at least this long")
+    settle_max_s: float = Field(1.0, gt=0.0, le=1000.0, description="give up settling after this long (the run then fails loudly)")
+    settle_damping_Nsm: float | None = Field(
+        None, ge=0.0, le=1e6, description="viscous damping on the slide while settling (default: critical for a soil "
+        "stiffness of load / mean grain diameter, 2 m sqrt(g/d))"
+    )
+    drive_damping_Nsm: float = Field(0.0, ge=0.0, le=1e6, description="viscous damping on the slide while driving")
+    output_every_s: float = Field(0.005, gt=0.0, le=10.0, description="time between time-series rows")
+    n_blocks: int = Field(10, ge=4, le=200, description="blocks of the drive for the steady-state drift test")
+    min_steady_blocks: int = Field(4, ge=3, le=100, description="shortest steady window, in blocks")
+    drift_t: float = Field(
+        2.0, gt=0.0, le=10.0, description="a channel drifts when |slope of its block means| > drift_t x its standard error"
+    )
+    render: bool = Field(True, description="write render.png (pyvista, off-screen)")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "TestbedConfig":
+        if self.normal_load_N is not None and self.effective_mass_kg is not None:
+            raise ValueError("give testbed.normal_load_N or testbed.effective_mass_kg, not both")
+        if self.min_steady_blocks > self.n_blocks:
+            raise ValueError("testbed.min_steady_blocks must not exceed testbed.n_blocks")
+        if self.settle_min_s > self.settle_max_s:
+            raise ValueError("testbed.settle_min_s must not exceed testbed.settle_max_s")
+        return self
+
+    def load_N(self, g: float) -> float:
+        """The vertical load W the slide carries (N)."""
+        if self.effective_mass_kg is not None:
+            return self.effective_mass_kg * g
+        return self.normal_load_N if self.normal_load_N is not None else DEFAULT_TESTBED_LOAD_N
+
+    def mass_kg(self, g: float) -> float:
+        """The slide's mass: the inertia of the vertical degree of freedom."""
+        return self.effective_mass_kg if self.effective_mass_kg is not None else self.load_N(g) / g
+
+    def footprint_half_extents_m(self, outer_radius_m: float, width_m: float) -> tuple[float, float]:
+        """Half extents (x, y) of the yawed wheel's bounding box."""
+        b = math.radians(self.slip_angle_deg)
+        ex = outer_radius_m * abs(math.cos(b)) + 0.5 * width_m * abs(math.sin(b))
+        ey = outer_radius_m * abs(math.sin(b)) + 0.5 * width_m * abs(math.cos(b))
+        return ex, ey
+
+    @property
+    def drive_s(self) -> float:
+        """Driving time: the travel at the carriage speed."""
+        return self.travel_m / self.carriage_speed_ms
+
+
+def check_testbed_fits(study: "Study") -> None:
+    """Refuse a testbed whose travel (plus wall margins) does not fit along the bed, or whose
+    yawed wheel does not fit across it; the message names the fields. A user STL is checked
+    later, when its size is known (regomech.testbed.plan_testbed)."""
+    tb = study.testbed
+    if tb.stl_file is not None:
+        return
+    rmax = max(g.max_radius_m() for g in study.layer_grains())
+    margin = tb.wall_margin_diameters * 2.0 * rmax
+    ex, ey = tb.footprint_half_extents_m(tb.geometry.outer_radius_m, tb.geometry.width_m)
+    need_len = 2.0 * (ex + margin) + tb.travel_m
+    if need_len > study.bed.length_m * (1.0 + 1e-12):
+        raise ValueError(
+            f"testbed.travel_m = {tb.travel_m:.4g} m does not fit in bed.length_m = {study.bed.length_m:.4g} m: "
+            f"start and end clearances (yawed wheel half-length {ex:.4g} m + testbed.wall_margin_diameters = "
+            f"{tb.wall_margin_diameters:g} grain diameters = {margin:.4g} m, at each end) need "
+            f"bed.length_m >= {need_len:.4g} m, or testbed.travel_m <= {study.bed.length_m - 2.0 * (ex + margin):.4g} m"
+        )
+    need_w = 2.0 * (ey + margin)
+    if need_w > study.bed.width_m * (1.0 + 1e-12):
+        raise ValueError(
+            f"bed.width_m = {study.bed.width_m:.4g} m is too narrow for the testbed wheel at "
+            f"testbed.slip_angle_deg = {tb.slip_angle_deg:g} (half-width {ey:.4g} m + margin {margin:.4g} m "
+            f"each side): it must be >= {need_w:.4g} m"
+        )
 
 
 # ---------------------------------------------------------------- triaxial
@@ -542,11 +712,15 @@ class Study(_Model):
     contact: Contact = Contact()
     bed: Bed = Bed()
     timestep: Timestep = Timestep()
+    overlap: OverlapLimits = OverlapLimits()
     output: Output = Output()
-    steps: tuple[Literal["fill", "wheel", "triaxial", "time_scaling"], ...] = ("fill",)
+    steps: tuple[str, ...] = Field(
+        ("fill",), description="experiments to run, in pipeline order (regomech.experiments: the registry)"
+    )
     wheel: WheelConfig = WheelConfig()
     triaxial: TriaxialConfig = TriaxialConfig()
     time_scaling: TimeScalingConfig = TimeScalingConfig()
+    testbed: TestbedConfig = TestbedConfig()
     sweep: dict[str, Any] | None = None  # validated by regomech.sweep
 
     @field_validator("gravity")
@@ -562,21 +736,29 @@ class Study(_Model):
 
     @model_validator(mode="after")
     def _timestep_stable(self) -> "Study":
-        if self.timestep.mode == "explicit":
-            limit = MAX_RAYLEIGH_FRACTION * self.rayleigh_time_s()
-            if self.timestep.dt_s is not None and self.timestep.dt_s > limit:
-                raise ValueError(
-                    f"timestep.dt_s = {self.timestep.dt_s:.4g} s is above the stable limit "
-                    f"{limit:.4g} s ({MAX_RAYLEIGH_FRACTION} x the Rayleigh time of the smallest grain); "
-                    f"allowed range (0, {limit:.4g}] s"
-                )
         for layer, contact in zip(self.bed.layers, self.layer_contacts()):
             check_cohesion(contact, f"bed.layers[{layer.name}].contact.cohesion_energy_density_Jm3")
+        from regomech import experiments
+
+        order = experiments.names()
+        unknown = [s for s in self.steps if s not in order]
+        if unknown:
+            raise ValueError(f"steps: unknown experiment(s) {unknown}; registered: {', '.join(order)}")
         if "fill" not in self.steps:
             raise ValueError("steps must include 'fill' (every other step uses the filled bed)")
-        order = ["fill", "wheel", "triaxial", "time_scaling"]
         if list(self.steps) != sorted(set(self.steps), key=order.index):
             raise ValueError("steps must be unique and in the order " + ", ".join(order))
+        from regomech.numerics import check_numerics
+
+        problems = check_numerics(self)
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
+    @model_validator(mode="after")
+    def _testbed_fits(self) -> "Study":
+        if "testbed" in self.steps:
+            check_testbed_fits(self)
         return self
 
     # ----- derived quantities
@@ -607,11 +789,13 @@ class Study(_Model):
             for g in self.layer_grains()
         )
 
-    def dt_s(self) -> float:
-        if self.timestep.mode == "explicit":
-            assert self.timestep.dt_s is not None
-            return self.timestep.dt_s
-        return self.timestep.rayleigh_fraction * self.rayleigh_time_s()
+    def dt_s(self, experiment: str | None = None) -> float:
+        """The time step of ``experiment`` (regomech.numerics.decide_timestep); without one, the
+        smallest step of any experiment of this study (a safe common step)."""
+        from regomech.numerics import decide_timestep, study_experiments
+
+        names = [experiment] if experiment is not None else study_experiments(self)
+        return min(decide_timestep(self, n).dt_s for n in names)
 
     def canonical_json(self) -> str:
         return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
@@ -620,10 +804,6 @@ class Study(_Model):
         return hashlib.sha256(self.canonical_json().encode()).hexdigest()[:16]
 
 
-def rayleigh_time_s(radius_m: float, density_kgm3: float, youngs_Pa: float, poisson: float) -> float:
-    """Rayleigh-wave time of a sphere: pi r sqrt(rho/G) / (0.1631 nu + 0.8766)."""
-    shear = youngs_Pa / (2.0 * (1.0 + poisson))
-    return math.pi * radius_m * math.sqrt(density_kgm3 / shear) / (0.1631 * poisson + 0.8766)
 
 
 # ---------------------------------------------------------------- loading

@@ -93,6 +93,7 @@ def neighbor_skin_m(study: Study) -> float:
 
 
 def common_context(study: Study, ranks: int, deck_title: str) -> dict[str, Any]:
+    """The shared deck context; ``deck_title`` is the experiment, whose stress sets the step."""
     if study.grains.shape.kind == "multisphere" and ranks > 1:
         raise ConfigError(
             f"grains.shape: multisphere clumps run on 1 MPI rank only in LIGGGHTS-PUBLIC "
@@ -109,7 +110,7 @@ def common_context(study: Study, ranks: int, deck_title: str) -> dict[str, Any]:
         "gran_model": gran_model_words(mat),
         "wall_model": split_model_settings(gran_model_words(mat))[0],
         "wall_settings": split_model_settings(gran_model_words(mat))[1],
-        "dt_s": study.dt_s(),
+        "dt_s": study.dt_s(deck_title),
         "skin_m": neighbor_skin_m(study),
         "gravity_ms2": study.gravity_ms2,
         "box": box,

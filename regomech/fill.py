@@ -25,6 +25,7 @@ from regomech.decks import bed_box, common_context
 from regomech.engine import Engine, ProgressCallback, RunResult
 from regomech.errors import ConfigError, EngineError
 from regomech.io.dump import read_dump
+from regomech.numerics import record_and_check_overlap
 from regomech.materials import grain_mass_kg, material_tables, seed_primes
 from regomech.render import RenderedDeck, render_template
 from regomech.util import write_json_atomic
@@ -107,7 +108,7 @@ def plan_fill(study: Study, ranks: int = 1, pour_friction: dict[str, float] | No
             )
     seeds = seed_primes(bed.seed, 3 + 22 * len(thick))
     layers = []
-    dt = study.dt_s()
+    dt = study.dt_s("fill")
     g_acc = study.gravity_ms2
     expected = 0.0
     ke_scale = 0.0
@@ -322,7 +323,7 @@ def analyse_bed(study: Study, plan: FillPlan, run_dir: Path, result: RunResult |
             "method": "grid sampling: fraction of points inside grains, away from walls by 3 grain diameters",
         },
         "layers": layers_out,
-        "dt_s": study.dt_s(),
+        "dt_s": study.dt_s("fill"),
         "rayleigh_time_s": study.rayleigh_time_s(),
         "restart": RESTART_NAME,
         "dump": DUMP_NAME,
@@ -333,6 +334,8 @@ def analyse_bed(study: Study, plan: FillPlan, run_dir: Path, result: RunResult |
         report["deck_sha256"] = result.deck_sha256
     if report["lost_grains"] != 0:
         warnings.warn(f"fill in {run_dir}: {report['lost_grains']} grains were lost", stacklevel=2)
+    report["overlap"] = record_and_check_overlap(study, "fill", soil, run_dir, None)
+    report["timestep"] = "timestep.json"
     return report
 
 

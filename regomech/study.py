@@ -8,9 +8,11 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from regomech import experiments
 from regomech.config import Study
 from regomech.engine import Engine, ProgressCallback
 from regomech.errors import EngineError
+from regomech.numerics import warn_overlaps
 from regomech.fill import fill_key, load_bed, plan_fill, run_fill, write_fill_inputs
 from regomech.util import write_json_atomic
 
@@ -19,14 +21,13 @@ ProgressFactory = Callable[[str], ProgressCallback | None]
 
 def render_study(study: Study, out_dir: Path, ranks: int | None = None) -> list[Path]:
     """Write every step's deck (and the files it reads) without running anything."""
+    warn_overlaps(study)
     ranks = ranks or study.engine.ranks
     written = [write_fill_inputs(plan_fill(study, ranks), study, Path(out_dir) / "fill")]
-    from regomech import steps as step_registry
-
     for name in study.steps:
         if name == "fill":
             continue
-        written.extend(step_registry.render_step(name, study, Path(out_dir), ranks, Path(out_dir) / "fill"))
+        written.extend(experiments.get(name).render(study, Path(out_dir), ranks, Path(out_dir) / "fill"))
     return written
 
 
@@ -86,6 +87,7 @@ def run_study(
     (each finished step leaves ``<step>/step_done.json``), so a killed run continues.
     """
     out_dir = Path(out_dir)
+    warn_overlaps(study)
     out_dir.mkdir(parents=True, exist_ok=True)
 
     def progress(name: str) -> ProgressCallback | None:
@@ -105,8 +107,6 @@ def run_study(
         if bed.get("fill_key") != fill_key(study):
             raise EngineError(f"bed in {bed_dir} was filled with other inputs than this study's (fill key differs)")
         results = {"fill": bed}
-    from regomech import steps as step_registry
-
     for name in study.steps:
         if name == "fill":
             continue
@@ -115,7 +115,7 @@ def run_study(
             results[name] = earlier
             continue
         with _outputs_expected(out_dir / name):
-            results[name] = step_registry.run_step(name, study, out_dir, engine, progress(name), Path(bed_dir))
+            results[name] = experiments.get(name).run(study, out_dir, engine, progress(name), Path(bed_dir))
         _mark_done(out_dir, name, study, results[name])
     return results
 

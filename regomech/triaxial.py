@@ -57,8 +57,10 @@ from regomech.engine import Engine, ProgressCallback
 from regomech.errors import ConfigError, EngineError, ParseError
 from regomech.fill import _grain_count, _templates_for_layer
 from regomech.io.avetime import read_fix_print
+from regomech.io.dump import read_dump
 from regomech.materials import MaterialTables, material_tables, processor_grid, seed_primes
 from regomech.meshes import write_rectangle_stl
+from regomech.numerics import record_and_check_overlap
 from regomech.mohr_coulomb import (
     extract_states,
     fit_states,
@@ -194,7 +196,7 @@ def check_servo(study: Study) -> dict[str, float]:
     """Refuse wall speeds the engine's neighbour lists cannot follow: every wall must move less
     than half the skin per step (vel < skin / (2 dt)). Returns dt, skin and the limit."""
     cs = cell_study(study)
-    dt = cs.dt_s()
+    dt = cs.dt_s("triaxial")
     skin = neighbor_skin_m(cs)
     limit = skin / (2.0 * dt)
     tri = study.triaxial
@@ -596,6 +598,10 @@ def _run_cell(
     hist.assign(time_s=hist["step"] * plan.dt_s).to_csv(run_dir / "history.csv", index=False, float_format="%.15g")
     curve = shear_curve(hist, plan, study, solid_volume)
     rep = _cell_report(plan, study, hist, curve, screen, solid_volume, result.wall_s, run_dir)
+    final = read_dump(run_dir / DUMP_FILE)
+    rep["overlap"] = record_and_check_overlap(
+        cell_study(study), "triaxial", final[final["step"] == final["step"].max()], run_dir, max_types=1
+    )
     write_json_atomic(run_dir / "cell.json", rep)
     return curve, rep
 

@@ -40,11 +40,11 @@ from regomech.errors import ConfigError, EngineError
 from regomech.fill import RESTART_NAME, load_bed
 from regomech.io import read_dump, read_fix_print
 from regomech.io.bindump import COLUMNS_SUFFIX
-from regomech.meshes import build_wheel_stl, check_mesh, load_user_stl
+from regomech.meshes import build_wheel_stl, check_mesh, load_user_stl, mesh_cache_dir
+from regomech.numerics import record_and_check_overlap
 from regomech.render import RenderedDeck, render_template
 from regomech.util import write_json_atomic, write_text_atomic
 
-MESH_DIR = Path(__file__).resolve().parent.parent / "meshes"
 TIMESERIES_RAW = "wheel_raw.txt"
 TIMESERIES_COLUMNS = ["step", "Fx", "Fy", "Fz", "Tx", "Ty", "Tz", "cx", "cz", "px", "w_arm", "w_spin", "r_arm"]
 DUMP_NAME = "wheel_final.dump"
@@ -69,14 +69,14 @@ class WheelPlan:
     dt_s: float
 
 
-def wheel_mesh(study: Study, mesh_dir: Path = MESH_DIR) -> tuple[Path, float, float]:
+def wheel_mesh(study: Study, mesh_dir: Path | None = None) -> tuple[Path, float, float]:
     """The wheel STL (generated and cached, or the user's), its outer radius and width."""
     wc = study.wheel
     grain_r = min(g.min_radius_m() for g in study.layer_grains())
     if wc.stl_file is not None:
         path = load_user_stl(Path(wc.stl_file), grain_r)
     else:
-        path = build_wheel_stl(wc.geometry, Path(os.environ.get("REGOMECH_MESH_DIR", mesh_dir)))
+        path = build_wheel_stl(wc.geometry, mesh_dir or mesh_cache_dir())
     report = check_mesh(path, grain_r)
     lo, hi = np.asarray(report.bbox_min), np.asarray(report.bbox_max)
     outer = 0.5 * max(hi[0] - lo[0], hi[2] - lo[2])
@@ -84,7 +84,7 @@ def wheel_mesh(study: Study, mesh_dir: Path = MESH_DIR) -> tuple[Path, float, fl
     return path, float(outer), width
 
 
-def plan_wheel(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path = MESH_DIR) -> WheelPlan:
+def plan_wheel(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path | None = None) -> WheelPlan:
     """Place the wheel just above the bed and render the dig deck; check the box fits it."""
     wc = study.wheel
     stl, outer, width = wheel_mesh(study, mesh_dir)
@@ -113,7 +113,7 @@ def plan_wheel(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path = M
         )
     if wc.stl_file is None and rmax > 0.5 * wc.geometry.grouser_height_m * 10:
         pass  # coarse grains relative to grousers are allowed; the mesh check warns on resolution
-    dt = study.dt_s()
+    dt = study.dt_s("wheel")
     print_every = max(1, int(round(wc.output_every_s / dt)))
     settle_steps = int(round(wc.settle_s / dt))
     dig_steps = max(1, int(round(wc.dig_s / dt)))
@@ -434,6 +434,11 @@ def analyse(
     summary = summarise(ts, study, plan, width_m, wall_s)
     summary["n_grains"] = int(bed["n_grains"])
     summary["lost_grains"] = lost
+    final = read_dump(run_dir / DUMP_NAME)
+    final = final[final["step"] == final["step"].max()]
+    summary["overlap"] = record_and_check_overlap(
+        study, "wheel", final, run_dir, max_types=len(study.bed.layers) or 1
+    )
     if bed_dir is not None:
         summary["wall_influence"] = wall_influence(bed_dir, run_dir, study)
     tmp = run_dir / ".timeseries.csv.tmp"

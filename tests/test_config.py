@@ -151,7 +151,8 @@ def test_cohesion_too_strong_for_the_stiffness_is_refused() -> None:
     """5e5 J/m3 on 5 MPa grains did not settle in a fill; 4e5 (the loop's upper bound) runs."""
     with pytest.raises(ConfigError, match=r"contact\.cohesion_energy_density_Jm3 = 5e\+05 J/m3 .*allowed range \[0, 4\.5"):
         study_from_dict({"contact": {"cohesion_energy_density_Jm3": 5e5}})
-    study_from_dict({"contact": {"cohesion_energy_density_Jm3": 4e5}})
+    # (the contacts of so cohesive soft grains overlap by about 24 %: accepted explicitly here)
+    study_from_dict({"contact": {"cohesion_energy_density_Jm3": 4e5}, "overlap": {"max_ratio": 0.4}})
     study_from_dict({"contact": {"cohesion_energy_density_Jm3": 5e5, "youngs_modulus_Pa": 5e7}})
     layered = {"bed": {"length_m": 0.3, "width_m": 0.1, "fill_height_m": 0.04, "layers": [
         {"name": "crust", "thickness_m": 0.02, "contact": {"cohesion_energy_density_Jm3": 9e5}},

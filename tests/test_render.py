@@ -16,7 +16,7 @@ from conftest import STUDIES
 def test_fill_deck_has_full_precision_numbers() -> None:
     study = load_study(STUDIES / "quickstart.toml")
     deck = plan_fill(study).deck
-    assert f"timestep   {study.dt_s()!r}" in deck.text
+    assert f"timestep   {study.dt_s('fill')!r}" in deck.text
     assert "insert/pack" in deck.text and "write_restart bed.restart" in deck.text
     assert len(deck.sha256) == 64
 

@@ -44,6 +44,8 @@ BASE: dict[str, Any] = {
         "wall_friction": 0.5, "rolling_model": "epsd2", "rolling_friction": 0.1,
     },
     "bed": {"seed": 2024},
+    # soft 5 MPa grains at 20 kPa: about 13 % mean overlap (regomech.numerics), accepted explicitly
+    "overlap": {"max_ratio": 0.15},
     "triaxial": {
         "confining_pressures_Pa": list(SIGMA3),
         "sample_width_m": 0.075,
@@ -85,7 +87,8 @@ def high_friction_run(engine: Engine, tmp_path_factory: pytest.TempPathFactory) 
 
 @pytest.fixture(scope="module")
 def cohesive_run(engine: Engine, tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
-    study = make_study(contact={"cohesion_energy_density_Jm3": COHESION_JM3})
+    # SJKR pulls contacts in: about 28 % mean overlap at 20 kPa (regomech.numerics), accepted explicitly
+    study = make_study(contact={"cohesion_energy_density_Jm3": COHESION_JM3}, overlap={"max_ratio": 0.35})
     return _run(study, engine, tmp_path_factory.mktemp("triax_coh"))
 
 
@@ -197,11 +200,13 @@ class _NoRunEngine(Engine):
 
 
 def test_bad_servo_speed_refused_before_anything_runs(tmp_path: Path) -> None:
-    # explicit dt at 0.24 Rayleigh times (below the 0.25 cap): skin/(2 dt) is about 7.6 m/s here
+    # explicit dt at 0.24 Rayleigh times (below the 0.25 cap): skin/(2 dt) is about 7.6 m/s here.
+    # Confining pressures this low (and a shallow bed) keep the Hertz collision cap above it.
     dt = 0.24 * make_study().rayleigh_time_s()
     study = make_study(
-        triaxial={"servo": {"kp": 1.0, "ki": 200.0, "vel_max_ms": 10.0}},
+        triaxial={"servo": {"kp": 1.0, "ki": 200.0, "vel_max_ms": 10.0}, "confining_pressures_Pa": [50.0, 100.0]},
         timestep={"mode": "explicit", "dt_s": dt},
+        bed={"fill_height_m": 0.04},
     )
     with pytest.raises(ConfigError, match=r"triaxial\.servo\.vel_max_ms"):
         triaxial.run(study, tmp_path, _NoRunEngine(), None, tmp_path / "fill")
@@ -213,13 +218,14 @@ def test_bad_servo_speed_refused_before_anything_runs(tmp_path: Path) -> None:
 
 
 def test_platen_speed_above_skin_limit_refused(tmp_path: Path) -> None:
-    study = make_study(triaxial={"axial_strain_rate_per_s": 100.0, "sample_width_m": 0.3})
+    study = make_study(triaxial={"axial_strain_rate_per_s": 100.0, "sample_width_m": 0.6})
     with pytest.raises(ConfigError, match=r"triaxial\.axial_strain_rate_per_s"):
         triaxial.render(study, tmp_path, 1, tmp_path / "fill")
 
 
 def test_render_writes_decks_and_walls_without_running(tmp_path: Path) -> None:
-    study = make_study(contact={"cohesion_energy_density_Jm3": COHESION_JM3})
+    # SJKR pulls contacts in: about 28 % mean overlap at 20 kPa (regomech.numerics), accepted explicitly
+    study = make_study(contact={"cohesion_energy_density_Jm3": COHESION_JM3}, overlap={"max_ratio": 0.35})
     paths = triaxial.render(study, tmp_path, 2, tmp_path / "fill")
     cell = tmp_path / "triaxial"
     assert sorted(p.name for p in cell.iterdir() if p.is_dir()) == ["s1_5000", "s2_20000"]

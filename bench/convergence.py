@@ -1,0 +1,159 @@
+"""Is each experiment's automatic time step converged? Quantities of interest against the step.
+
+The automatic step (regomech.numerics: the smaller of 0.15 Rayleigh times and 0.05 Hertz
+collision times at the experiment's peak overlap) is run at factors x {1.4, 1, 0.5, 0.25} (the
+1.4x probe is above the default, to show the margin; explicit steps are set on a validated study
+with ``model_copy``, so probes above the caps still run). Differences are against the smallest step.
+
+- triaxial: the soft-grain rig of issue #11 (3-4 mm spheres, E = 5 MPa, Hertz-Mindlin, friction
+  0.5, no rolling resistance, 720 grains), sigma3 = 10, 20 and 40 kPa: q at 5 % axial strain,
+  peak q (to 6 %), void ratio after consolidation;
+- wheel: the quickstart wheel (10 cm, 1.5 kg on the 947 mm arm, 3 rad/s) on one common bed:
+  mean dig torque, final sinkage;
+- fill: the quickstart bed: bulk density.
+
+"converged" means within 2 % of the smallest step (the issue's band); a factor whose run and
+every smaller one pass is safe. Run: ``.venv/bin/python bench/convergence.py [--quick]``
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402
+
+import pandas as pd  # noqa: E402
+
+from regomech import triaxial, wheel as wheel_step  # noqa: E402
+from regomech.config import Study, Timestep  # noqa: E402
+from regomech.errors import EngineError  # noqa: E402
+
+BAND = 0.02
+FACTORS = {"quick": [1.4, 1.0, 0.5], "default": [1.4, 1.0, 0.5, 0.25]}
+
+RIG: dict[str, Any] = {
+    "name": "rig_soft",
+    "steps": ["fill", "triaxial"],
+    "grains": {"density_kgm3": 2600.0,
+               "size": {"kind": "discrete", "radii_m": [0.003, 0.0035, 0.004], "mass_fractions": [0.3, 0.4, 0.3]}},
+    "contact": {"youngs_modulus_Pa": 5e6, "friction": 0.5, "rolling_model": "off", "rolling_friction": 0.0},
+    "overlap": {"max_ratio": 0.25},
+    "triaxial": {"confining_pressures_Pa": [10000.0, 20000.0, 40000.0], "sample_width_m": 0.07,
+                 "consolidation_friction": None, "axial_strain_rate_per_s": 0.5, "max_axial_strain": 0.06,
+                 "consolidation_s": 0.3},
+}
+
+
+def at_step(study: Study, dt: float) -> Study:
+    """The study with an explicit step, not re-validated (so probes above the caps run)."""
+    return study.model_copy(update={"timestep": Timestep(mode="explicit", dt_s=dt)})
+
+
+def rel(a: float, b: float) -> float:
+    return (a - b) / b if b else float("nan")
+
+
+def triaxial_rows(factors: list[float], pressures: list[float]) -> list[dict[str, Any]]:
+    base = C.study({**RIG, "triaxial": {**RIG["triaxial"], "confining_pressures_Pa": pressures}})
+    auto = base.dt_s("triaxial")
+    rows = []
+    for f in factors:
+        st = at_step(base, f * auto)
+        out = C.OUT / "convergence" / f"triaxial_{f:g}"
+        err = None
+        try:
+            triaxial.run(st, out, C.make_engine(1, rusage=False), None, out / "fill")
+        except EngineError as e:  # a coarse step may fail a check: keep what was measured
+            err = str(e).splitlines()[0]
+        curves = out / "triaxial" / "curves.csv"
+        if not curves.is_file():
+            rows.append({"factor": f, "dt_s": f * auto, "error": err})
+            continue
+        c = pd.read_csv(curves)
+        for s3, g in c.groupby("sigma3_Pa"):
+            i5 = (g["axial_strain"] - 0.05).abs().idxmin()
+            rows.append({"experiment": "triaxial", "factor": f, "dt_s": f * auto, "sigma3_Pa": float(s3),
+                         "q5_Pa": float(g.loc[i5, "deviator_stress_Pa"]), "qpeak_Pa": float(g["deviator_stress_Pa"].max()),
+                         "void_ratio_consolidated": float(g["void_ratio"].iloc[0]), "error": err})
+    return rows
+
+
+def wheel_rows(factors: list[float], mode: str) -> list[dict[str, Any]]:
+    d = C.read_study_dict(C.STUDIES / "quickstart.toml")
+    d["engine"] = {"ranks": 1}
+    d["steps"] = ["fill", "wheel"]
+    d["wheel"] = {**d["wheel"], "settle_s": 0.3, "dig_s": 0.3 if mode == "quick" else 0.5, "render": False}
+    base = C.study(d)
+    bed_dir = C.ensure_bed(base, ranks=1, engine=C.make_engine(1, rusage=False))
+    auto = base.dt_s("wheel")
+    rows = []
+    for f in factors:
+        st = at_step(base, f * auto)
+        out = C.OUT / "convergence" / f"wheel_{f:g}"
+        err = None
+        try:
+            s = wheel_step.run(st, out, C.make_engine(1, rusage=False), None, bed_dir)
+        except EngineError as e:
+            err, s = str(e).splitlines()[0], {}
+        rows.append({"experiment": "wheel", "factor": f, "dt_s": f * auto,
+                     "torque_Nm": s.get("steady_torque_mean_Nm"), "final_sinkage_m": s.get("final_sinkage_m"),
+                     "mean_overlap": (s.get("overlap") or {}).get("mean_overlap_ratio"), "error": err})
+    return rows
+
+
+def mark(rows: list[dict[str, Any]], keys: list[str], group: str | None) -> None:
+    """Relative difference of each quantity against the smallest step of its group."""
+    groups: dict[Any, list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(r.get(group) if group else None, []).append(r)
+    for rs in groups.values():
+        ref = min((r for r in rs if all(r.get(k) is not None for k in keys)), key=lambda r: r["factor"], default=None)
+        if ref is None:
+            continue
+        for r in rs:
+            ok = r.get("error") is None
+            for k in keys:
+                if r.get(k) is None:
+                    ok = False
+                    continue
+                r[f"{k}_vs_smallest"] = rel(r[k], ref[k])
+                ok = ok and abs(r[f"{k}_vs_smallest"]) <= BAND
+            r["converged"] = ok
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = C.mode_from_argv(argv, __doc__.splitlines()[0])
+    args = p.parse_args(argv)
+    mode = "quick" if args.quick else "default"
+    factors = FACTORS[mode]
+    mach = C.machine()
+    print(f"convergence ({mode}) on {C.machine_line(mach)}; factors of the automatic step {factors}", flush=True)
+    pressures = [10000.0, 40000.0] if mode == "quick" else [10000.0, 20000.0, 40000.0]
+    tri = triaxial_rows(factors, pressures)
+    mark(tri, ["q5_Pa", "qpeak_Pa", "void_ratio_consolidated"], "sigma3_Pa")
+    print(C.table(tri, [("sigma3_Pa", "sigma3 (Pa)", ".0f"), ("factor", "x auto", ""), ("dt_s", "dt (s)", ".3g"),
+                        ("q5_Pa", "q at 5 % (Pa)", ".0f"), ("q5_Pa_vs_smallest", "vs smallest", "+.3f"),
+                        ("qpeak_Pa", "peak q (Pa)", ".0f"), ("qpeak_Pa_vs_smallest", "vs smallest", "+.3f"),
+                        ("void_ratio_consolidated", "e after consolidation", ".4f"),
+                        ("void_ratio_consolidated_vs_smallest", "vs smallest", "+.4f"), ("converged", "within 2 %", "")]))
+    wh = wheel_rows(factors, mode)
+    mark(wh, ["torque_Nm", "final_sinkage_m"], None)
+    print(C.table(wh, [("factor", "x auto", ""), ("dt_s", "dt (s)", ".3g"), ("torque_Nm", "dig torque (N m)", ".4f"),
+                       ("torque_Nm_vs_smallest", "vs smallest", "+.3f"), ("final_sinkage_m", "final sinkage (m)", ".4f"),
+                       ("final_sinkage_m_vs_smallest", "vs smallest", "+.3f"), ("mean_overlap", "mean overlap / r", ".4f"),
+                       ("converged", "within 2 %", "")]))
+    verdict = {}
+    for name, rows in (("triaxial", tri), ("wheel", wh)):
+        bad = sorted({r["factor"] for r in rows if not r.get("converged")})
+        verdict[name] = {"not_converged_factors": bad, "auto_converged": 1.0 not in bad and 0.5 not in bad}
+        print(f"{name}: automatic step {'converged' if verdict[name]['auto_converged'] else 'NOT converged'} "
+              f"within {BAND:.0%} (factors outside the band: {bad or 'none'})")
+    C.write_results("convergence", {"mode": mode, "machine": mach, "band": BAND, "factors": factors,
+                                    "triaxial": tri, "wheel": wh, "verdict": verdict, "loadavg_at_end": C.loadavg()}, mode)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
