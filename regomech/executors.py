@@ -46,8 +46,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, TextIO
 
+from regomech import experiments
 from regomech.config import Study, study_from_dict
-from regomech.engine import Engine, failure_excerpt
+from regomech.engine import ENV_ENGINE_DIR, Engine, failure_excerpt
 from regomech.errors import ConfigError, EngineError, ExecutorError, RegomechError
 from regomech.fill import RESTART_NAME, fill_key, run_fill
 from regomech.sweep import Case, SweepPlan
@@ -59,12 +60,8 @@ BED_STATE_JSON = "state.json"
 SUMMARIES_JSON = "summaries.json"
 RUNNER_LOG = "runner.log"
 LOCK_NAME = ".lock"
-#: Where each step leaves its summary, relative to the run directory.
-STEP_OUTPUTS: dict[str, str] = {
-    "fill": "fill/bed.json",
-    "wheel": "wheel/summary.json",
-    "triaxial": "triaxial/strength.json",
-}
+#: Where each step leaves its summary, relative to the run directory (from the experiment registry).
+STEP_OUTPUTS = experiments.SUMMARY_FILES
 STATES = ("pending", "running", "done", "failed")
 #: Process names (``/proc/PID/comm``) of engine processes a killed runner may leave behind.
 ENGINE_PROCESS_NAMES = frozenset(
@@ -260,13 +257,27 @@ def _alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")
 
 
-def stop_stale_engines(directory: Path, extra_names: Sequence[str] = (), timeout_s: float = 10.0) -> list[int]:
-    """Stop engine processes still working in ``directory`` (their cwd inside it).
+def _engine_dir_of(entry: Path) -> Path | None:
+    """The run directory an engine process was started for (its ``REGOMECH_ENGINE_DIR``)."""
+    try:
+        environ = (entry / "environ").read_bytes()
+    except OSError:
+        return None
+    key = ENV_ENGINE_DIR.encode() + b"="
+    for item in environ.split(b"\0"):
+        if item.startswith(key):
+            return Path(os.fsdecode(item[len(key):]))
+    return None
 
-    The engine runs LIGGGHTS in its own session, so a runner killed with SIGKILL leaves it
-    behind, still writing into the run directory. Before such a directory is run again its
-    leftover engine processes (this user's, named like LIGGGHTS/MPI launchers) are sent
-    SIGTERM, then SIGKILL. Linux only (``/proc``); elsewhere nothing is done.
+
+def engine_processes_in(directory: Path, extra_names: Sequence[str] = ()) -> list[int]:
+    """This user's engine processes working in ``directory`` (Linux ``/proc``; else none).
+
+    A process counts when its environment marks it as started for a run directory inside
+    ``directory`` (every process :meth:`Engine.run` starts, and all they start, ``setsid``
+    or not, carry ``REGOMECH_ENGINE_DIR``), or when it is named like LIGGGHTS or an MPI
+    launcher and its working directory is inside ``directory``. This process and its
+    ancestors are never included.
     """
     proc = Path("/proc")
     if not proc.is_dir():  # pragma: no cover
@@ -276,18 +287,37 @@ def stop_stale_engines(directory: Path, extra_names: Sequence[str] = (), timeout
     skip = _ancestors()
     uid = os.getuid()
     found: list[int] = []
+
+    def inside(path: Path | None) -> bool:
+        return path is not None and (path == directory or directory in path.parents)
+
     for entry in proc.iterdir():
         if not entry.name.isdigit() or int(entry.name) in skip:
             continue
         try:
-            if entry.stat().st_uid != uid:
+            if entry.stat().st_uid != uid or not _alive(int(entry.name)):
+                continue
+            if inside(_engine_dir_of(entry)):
+                found.append(int(entry.name))
                 continue
             comm = (entry / "comm").read_text().strip()
             cwd = Path(os.readlink(entry / "cwd"))
         except OSError:
             continue
-        if comm in names and (cwd == directory or directory in cwd.parents):
+        if comm in names and inside(cwd):
             found.append(int(entry.name))
+    return found
+
+
+def stop_stale_engines(directory: Path, extra_names: Sequence[str] = (), timeout_s: float = 10.0) -> list[int]:
+    """Stop engine processes still working in ``directory``; return their pids.
+
+    Engines run under a supervisor that stops them when their runner dies, but engines of an
+    older runner, or of one whose supervisor was killed too, may be left behind, still writing
+    into the run directory. Before such a directory is run again the processes
+    :func:`engine_processes_in` finds are sent SIGTERM, then SIGKILL. Linux only.
+    """
+    found = engine_processes_in(directory, extra_names)
     for sig in (signal.SIGTERM, signal.SIGKILL):
         for pid in found:
             try:

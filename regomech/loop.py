@@ -69,6 +69,7 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import minimize, minimize_scalar
 
+from regomech import experiments
 from regomech.config import Study, read_study_dict, study_from_dict
 from regomech.effects import CATALOGUE, Effect, effects_for, get_effect
 from regomech.errors import ConfigError, EngineError, RegomechError
@@ -346,13 +347,12 @@ class Evaluator:
         if rec.get("state") != "done":
             reason = rec.get("reason") or f"case state {rec.get('state')}"
             return RunOutput(cid, {}, {}, "", False, reason=reason, run_dir=cdir)
+        exp = experiments.get(kind)
         try:
-            if kind == "wheel":
-                raw = pd.read_csv(cdir / "wheel" / "timeseries.csv")
-                summary = json.loads((cdir / "wheel" / "summary.json").read_text())
-            else:
-                raw = pd.read_csv(cdir / "triaxial" / "curves.csv")
-                summary = json.loads((cdir / "triaxial" / "strength.json").read_text())
+            if exp.table_file is None:
+                raise ValueError(f"experiment {kind!r} declares no table file")
+            raw = pd.read_csv(cdir / exp.table_file)
+            summary = exp.read_summary(cdir)
         except (OSError, ValueError) as err:
             return RunOutput(cid, {}, {}, "", False, reason=f"outputs of {cdir} unreadable: {err}", run_dir=cdir)
         bed: dict[str, Any] = {}

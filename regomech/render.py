@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,7 +21,17 @@ import jinja2
 
 from regomech.errors import RenderError
 
-TEMPLATE_DIR = Path(__file__).resolve().parent.parent / "liggghts_templates"
+def template_dir() -> Path:
+    """The deck templates: package data in an installed wheel (``regomech/liggghts_templates``),
+    the top-level ``liggghts_templates/`` in a source checkout or editable install."""
+    here = Path(__file__).resolve().parent
+    for candidate in (here / "liggghts_templates", here.parent / "liggghts_templates"):
+        if (candidate / "fill.in.j2").is_file():
+            return candidate
+    raise RenderError(f"deck templates not found beside {here} (a broken install?)")
+
+
+TEMPLATE_DIR = template_dir()
 
 _IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")
 _PATH = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+/*-]{0,250}$")  # '*': per-step dump file names
@@ -92,9 +102,11 @@ def _finalize(value: Any) -> Any:
     )
 
 
-def make_environment(template_dir: Path = TEMPLATE_DIR) -> jinja2.Environment:
+def make_environment(template_dir: Path = TEMPLATE_DIR, extra_dirs: Sequence[Path] = ()) -> jinja2.Environment:
+    """The strict environment; ``extra_dirs`` (searched first) hold a plugin experiment's own
+    templates, which may include the package's ``_*.j2`` pieces."""
     env = jinja2.Environment(
-        loader=jinja2.FileSystemLoader(str(template_dir)),
+        loader=jinja2.FileSystemLoader([str(d) for d in (*extra_dirs, template_dir)]),
         undefined=jinja2.StrictUndefined,
         finalize=_finalize,
         autoescape=False,
@@ -108,7 +120,7 @@ def make_environment(template_dir: Path = TEMPLATE_DIR) -> jinja2.Environment:
 
 @dataclass(frozen=True)
 class RenderedDeck:
-    """A deck's text and the files it needs next to it."""
+    """A rendered deck: its file name and text (the files it reads are written by its experiment)."""
 
     name: str
     text: str
@@ -126,9 +138,11 @@ class RenderedDeck:
         return target
 
 
-def render_template(template: str, context: Mapping[str, Any], deck_name: str | None = None) -> RenderedDeck:
+def render_template(
+    template: str, context: Mapping[str, Any], deck_name: str | None = None, extra_dirs: Sequence[Path] = ()
+) -> RenderedDeck:
     """Render one step template; any missing value or unsafe string raises RenderError."""
-    env = make_environment()
+    env = make_environment(TEMPLATE_DIR, extra_dirs)
     try:
         text = env.get_template(template).render(**context)
     except jinja2.UndefinedError as err:

@@ -21,6 +21,7 @@ from typing import Any
 
 import pandas as pd
 
+from regomech import experiments
 from regomech.errors import ExecutorError, ParseError
 from regomech.executors import (
     CASE_JSON,
@@ -36,7 +37,6 @@ from regomech.util import write_bytes_atomic, write_text_atomic
 
 RESULTS_PARQUET = "results.parquet"
 RESULTS_CSV = "results.csv"
-STEP_ORDER = ("fill", "wheel", "triaxial")
 #: Suffix of a step metric whose name is also a swept parameter (kept only if it differs).
 SUMMARY_SUFFIX = ".summary"
 RECORD_COLUMNS = ("run_s", "attempts", "started_at", "finished_at", "host", "reason", "fill_key")
@@ -82,7 +82,7 @@ def step_summaries(out_dir: Path, case_id: str, record: dict[str, Any] | None = 
     rec = record if record is not None else (read_record(cdir / CASE_JSON) or {})
     fallback = read_record(cdir / SUMMARIES_JSON) or {}
     out: dict[str, Any] = {}
-    for step in STEP_ORDER:
+    for step in experiments.names():
         if step == "fill":
             path = _fill_summary(out_dir, cdir, rec, fill_key or rec.get("fill_key") or "")
         else:
@@ -131,7 +131,7 @@ def load_study(path: str | Path) -> pd.DataFrame:
         ):
             del metric_names[name]
     columns = ["case_id", "index", "state", *params, *RECORD_COLUMNS]
-    ordered = sorted(metric_names, key=lambda n: (STEP_ORDER.index(n.split(".", 1)[0]), n))
+    ordered = sorted(metric_names, key=lambda n: (experiments.order_key(n.split(".", 1)[0]), n))
     df = pd.DataFrame(rows, columns=[*columns, *ordered])
     for name in params:  # a column mixing text and numbers (gravity = "mars" or 3.71) is kept as text
         kinds = _kinds(df[name])
@@ -170,6 +170,10 @@ def collect(path: str | Path) -> tuple[pd.DataFrame, Path, Path]:
     df.to_parquet(buf, index=False)
     parquet = write_bytes_atomic(out_dir / RESULTS_PARQUET, buf.getvalue())
     csv = write_text_atomic(out_dir / RESULTS_CSV, df.to_csv(index=False))
+    if any(c.startswith("testbed.") for c in df.columns):  # a testbed sweep: its slip curve too
+        from regomech.testbed import write_slip_curve
+
+        write_slip_curve(df, out_dir)
     return df, parquet, csv
 
 
