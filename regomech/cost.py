@@ -28,6 +28,9 @@ WHEEL_GRAIN_EQUIVALENT = 8000.0
 FIXED_MEMORY_MB = 47.0
 KB_PER_GRAIN = 1.44
 SOLID_FRACTION = 0.6
+#: A step estimated to need more than this many times ``[engine] walltime_s`` is refused: the
+#: estimate is rough (a fill may settle before ``settle_max_s``), a unit slip is not.
+WALLTIME_FACTOR = 10.0
 
 #: Default caps per run (one study, or one sweep case); see :func:`cost_caps`.
 DEFAULT_CAPS: dict[str, float] = {
@@ -212,10 +215,11 @@ def check_cost(estimate: CostEstimate, caps: Mapping[str, float] | None = None, 
                 f"max_steps {_fmt(caps['max_steps'])}"
             )
         wall = s.cpu_s / max(estimate.ranks, 1)
-        if not wall <= estimate.walltime_s:
+        if not wall <= WALLTIME_FACTOR * estimate.walltime_s:
             problems.append(
                 f"step {s.name}: ~{wall / 3600:.3g} h on {estimate.ranks} rank(s) ({_fmt(s.steps)} steps of "
-                f"~{_fmt(s.grains)} grains) > [engine] walltime_s = {estimate.walltime_s / 3600:.3g} h"
+                f"~{_fmt(s.grains)} grains), over {WALLTIME_FACTOR:g} x [engine] walltime_s = "
+                f"{estimate.walltime_s / 3600:.3g} h"
             )
     if not estimate.core_hours <= caps["max_core_hours"]:
         problems.append(f"~{estimate.core_hours:.3g} core-hours > max_core_hours {caps['max_core_hours']:g}")
