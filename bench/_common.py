@@ -445,7 +445,7 @@ def wheel_deck(base: Mapping[str, Any], bed_dir: Path, run_dir: Path, ranks: int
     from regomech.fill import load_bed
     from regomech.wheel import plan_wheel, write_wheel_inputs
 
-    dt = study(dict(base)).dt_s()
+    dt = study(dict(base)).dt_s("wheel")
     d = deep_merge(dict(base), {"wheel": {"settle_s": warm * dt, "dig_s": n * dt, "render": False}})
     st = study(deep_merge(d, over or {}))
     plan = plan_wheel(st, load_bed(bed_dir), ranks)

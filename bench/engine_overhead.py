@@ -206,7 +206,7 @@ def whitelist_cost(base: dict[str, Any], bed_dir: Path, run_root: Path, ranks: i
         "hertz_history_cdt": ("model hertz tangential history rolling_friction cdt", False),
     }
     skin = neighbor_skin_m(st)
-    dt = st.dt_s()
+    dt = st.dt_s("wheel")
 
     def deck_text(model: str, cohesion: bool) -> str:
         lines = ["atom_style granular", "atom_modify map array", "boundary f f f", "newton off",
@@ -449,7 +449,7 @@ def main(argv: list[str] | None = None) -> int:
     n = {"quick": 300, "default": 400, "full": 1000}[mode]
     warm = {"quick": 200, "default": 250, "full": 600}[mode]
     repeats = args.repeats or {"quick": 2, "default": 3, "full": 4}[mode]
-    print(f"bed: {bed_desc}; {n_grains} grains; dt {st.dt_s():.4g} s; {n} timed steps after {warm} warm-up; "
+    print(f"bed: {bed_desc}; {n_grains} grains; dt {st.dt_s('wheel'):.4g} s; {n} timed steps after {warm} warm-up; "
           f"{repeats} interleaved repeats; {args.ranks} rank(s)", flush=True)
     cases = cases_for(mode, base, args.only)
     root = C.OUT / "engine_overhead"
@@ -497,7 +497,7 @@ def main(argv: list[str] | None = None) -> int:
     print(C.table(rows, cols))
     result: dict[str, Any] = {
         "mode": mode, "machine": mach, "bed": bed_desc, "bed_dir": str(bed_dir), "n_grains": n_grains,
-        "dt_s": st.dt_s(), "timed_steps": n, "warmup_steps": warm, "repeats": repeats, "ranks": args.ranks,
+        "dt_s": st.dt_s("wheel"), "timed_steps": n, "warmup_steps": warm, "repeats": repeats, "ranks": args.ranks,
         "target_ratio": TARGET, "cases": rows, "elapsed_s": time.monotonic() - t0,
         "loadavg_at_end": C.loadavg(),
     }

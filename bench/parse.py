@@ -75,7 +75,7 @@ def _make_dump(target_mb: float) -> Path:
     n = C.bed_grains(bed_dir)
     bytes_per_frame = n * 175.0  # about 11 characters per value at %g
     frames = int(math.ceil(1.05 * target_mb * 1e6 / bytes_per_frame))
-    for attempt in range(3):
+    for _attempt in range(3):
         run_dir = WORK / "dump"
         deck, _ = C.wheel_deck(base, bed_dir, run_dir, 1, 10, 20)
         text = C.bare_from_wheel(deck.read_text(), 5 * frames, warm=0, extra=[
@@ -146,7 +146,7 @@ def make_log(target_mb: float) -> tuple[Path, Path]:
     steps = int(1.08 * target_mb * 1e6 / 290.0)  # ave/time rows ~294 B, thermo rows ~483 B
     run_dir.mkdir(parents=True, exist_ok=True)
     deck = run_dir / "log.in"
-    for attempt in range(3):
+    for _attempt in range(3):
         deck.write_text(LOG_DECK.format(variables=variables, avevalues=" ".join(f"v_{n}" for n in ave_names),
                                         thermovalues=" ".join(f"v_{n}" for n in names),
                                         steps1=steps // 2, steps2=steps - steps // 2))
@@ -264,7 +264,8 @@ def perline_dump(path: Path) -> int:
                 step = int(fh.readline())
                 fh.readline()
                 n = int(fh.readline())
-                fh.readline(); fh.readline(); fh.readline(); fh.readline()
+                for _ in range(4):
+                    fh.readline()
                 cols = fh.readline().split()[2:]
                 data = [[float(v) for v in fh.readline().split()] for _ in range(n)]
                 frames.append((step, cols, np.array(data)))

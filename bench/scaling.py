@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
     for n in sizes:
         d = bed_dict(n)
         beds[n] = (d, C.ensure_bed(C.study(d), ranks=args.fill_ranks))
-    dt = C.study(bed_dict(sizes[0])).dt_s()
+    dt = C.study(bed_dict(sizes[0])).dt_s("wheel")
     cases = [f"{kind} {n}" for n in sizes for kind in ("wheel", "bare")]
     root = C.OUT / "scaling"
 
@@ -122,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     print(C.table(rows, [("grains", "grains", "d"), ("bed_m", "bed L x W (m)", ""),
                          ("wall_per_sim", "wall s / sim s (wheel)", ".1f"), ("bare_per_sim", "wall s / sim s (bare)", ".1f"),
                          ("cpu_per_sim", "CPU s / sim s (wheel)", ".1f"), ("cpu_bare_per_sim", "CPU s / sim s (bare)", ".1f"),
-                         ("ratio", "wheel / bare (wall)", ".2f"), ("cpu_ratio", "wheel / bare (CPU)", ".2f"), ("us", "us/particle/step (wheel)", ".3f"),
+                         ("ratio", "wheel / bare (wall)", ".2f"), ("cpu_ratio", "wheel / bare (CPU)", ".2f"),
+                         ("us", "us/particle/step (wheel)", ".3f"),
                          ("rss", "peak RSS MiB (wheel)", ".0f"), ("rss_bare", "peak RSS MiB (bare)", ".0f"),
                          ("kB_per_grain", "kB / grain", ".2f")]))
     print()

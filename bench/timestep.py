@@ -1,6 +1,12 @@
 """Is the automatic time step (``timestep.rayleigh_fraction`` x the Rayleigh time, default 0.15,
 refused above 0.25) stable, and as large as it can safely be?
 
+Since issue #11 the automatic step is also bounded by 0.05 Hertz collision times at the
+experiment's peak overlap (regomech.numerics), which for the quickstart wheel is 0.125 Rayleigh
+times: here the collision fraction is set to its cap (0.07, about 0.17 Rayleigh times for this
+wheel), so the fractions above that coincide. bench/convergence.py probes the automatic step
+itself, per experiment; this script is kept for the Rayleigh-fraction history (session 1).
+
 For each fraction the quickstart study (4 and 5 mm spheres, E = 5 MPa, epsd2; 0.30 x 0.10 x
 0.05 m bed; 10 cm wheel of 1.5 kg on the 947 mm arm) is
 
@@ -60,7 +66,7 @@ def study_dict(frac: float, seed: int | None = None, wheel: dict[str, Any] | Non
                mode: str = "default") -> dict[str, Any]:
     d = C.read_study_dict(C.STUDIES / "quickstart.toml")
     d["name"] = f"timestep_{frac:g}".replace(".", "p") + (f"_s{seed}" if seed else "")
-    d["timestep"] = {"mode": "auto", "rayleigh_fraction": frac}
+    d["timestep"] = {"mode": "auto", "rayleigh_fraction": frac, "collision_fraction": 0.07}
     d["engine"] = {"ranks": 1}
     if seed:
         d["bed"] = {**d["bed"], "seed": seed}
@@ -109,7 +115,7 @@ def fill_record(frac: float, seed: int | None, mode: str) -> dict[str, Any]:
     bed_dir = C.ensure_bed(st, ranks=1, engine=engine(1))
     bed = load_bed(bed_dir)
     dang, builds = dangerous(bed_dir / "log.liggghts")
-    rec = {"fraction": frac, "seed": st.bed.seed, "dt_s": st.dt_s(), "n_grains": bed["n_grains"],
+    rec = {"fraction": frac, "seed": st.bed.seed, "dt_s": st.dt_s("fill"), "n_grains": bed["n_grains"],
            "ke_J": bed["kinetic_energy_J"], "ke_threshold_J": bed["settle_threshold_J"], "settled": bed["settled"],
            "ke_over_threshold": bed["kinetic_energy_J"] / bed["settle_threshold_J"],
            "settle_chunks": settle_chunks(bed_dir / "screen.txt"), "bulk_density_kgm3": bed["bulk_density_kgm3"],
@@ -133,7 +139,7 @@ def wheel_record(frac: float, bed_dir: Path, tag: str, mode: str, wheel: dict[st
     except EngineError as e:  # e.g. lost grains: keep what was measured
         summ, err = {}, str(e).splitlines()[0]
     run_dir = out / "wheel"
-    rec: dict[str, Any] = {"fraction": frac, "tag": tag, "dt_s": st.dt_s(), "error": err}
+    rec: dict[str, Any] = {"fraction": frac, "tag": tag, "dt_s": st.dt_s("wheel"), "error": err}
     if (run_dir / "timeseries.csv").is_file():
         ts = pd.read_csv(run_dir / "timeseries.csv")
         settle = ts[ts["phase"] == "settle"]
@@ -231,9 +237,14 @@ def main(argv: list[str] | None = None) -> int:
         print("\nwheel on each fraction's own bed:")
         print(C.table(own, cols))
     # ---- verdict per fraction
-    sc_sink = abs(noise.get("final_sinkage_m_vs_smallest", 0) - digs[fracs.index(DEFAULT_FRACTION)].get("final_sinkage_m_vs_smallest", 0)) if noise and DEFAULT_FRACTION in fracs else float("nan")
-    sc_torque = abs(noise.get("torque_dig_mean_Nm_vs_smallest", 0) - digs[fracs.index(DEFAULT_FRACTION)].get("torque_dig_mean_Nm_vs_smallest", 0)) if noise and DEFAULT_FRACTION in fracs else float("nan")
-    sc_rho = abs(rel(rep_fill["bulk_density_kgm3"], fills[fracs.index(DEFAULT_FRACTION)]["bulk_density_kgm3"])) if rep_fill and DEFAULT_FRACTION in fracs else float("nan")
+    have_default = DEFAULT_FRACTION in fracs
+    dig_default = digs[fracs.index(DEFAULT_FRACTION)] if have_default else {}
+    sc_sink = (abs(noise.get("final_sinkage_m_vs_smallest", 0) - dig_default.get("final_sinkage_m_vs_smallest", 0))
+               if noise and have_default else float("nan"))
+    sc_torque = (abs(noise.get("torque_dig_mean_Nm_vs_smallest", 0) - dig_default.get("torque_dig_mean_Nm_vs_smallest", 0))
+                 if noise and have_default else float("nan"))
+    sc_rho = (abs(rel(rep_fill["bulk_density_kgm3"], fills[fracs.index(DEFAULT_FRACTION)]["bulk_density_kgm3"]))
+              if rep_fill and have_default else float("nan"))
     tol = {"density": max(0.01, 2 * (sc_rho if math.isfinite(sc_rho) else 0)),
            "sinkage": max(0.10, 2 * (sc_sink if math.isfinite(sc_sink) else 0)),
            "torque": max(0.10, 2 * (sc_torque if math.isfinite(sc_torque) else 0)),

@@ -7,7 +7,6 @@ All quantities are SI. Names carry a unit suffix where the unit is not obvious
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import sys
@@ -801,7 +800,9 @@ class Study(_Model):
         return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
 
     def param_hash(self) -> str:
-        return hashlib.sha256(self.canonical_json().encode()).hexdigest()[:16]
+        from regomech.identity import canonical_hash
+
+        return canonical_hash(self.model_dump(mode="json"))
 
 
 

@@ -3,10 +3,10 @@
 Every effect is OFF in the baseline, named, documented, and carries its parameters with
 bounds. It acts in one of two ways:
 
-- through the deck templates: :meth:`Effect.apply` changes fields of a study dict that the
+- through the deck templates: :meth:`Effect.study` changes fields of a study dict that the
   existing templates already render (contact coefficients, grain shape, bed layers, pouring
   friction); a DEM run is needed to see its consequence;
-- on the model's output: :meth:`Effect.apply_output` transforms the model's channels (an
+- on the model's output: :meth:`Effect.output` transforms the model's channels (an
   apparatus effect outside the soil, e.g. a friction torque in the rig's drive train that the
   motor also has to overcome); no DEM rerun is needed. Output transforms must be affine per
   sample so they commute with the loop's bin averaging.

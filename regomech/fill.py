@@ -25,6 +25,7 @@ from regomech.decks import bed_box, common_context
 from regomech.engine import Engine, ProgressCallback, RunResult
 from regomech.errors import ConfigError, EngineError
 from regomech.io.dump import read_dump
+from regomech.identity import fill_inputs, fill_key  # noqa: F401  (re-exported: regomech.fill.fill_key)
 from regomech.numerics import record_and_check_overlap
 from regomech.materials import grain_mass_kg, material_tables, seed_primes
 from regomech.render import RenderedDeck, render_template
@@ -47,7 +48,6 @@ class FillPlan:
     settle_ke_J: float
     layer_names: list[str]
     layer_targets_kgm3: list[float | None]
-    layer_nominal_tops_m: list[float]
 
 
 def _templates_for_layer(grains: Grains, type_id: int, seeds: list[int], prefix: str) -> list[dict[str, Any]]:
@@ -113,7 +113,6 @@ def plan_fill(study: Study, ranks: int = 1, pour_friction: dict[str, float] | No
     expected = 0.0
     ke_scale = 0.0
     z_nominal = 0.0
-    tops = []
     ins_top_needed = 0.0
     any_fill_mu = False
     for i, (grains, h, name, target, mu_fill) in enumerate(zip(grains_per_layer, thick, names, targets, fill_mu)):
@@ -127,7 +126,6 @@ def plan_fill(study: Study, ranks: int = 1, pour_friction: dict[str, float] | No
         ins_h = mass / (ins_area * grains.density_kgm3 * INSERT_VOLUME_FRACTION)
         margin = 1.05 * grains.max_radius_m()
         z_nominal += h
-        tops.append(z_nominal)
         ins_top_needed = max(ins_top_needed, z_nominal - h + 2 * margin + ins_h + grains.max_radius_m())
         type_id = i + 1
         sseed = seeds[3 + 22 * i: 3 + 22 * (i + 1)]
@@ -179,7 +177,7 @@ def plan_fill(study: Study, ranks: int = 1, pour_friction: dict[str, float] | No
     # estimate: fall from the insertion cloud plus about 0.3 s of settling per layer
     fall = math.sqrt(2 * max(ins_top_needed, 1e-3) / g_acc)
     steps = int((len(layers) * (fall + 0.3) + (any_fill_mu * 0.3)) / dt)
-    return FillPlan(deck, int(round(expected)), steps, settle_ke, names, targets, tops)
+    return FillPlan(deck, int(round(expected)), steps, settle_ke, names, targets)
 
 
 def write_fill_inputs(plan: FillPlan, study: Study, run_dir: Path) -> Path:
@@ -339,20 +337,6 @@ def analyse_bed(study: Study, plan: FillPlan, run_dir: Path, result: RunResult |
     return report
 
 
-def fill_inputs(study: Study) -> dict[str, Any]:
-    """The parts of a study the filled bed depends on (cases equal here share one bed)."""
-    d = study.model_dump(mode="json")
-    return {k: d[k] for k in ("gravity", "grains", "contact", "bed", "timestep")} | {"ranks": study.engine.ranks}
-
-
-def fill_key(study: Study) -> str:
-    """Hash of :func:`fill_inputs`: the key of a reusable bed restart."""
-    import hashlib
-
-    blob = json.dumps(fill_inputs(study), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
 def load_bed(bed_dir: Path) -> dict[str, Any]:
     """Read a finished fill's ``bed.json`` (and check its restart is there)."""
     bed_json = Path(bed_dir) / "bed.json"
@@ -438,7 +422,7 @@ def run_fill(
             pour[name] = mu
             trial = run_dir / "calibration" / f"{name}_{k + 1}"
             _, rep = _fill_once(study, trial, engine, pour, progress)
-            rho = next(l["bulk_density_kgm3"] for l in rep["layers"] if l["name"] == name)
+            rho = next(lay["bulk_density_kgm3"] for lay in rep["layers"] if lay["name"] == name)
             history.append({"layer": name, "fill": k + 1, "pour_friction": mu, "bulk_density_kgm3": rho, "target_kgm3": target})
             if best is None or abs(rho - target) < abs(best[1] - target):
                 best = (mu, rho)
@@ -472,9 +456,8 @@ def run_fill(
     if best_trial is not None:
         # fills are deterministic: the last calibration fill is the bed; keep it, do not refill
         for item in best_trial.iterdir():
-            target = run_dir / item.name
             if item.is_file():
-                shutil.copy2(item, target)
+                shutil.copy2(item, run_dir / item.name)
         plan = plan_fill(study, engine.ranks, pour)
         report = analyse_bed(study, plan, run_dir)
         report.update({k: v for k, v in _trial_run_info(run_dir).items()})

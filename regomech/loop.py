@@ -60,7 +60,6 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -201,15 +200,13 @@ class RunOutput:
 
 
 class Evaluator:
-    """Runs batches of studies as DEM cases, cached by the hash of the resolved study.
+    """Runs batches of studies as DEM cases, cached by the hash of the resolved study, through
+    :func:`regomech.executors.run_local` (one process per case, shared fills, ``cache_dir`` laid
+    out as a sweep's study directory)."""
 
-    ``backend = "executor"`` runs them through :func:`regomech.executors.run_local` (one process
-    per case, shared fills, ``cache_dir`` laid out as a sweep's study directory); ``"pool"`` uses a
-    thread pool calling :func:`regomech.study.run_study` (``cache_dir/cases/<hash>/``). ``"auto"``
-    is the executor.
-    """
+    backend = "executor"
 
-    def __init__(self, cache_dir: Path, jobs: int | None = None, backend: str = "auto",
+    def __init__(self, cache_dir: Path, jobs: int | None = None,
                  log: Callable[[str], None] | None = None) -> None:
         self.cache_dir = Path(cache_dir).absolute()
         self.cache_dir.mkdir(parents=True, exist_ok=True)
@@ -218,11 +215,6 @@ class Evaluator:
 
             jobs = max(1, min(2, available_cores()))
         self.jobs = int(jobs)
-        if backend == "auto":
-            backend = "executor"
-        if backend not in ("executor", "pool"):
-            raise ConfigError(f"unknown evaluation backend {backend!r} (executor, pool)")
-        self.backend = backend
         self.log = log or (lambda msg: None)
         self.executed = 0
         self.cached = 0
@@ -240,7 +232,7 @@ class Evaluator:
         from regomech.sweep import case_id
 
         prepared: list[tuple[str, Study | None, str]] = []
-        for params, sd, role in requests:
+        for _params, sd, role in requests:
             try:
                 study = study_from_dict(copy.deepcopy(sd), source=f"loop run ({role})")
             except ConfigError as err:
@@ -249,9 +241,9 @@ class Evaluator:
                 continue
             prepared.append((case_id(study), study, ""))
         todo: dict[str, Study] = {}
-        for cid, study, _ in prepared:
-            if study is not None and cid not in self._memo and cid not in todo:
-                todo[cid] = study
+        for cid, maybe, _ in prepared:
+            if maybe is not None and cid not in self._memo and cid not in todo:
+                todo[cid] = maybe
         fresh: dict[str, Study] = {}
         if todo:
             fresh = {cid: s for cid, s in todo.items() if not self._complete(cid)}
@@ -262,23 +254,20 @@ class Evaluator:
                 self.log(f"  DEM batch {self.batches}: {len(fresh)} run(s) on {self.jobs} job(s)"
                          + (f", {n_cached} from the cache" if n_cached else ""))
                 t0 = time.monotonic()
-                if self.backend == "executor":
-                    self._run_executor(fresh)
-                else:
-                    self._run_pool(fresh)
+                self._run_executor(fresh)
                 self.executed += len(fresh)
                 self.log(f"  DEM batch {self.batches} done in {time.monotonic() - t0:.0f} s")
         out: list[RunOutput] = []
-        for (params, sd, role), (cid, study, err) in zip(requests, prepared):
-            if study is None:
-                out.append(RunOutput(cid, dict(params), sd, role, False, reason=err))
+        for (params, sd, role), (cid, maybe, reason) in zip(requests, prepared):
+            if maybe is None:
+                out.append(RunOutput(cid, dict(params), sd, role, False, reason=reason))
                 continue
             if cid not in self._memo:
-                self._memo[cid] = self._read(cid, study)
+                self._memo[cid] = self._read(cid, maybe)
                 if not self._memo[cid].ok:
                     self.failed += 1
             b = self._memo[cid]
-            out.append(RunOutput(cid, dict(params), b.study or study.model_dump(mode="json"), role, b.ok, b.reason,
+            out.append(RunOutput(cid, dict(params), b.study or maybe.model_dump(mode="json"), role, b.ok, b.reason,
                                  cid not in fresh, b.run_dir, b.summary, b.bed, b.raw))
         return out
 
@@ -291,19 +280,15 @@ class Evaluator:
         return self.cache_dir / "cases" / cid
 
     def _complete(self, cid: str) -> bool:
+        from regomech.executors import CASE_JSON, case_complete, read_record
+
         cdir = self._case_dir(cid)
-        if self.backend == "executor":
-            from regomech.executors import CASE_JSON, read_record
-
-            rec = read_record(cdir / CASE_JSON)
-            if rec is None:
-                return False
-            if rec.get("state") == "failed":
-                return True  # a deterministic failure is not run again
-            from regomech.executors import case_complete
-
-            return bool(case_complete(cdir, rec))
-        return (cdir / "loop_case.json").is_file()
+        rec = read_record(cdir / CASE_JSON)
+        if rec is None:
+            return False
+        if rec.get("state") == "failed":
+            return True  # a deterministic failure is not run again
+        return bool(case_complete(cdir, rec))
 
     def _run_executor(self, fresh: dict[str, Study]) -> None:
         from regomech import executors
@@ -314,32 +299,10 @@ class Evaluator:
         plan = SweepPlan(cases[0].study, None, cases, source="regomech loop", parameter_names=())
         executors.run_local(plan, self.cache_dir, jobs=self.jobs, retry_failed=False)
 
-    def _run_pool(self, fresh: dict[str, Study]) -> None:
-        from regomech.engine import Engine
-        from regomech.study import run_study
-
-        def one(item: tuple[str, Study]) -> None:
-            cid, study = item
-            cdir = self._case_dir(cid)
-            cdir.mkdir(parents=True, exist_ok=True)
-            write_json_atomic(cdir / "study.json", study.model_dump(mode="json"))
-            t0 = time.monotonic()
-            try:
-                results = run_study(study, cdir, Engine.from_config(study.engine))
-                rec = {"state": "done", "summaries": results, "run_s": time.monotonic() - t0,
-                       "outputs": {"fill": "fill/bed.json"}}
-            except RegomechError as err:
-                rec = {"state": "failed", "reason": str(err).split("\n--- LIGGGHTS output ---", 1)[0],
-                       "run_s": time.monotonic() - t0}
-            write_json_atomic(cdir / "loop_case.json", rec)
-
-        with ThreadPoolExecutor(max_workers=self.jobs) as pool:
-            list(pool.map(one, fresh.items()))
-
     def _read(self, cid: str, study: Study) -> RunOutput:
         cdir = self._case_dir(cid)
         kind = "wheel" if "wheel" in study.steps else "triaxial"
-        rec_path = cdir / ("case.json" if self.backend == "executor" else "loop_case.json")
+        rec_path = cdir / "case.json"
         try:
             rec = json.loads(rec_path.read_text())
         except (OSError, ValueError):
@@ -361,7 +324,7 @@ class Evaluator:
             try:
                 b = json.loads((cdir / fill_rel).read_text())
                 bed = {k: b.get(k) for k in ("n_grains", "bulk_density_kgm3", "porosity", "surface_height_m")}
-                bed["layers"] = [{k: l.get(k) for k in ("name", "bulk_density_kgm3", "z_top_m")} for l in b.get("layers", [])]
+                bed["layers"] = [{k: lay.get(k) for k in ("name", "bulk_density_kgm3", "z_top_m")} for lay in b.get("layers", [])]
             except (OSError, ValueError):
                 pass
         return RunOutput(cid, {}, study.model_dump(mode="json"), "", True, run_dir=cdir, summary=summary, bed=bed, raw=raw)
@@ -544,7 +507,7 @@ class Comparison:
     def set_model_noise(self, y_ref: np.ndarray, y_rep: np.ndarray) -> None:
         """Model noise from a replicate (bed seed + 1): mean square bin difference per series."""
         d = y_rep - y_ref
-        info = {}
+        info: dict[str, Any] = {}
         for s in self.series:
             ds = d[s.offset:s.offset + len(s.meas)]
             v = float(np.mean(ds**2))
@@ -637,9 +600,9 @@ def build_increments(runs: Sequence[RunOutput], vectors: Mapping[str, np.ndarray
                     members.append(r)
             if not members:
                 continue
-            xs = {round(_param_value(m.params, key, m.study), 12) for m in members}
-            xs.discard(round(_param_value(base.params, key, base.study), 12))
-            n = len(xs)
+            levels = {round(_param_value(m.params, key, m.study), 12) for m in members}
+            levels.discard(round(_param_value(base.params, key, base.study), 12))
+            n = len(levels)
             dist = len(_differs(base, anchor))
             if best is None or (n, -dist) > (best[0], -best[1]):
                 best = (n, dist, base, members)
@@ -698,7 +661,7 @@ def fit_bounded(f: Callable[[np.ndarray], float], bounds: Sequence[tuple[float, 
     if k == 1:
         lo, hi = bounds[0]
         grid = np.linspace(lo, hi, 41)
-        vals = [f(np.array([g])) for g in grid]
+        vals = np.array([f(np.array([g])) for g in grid])
         i = int(np.argmin(vals))
         a, b = grid[max(0, i - 1)], grid[min(len(grid) - 1, i + 1)]
         if b > a:
@@ -893,7 +856,9 @@ class _Loop:
         return min(scores, key=lambda s: s.chi2) if scores else None
 
     # -- surrogate fit of a model (free + effects) around an anchor
-    def surrogate_fit(self, anchor: RunOutput, effects: Sequence[str], start: Mapping[str, float]) -> tuple[dict[str, float], float, list[PSpec], Callable[[np.ndarray], float], np.ndarray]:
+    def surrogate_fit(
+        self, anchor: RunOutput, effects: Sequence[str], start: Mapping[str, float]
+    ) -> tuple[dict[str, float], float, list[PSpec], Callable[[np.ndarray], float], np.ndarray]:
         specs: list[PSpec] = list(self.free)
         for e in effects:
             specs += self.effect_specs(get_effect(e), anchor.study)
@@ -921,7 +886,7 @@ class _Loop:
             p[s.key] = _snap(float(v), s.lo, s.hi) if s.role != "output" else float(v)
         return p, val, fit_specs, f, u
 
-    def confirm_request(self, p: Mapping[str, float], effects: Sequence[str]) -> dict[str, float] | None:
+    def confirm_request(self, p: Mapping[str, float], effects: Sequence[str]) -> dict[str, float]:
         req = {k: v for k, v in p.items() if ":" not in k or (k.split(":")[0] in effects and get_effect(k.split(":")[0]).needs_dem)}
         return req
 
@@ -1088,7 +1053,9 @@ class _Loop:
             self.run(reqs)
 
     def _predict(self, anchor: RunOutput, effects: Sequence[str], p: Mapping[str, float]) -> np.ndarray:
-        keys = [s.key for s in self.free] + [s.key for e in effects for s in self.effect_specs(get_effect(e), anchor.study) if s.role == "dem"]
+        keys = [s.key for s in self.free] + [
+            s.key for e in effects for s in self.effect_specs(get_effect(e), anchor.study) if s.role == "dem"
+        ]
         inc = build_increments(self.runs, self.vectors, keys, anchor)
         y = Surrogate(anchor, self.vectors[anchor.case_id], inc)(p)
         outs = []
@@ -1371,7 +1338,8 @@ def write_plots(lp: _Loop, baseline: _State, final: _State, rounds: list[dict[st
             ax.plot(x, m.frame.loc[sel, c], ".", ms=2, color="0.7" if m.kind == "wheel" else col, alpha=0.5,
                     label="measured" + lab if gi == 0 or m.kind == "triaxial" else None)
             s = next(s for s in comp.series if s.channel == c and s.group == g)
-            ax.plot(s.centres, s.meas, "o", ms=3.5, color="k" if m.kind == "wheel" else col, label="measured, bin means" if gi == 0 else None)
+            ax.plot(s.centres, s.meas, "o", ms=3.5, color="k" if m.kind == "wheel" else col,
+                    label="measured, bin means" if gi == 0 else None)
             for frame, ls, name, cc in ((before, "--", "baseline", "C3"), (after, "-", "final", "C0")):
                 part = frame[frame["group"] == g]
                 ax.plot(part["x"], part[c], ls, lw=1.0, color=cc if m.kind == "wheel" else col,
@@ -1380,7 +1348,8 @@ def write_plots(lp: _Loop, baseline: _State, final: _State, rounds: list[dict[st
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, ncol=2)
     axes[-1].set_xlabel(xlabel)
-    axes[0].set_title(f"{m.name}: measured and model, before (baseline) and after ({', '.join(final.effects) or 'no effect added'})", fontsize=9)
+    added = ", ".join(final.effects) or "no effect added"
+    axes[0].set_title(f"{m.name}: measured and model, before (baseline) and after ({added})", fontsize=9)
     fig.savefig(out / "fit_before_after.png", dpi=110)
     files["fit"] = "fit_before_after.png"
     # residuals
@@ -1488,7 +1457,9 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
     th = s["thresholds"]
     L.append(f"\nCriterion: {th['criterion']}. Model noise: {s['model_noise']['method']} "
              f"({', '.join(f'{c} {v:.3g}' for c, v in s['model_noise'].get('per_channel', {}).items())}). "
-             f"Measurement noise: " + ", ".join(f"{c} {v:.3g} ({s['noise']['source'][c].split(' (')[0]})" for c, v in s['noise']['sigma'].items()) + ".\n")
+             "Measurement noise: "
+             + ", ".join(f"{c} {v:.3g} ({s['noise']['source'][c].split(' (')[0]})" for c, v in s["noise"]["sigma"].items())
+             + ".\n")
     p = s.get("prediction")
     if p:
         L.append(f"## Prediction of the {p['kind']} test from the calibrated soil\n")

@@ -453,15 +453,15 @@ def load_measured(path: str | Path) -> Measured:
     try:
         side = Sidecar.model_validate(raw)
     except ValidationError as err:
-        lines = [f"{sp}: invalid measured-data sidecar ({err.error_count()} problem(s))"]
+        problems = [f"{sp}: invalid measured-data sidecar ({err.error_count()} problem(s))"]
         for e in err.errors():
             loc = ".".join(str(x) for x in e["loc"]) or "<sidecar>"
             msg = e["msg"].removeprefix("Value error, ")
             if e["type"] == "extra_forbidden":
                 msg = ("unknown key (allowed: kind, data, name, description, spin_start_s, sinkage_zero, "
                        "conditions, noise, free, compare, effects)")
-            lines.append(f"  {loc}: {msg}")
-        raise ConfigError("\n".join(lines)) from None
+            problems.append(f"  {loc}: {msg}")
+        raise ConfigError("\n".join(problems)) from None
     data_path = (sp.parent / side.data).resolve() if not Path(side.data).is_absolute() else Path(side.data)
     frame, lines = read_measured_csv(data_path, side.kind)
     required, optional = COLUMNS[side.kind]
@@ -512,7 +512,9 @@ def load_measured(path: str | Path) -> Measured:
                 f"wheel diameter {diam:g} m; is it in mm? (give metres)"
             )
         if frame["time_s"].iloc[-1] <= side.spin_start_s:
-            raise ConfigError(f"{data_path}: column 'time_s' ends at {frame['time_s'].iloc[-1]:g} s, before spin_start_s = {side.spin_start_s:g} s")
+            raise ConfigError(
+                f"{data_path}: column 'time_s' ends at {frame['time_s'].iloc[-1]:g} s, before spin_start_s = {side.spin_start_s:g} s"
+            )
     noise: dict[str, float] = {}
     source: dict[str, str] = {}
     for c in channels:

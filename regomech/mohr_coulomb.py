@@ -49,7 +49,7 @@ OPTIONAL_COLUMNS: tuple[str, ...] = (
 CohesionMode = Literal["free", "zero"]
 StateKind = Literal["peak", "critical"]
 
-_trapezoid = getattr(np, "trapezoid", None) or getattr(np, "trapz")  # numpy < 2 lacks trapezoid
+_trapezoid = getattr(np, "trapezoid", None) or getattr(np, "trapz")  # noqa: B009  (numpy < 2 lacks trapezoid)
 
 # Below this largest confining pressure a file in Pa is suspicious (kPa typed
 # into a Pa column); lunar low-stress tests can legitimately get there, so it

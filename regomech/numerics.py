@@ -136,13 +136,12 @@ def _overburden(study: Study) -> tuple[float, str]:
     if bed.layers:
         weight = 0.0
         for layer, g in zip(bed.layers, grains):
-            rho = layer.target_bulk_density_kgm3 or BULK_SOLID_FRACTION * g.density_kgm3
-            weight += rho * layer.thickness_m
+            weight += (layer.target_bulk_density_kgm3 or BULK_SOLID_FRACTION * g.density_kgm3) * layer.thickness_m
     else:
-        rho = bed.target_bulk_density_kgm3
-        if rho is None and bed.target_porosity is not None:
-            rho = (1.0 - bed.target_porosity) * study.grains.density_kgm3
-        weight = (rho or BULK_SOLID_FRACTION * study.grains.density_kgm3) * bed.fill_height_m
+        target = bed.target_bulk_density_kgm3
+        if target is None and bed.target_porosity is not None:
+            target = (1.0 - bed.target_porosity) * study.grains.density_kgm3
+        weight = (target or BULK_SOLID_FRACTION * study.grains.density_kgm3) * bed.fill_height_m
     sigma = weight * study.gravity_ms2
     return sigma, f"overburden at the bed floor, rho_bulk g H = {sigma:.4g} Pa"
 
@@ -156,9 +155,9 @@ def wheel_contact_pressure_Pa(load_N: float, radius_m: float, width_m: float) ->
 def _wheel_load(study: Study, experiment: str) -> tuple[float, float, float]:
     """(load N, radius m, width m) of the wheel of a dig or a testbed."""
     if experiment == "testbed":
-        tb = study.testbed  # type: ignore[attr-defined]
+        tb = study.testbed
         geom = tb.geometry
-        load = float(tb.load_N(study.gravity_ms2)) if hasattr(tb, "load_N") else float(tb.normal_load_N)
+        load = float(tb.load_N(study.gravity_ms2))
     else:
         geom = study.wheel.geometry
         load = study.wheel.effective_mass_kg * study.gravity_ms2

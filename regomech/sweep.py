@@ -24,7 +24,6 @@ the sweep section): the same study always gets the same ID, whichever sweep prod
 from __future__ import annotations
 
 import difflib
-import hashlib
 import itertools
 import json
 import math
@@ -37,11 +36,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from regomech.config import Study, load_study, study_from_dict
 from regomech.errors import ConfigError
-from regomech.fill import fill_key
+from regomech.identity import CASE_ID_HEX, CASE_ID_PREFIX, case_id, fill_key  # noqa: F401  (re-exported)
 
 SweepMode = Literal["list", "grid", "zip", "lhs"]
-CASE_ID_PREFIX = "c-"
-CASE_ID_HEX = 12
 
 
 class SweepSpec(BaseModel):
@@ -323,12 +320,6 @@ def set_dotted(data: dict[str, Any], name: str, value: Any) -> None:
         node[last] = value
     else:
         raise ConfigError(f"{name}: {'.'.join(parts[:-1])} is not a table")
-
-
-def case_id(study: Study) -> str:
-    """Stable ID of a resolved study: ``c-`` + 12 hex digits of the hash of its canonical JSON."""
-    blob = json.dumps(study.model_dump(mode="json", exclude={"sweep"}), sort_keys=True, separators=(",", ":"))
-    return CASE_ID_PREFIX + hashlib.sha256(blob.encode()).hexdigest()[:CASE_ID_HEX]
 
 
 def _fmt_params(params: dict[str, Any]) -> str:

@@ -93,9 +93,9 @@ def synthesize(
                   or d.get("triaxial", {}).get("confining_pressures_Pa")]
         strains = {}
         for g in groups:
-            e = np.arange(0.0, max_strain + 0.5 * strain_step, strain_step)
-            e[1:] = e[1:] + rng.uniform(-0.25, 0.25, size=len(e) - 1) * strain_step
-            strains[g] = np.round(np.maximum.accumulate(np.clip(e, 0.0, None)), 6)  # as written to the CSV
+            eps = np.arange(0.0, max_strain + 0.5 * strain_step, strain_step)
+            eps[1:] = eps[1:] + rng.uniform(-0.25, 0.25, size=len(eps) - 1) * strain_step
+            strains[g] = np.round(np.maximum.accumulate(np.clip(eps, 0.0, None)), 6)  # as written to the CSV
         x_end = max(float(v.max()) for v in strains.values())
         complete_model_dict(d, "triaxial", x_end=x_end, bin_width=float(compare.get("bin_strain", 0.01)),
                             groups=groups, declared=conditions)
@@ -126,11 +126,11 @@ def synthesize(
         parts = []
         for s3, g in raw.groupby("sigma3_Pa"):
             j = int(np.argmin([abs(s3 - x) for x in groups]))
-            e = strains[groups[j]]
+            eps = strains[groups[j]]
             g = g.sort_values("axial_strain")
-            part = pd.DataFrame({"sigma3_Pa": groups[j], "axial_strain": e})
+            part = pd.DataFrame({"sigma3_Pa": groups[j], "axial_strain": eps})
             for c in ("deviator_stress_Pa", "volumetric_strain"):
-                part[c] = np.interp(e, g["axial_strain"].to_numpy(), g[c].to_numpy(dtype=float))
+                part[c] = np.interp(eps, g["axial_strain"].to_numpy(), g[c].to_numpy(dtype=float))
             parts.append(part)
         frame = pd.concat(parts, ignore_index=True)
         channels = ["deviator_stress_Pa", "volumetric_strain"]

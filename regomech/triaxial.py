@@ -146,7 +146,6 @@ class CellPlan:
     rest_steps: int
     shear_steps: int
     expected_grains: int
-    solid_volume_estimate_m3: float
 
     @property
     def total_steps(self) -> int:
@@ -156,10 +155,6 @@ class CellPlan:
     def shear_start_step(self) -> int:
         return self.consolidation_steps + self.rest_steps
 
-    @property
-    def run_starts(self) -> tuple[int, ...]:
-        """First step of every ``run`` in the deck (where the setup step doubles mesh totals)."""
-        return (0, 1, self.consolidation_steps, self.shear_start_step, self.total_steps)
 
 
 # ---------------------------------------------------------------- study pieces
@@ -355,7 +350,6 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
         rest_steps=rest_steps,
         shear_steps=shear_steps,
         expected_grains=int(round(_grain_count(grains, mass))),
-        solid_volume_estimate_m3=phi0 * v_cell,
     )
 
 

@@ -62,7 +62,6 @@ class WheelPlan:
     centre0: tuple[float, float]
     pivot0: tuple[float, float]
     outer_radius_m: float
-    start_step: int
     settle_steps: int
     dig_steps: int
     print_every: int
@@ -111,8 +110,6 @@ def plan_wheel(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path | N
             f"bed.width_m = {box.yhi - box.ylo:.4g} m is too narrow for a wheel {width:.4g} m wide: "
             f"it must exceed {width + 4 * rmax:.4g} m"
         )
-    if wc.stl_file is None and rmax > 0.5 * wc.geometry.grouser_height_m * 10:
-        pass  # coarse grains relative to grousers are allowed; the mesh check warns on resolution
     dt = study.dt_s("wheel")
     print_every = max(1, int(round(wc.output_every_s / dt)))
     settle_steps = int(round(wc.settle_s / dt))
@@ -153,7 +150,7 @@ def plan_wheel(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path | N
     )
     deck = render_template("wheel_dig.in.j2", ctx, deck_name="wheel.in")
     return WheelPlan(
-        deck, stl, (0.0, zc0), pivot0, outer, int(bed.get("final_step", 0)), settle_steps, dig_steps, print_every, dt
+        deck, stl, (0.0, zc0), pivot0, outer, settle_steps, dig_steps, print_every, dt
     )
 
 
@@ -362,7 +359,7 @@ def render_png(run_dir: Path, path: Path) -> Path:
     cloud["speed_ms"] = np.sqrt(atoms["vx_ms"] ** 2 + atoms["vy_ms"] ** 2 + atoms["vz_ms"] ** 2).to_numpy()
     cloud["diameter"] = 2 * atoms["radius_m"].to_numpy()
     glyphs = cloud.glyph(geom=pv.Sphere(radius=0.5, theta_resolution=8, phi_resolution=8), scale="diameter", orient=False)
-    plotter = pv.Plotter(off_screen=True, window_size=(1200, 800))
+    plotter = pv.Plotter(off_screen=True, window_size=[1200, 800])
     plotter.add_mesh(glyphs, scalars="speed_ms", cmap="viridis", scalar_bar_args={"title": "grain speed (m/s)"})
     finals = sorted(run_dir.glob(FINAL_STL))
     wheel = pv.read(str(finals[-1] if finals else run_dir / "wheel.stl"))
@@ -370,7 +367,7 @@ def render_png(run_dir: Path, path: Path) -> Path:
     plotter.camera_position = "xz"
     plotter.camera.azimuth = 25
     plotter.camera.elevation = 20
-    plotter.reset_camera()
+    plotter.reset_camera()  # type: ignore[call-arg]  # pyvista's decorator hides the signature
     plotter.screenshot(str(path))
     plotter.close()
     return path

@@ -4,8 +4,6 @@ The meshers and mesh checks that turn these parameters into an STL live in regom
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 from typing import Literal
 
@@ -57,9 +55,8 @@ class WheelGeometry(BaseModel):
         ge=0,
         le=_MAX_GROUSERS,
         description=(
-            "Number of straight axial grousers, evenly spaced. MER: 31 (value given in the "
-            "task brief for the MER wheel modelled by Knuth et al. 2012); assumption: not "
-            "re-verified against a primary source."
+            "Number of straight axial grousers, evenly spaced. MER: 31 (the MER wheel modelled "
+            "by Knuth et al. 2012); not re-verified against a primary drawing."
         ),
     )
     grouser_height_m: float = Field(
@@ -109,7 +106,7 @@ class WheelGeometry(BaseModel):
         description=(
             "How the surface is triangulated. 'extruded' (default; assumption chosen by "
             "bench/engine_overhead.py): the grousered rim profile extruded across the width "
-            "plus ring-by-ring side discs, about 1 800 triangles for the MER wheel at 0.03 m; "
+            "plus ring-by-ring side discs, 1 960 triangles for the MER wheel at 0.03 m; "
             "'gmsh': an OpenCASCADE solid meshed by gmsh (about 4 000 at 0.03 m, 17 000 at "
             "0.01 m: grouser edges refine the side discs), needed for rim lips."
         ),
@@ -182,5 +179,6 @@ class WheelGeometry(BaseModel):
 
     def param_hash(self) -> str:
         """Stable short id of the parameter set, used to name and cache the STL."""
-        payload = json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(payload.encode("utf-8")).hexdigest()[:16]
+        from regomech.identity import canonical_hash
+
+        return canonical_hash(self.model_dump(mode="json"))

@@ -76,6 +76,7 @@ def test_killed_run_resumes(engine, tmp_path: Path) -> None:  # type: ignore[no-
     study = tmp_path / "tiny.toml"
     study.write_text(
         'name = "tiny"\nsteps = ["fill", "wheel"]\n'
+        '[overlap]\nmax_ratio = 0.15\n'  # soft grains under the wheel: about 6 % mean overlap
         '[grains]\nsize = { kind = "discrete", radii_m = [0.004, 0.005], mass_fractions = [0.5, 0.5] }\n'
         '[bed]\nlength_m = 0.24\nwidth_m = 0.08\nfill_height_m = 0.03\nbox_height_m = 0.17\nseed = 3\n'
         '[wheel]\neffective_mass_kg = 1.0\nspin_rate_rads = 4.0\nsettle_s = 0.1\ndig_s = 0.4\nrender = false\n'

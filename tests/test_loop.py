@@ -195,8 +195,9 @@ def test_compaction_is_attributed_to_the_soil_not_the_rig(compaction: dict[str, 
     if added[0] == "bed_compaction":
         mu = truth("wheel_compaction")["effects"]["bed_compaction"]["pour_friction"]
         assert _value(compaction, "bed_compaction", "pour_friction") == pytest.approx(mu, abs=POUR_FRICTION_ABS_TOL)
-    # the bed it ends with is at least as dense as the baseline's (each run's fill reports its density)
-    assert compaction["final"]["bed"]["bulk_density_kgm3"] > 0
+    # the bed it ends with is at least as dense as the baseline's (each run's fill reports its density;
+    # 0.5 % is the fill's own scatter between pours)
+    assert compaction["final"]["bed"]["bulk_density_kgm3"] >= 0.995 * compaction["baseline"]["bed"]["bulk_density_kgm3"]
 
 
 @pytest.mark.engine

@@ -108,7 +108,9 @@ def test_default_mer_wheel_bbox(mer_stl: Path) -> None:
 def test_variants_build_closed(tmp_path: Path, params: dict[str, object]) -> None:
     g = WheelGeometry(mesh_size_m=COARSE, **params)
     report = _check_quietly(build_wheel_stl(g, tmp_path))
-    assert report.is_closed and report.signed_volume_m3 is not None and report.signed_volume_m3 > 0
+    # check_mesh raises on an open, non-manifold or inward mesh: reaching here is the closure check;
+    # the volume is the measurement (positive: outward normals)
+    assert report.signed_volume_m3 is not None and report.signed_volume_m3 > 0
     assert report.bbox_max[2] == pytest.approx(g.outer_radius_m, abs=1e-9)
 
 

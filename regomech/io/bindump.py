@@ -233,7 +233,7 @@ def read_binary_dump(
         for at, n in spans:
             fh.seek(at)
             view = buffer[:n]
-            if fh.readinto(memoryview(view).cast("B")) != 8 * n:
+            if fh.readinto(memoryview(view.data).cast("B")) != 8 * n:
                 raise ParseError(f"{os.fspath(path)}: byte {at}: the file shrank while being read")
             rows = n // n_columns
             by_column[:, offset : offset + rows] = view.reshape(rows, n_columns).T

@@ -94,7 +94,7 @@ def dump_column_names(raw: Sequence[str], rename: Mapping[str, str] | None = Non
     return dedupe(apply_rename(raw, default, rename))
 
 
-class _Lines:
+class _Lines(Sequence[int]):
     """Maps a row index inside a chunk to its 1-based line in the file (used only for errors)."""
 
     def __init__(self, frames: Sequence[_RawFrame]) -> None:
@@ -104,7 +104,7 @@ class _Lines:
     def __len__(self) -> int:
         return int(self._offsets[-1])
 
-    def __getitem__(self, i: int) -> int:
+    def __getitem__(self, i: int) -> int:  # type: ignore[override]  # rows only, no slices
         k = bisect.bisect_right(self._offsets, i) - 1
         return self._frames[k].row_line + i - int(self._offsets[k])
 
