@@ -44,7 +44,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -589,14 +588,14 @@ def render_png(run_dir: Path, path: Path) -> Path:
     cloud["speed_ms"] = np.sqrt(atoms["vx_ms"] ** 2 + atoms["vy_ms"] ** 2 + atoms["vz_ms"] ** 2).to_numpy()
     cloud["diameter"] = 2 * atoms["radius_m"].to_numpy()
     glyphs = cloud.glyph(geom=pv.Sphere(radius=0.5, theta_resolution=8, phi_resolution=8), scale="diameter", orient=False)
-    plotter = pv.Plotter(off_screen=True, window_size=(1200, 800))
+    plotter = pv.Plotter(off_screen=True, window_size=[1200, 800])
     plotter.add_mesh(glyphs, scalars="speed_ms", cmap="viridis", scalar_bar_args={"title": "grain speed (m/s)"})
     finals = sorted(run_dir.glob(FINAL_STL))
     plotter.add_mesh(pv.read(str(finals[-1] if finals else run_dir / WHEEL_STL)), color="silver", opacity=0.6)
     plotter.camera_position = "xz"
     plotter.camera.azimuth = 30
     plotter.camera.elevation = 25
-    plotter.reset_camera()
+    plotter.reset_camera()  # type: ignore[call-arg]
     plotter.screenshot(str(path))
     plotter.close()
     return path
