@@ -568,3 +568,12 @@ def test_empty_log_and_binary_dump_warn(tmp_path: Path) -> None:
     binary.write_bytes(b"")
     with pytest.warns(EmptyOutputWarning, match="x.bin: file is empty"):
         assert read_dump(binary, columns=["id", "type", "x"]).empty
+
+
+def test_stray_bytes_in_an_error_line_are_still_a_log(tmp_path: Path) -> None:
+    """LIGGGHTS sometimes echoes a few bytes of garbage in an ERROR line: that log must still parse."""
+    raw = ERROR_LOG.read_bytes().rstrip(b"\n") + b"\n \xec\xbd\xe6U\x05 (./src/thermo.cpp:756)\n"
+    path = tmp_path / "error.log"
+    path.write_bytes(raw)
+    log = read_log(path)
+    assert log.errors

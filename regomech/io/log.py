@@ -205,20 +205,29 @@ def _looks_like_row(stripped: str, run: _Run) -> bool:
     return n >= 3 and len(tokens) == n and sum(bool(_NUMERIC_TOKEN.match(t)) for t in tokens) >= n - 1
 
 
+_CONTROL = re.compile(rb"[\x00-\x08\x0e-\x1f\x7f]")
+#: Above this fraction of control or non-UTF-8 bytes a file is binary, not a log. (LIGGGHTS
+#: itself sometimes echoes a few stray bytes in an ERROR line, so a handful must pass.)
+_BINARY_FRACTION = 0.05
+
+
 def _check_text(path: PathLike, raw: bytes) -> None:
-    """A log is text: NUL bytes or bytes that are not UTF-8 mean it is not a LIGGGHTS log."""
-    bad: int | None = raw.find(b"\0")
-    if bad == -1:
-        bad = None
-        try:
-            raw.decode("utf-8")
-        except UnicodeDecodeError as err:
-            bad = err.start
-    if bad is not None:
-        lineno = raw.count(b"\n", 0, bad) + 1
-        raise ParseError(
-            f"{os.fspath(path)}:{lineno}: not a LIGGGHTS log: binary data (byte {bad} is not text)"
-        )
+    """A log is text: a file whose bytes are more than 5 % control or non-UTF-8 bytes is refused."""
+    text = raw.decode("utf-8", errors="replace")
+    n_bad = text.count("\ufffd") + len(_CONTROL.findall(raw))
+    if n_bad <= _BINARY_FRACTION * max(len(raw), 1):
+        return
+    first = _CONTROL.search(raw)
+    at = first.start() if first else len(raw)
+    try:
+        raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        at = min(at, err.start)
+    lineno = raw.count(b"\n", 0, at) + 1
+    raise ParseError(
+        f"{os.fspath(path)}:{lineno}: not a LIGGGHTS log: binary data ({n_bad} of {len(raw)} bytes are not "
+        f"text, the first at byte {at})"
+    )
 
 
 def read_log(path: PathLike) -> LogData:
