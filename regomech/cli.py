@@ -153,9 +153,13 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--ranks", type=int, default=None)
     i.add_argument("--json", action="store_true")
     i.set_defaults(func=cmd_info)
-    from regomech.cli_sweep import add_subcommands; add_subcommands(sub)
-    from regomech.cli_loop import add_subcommands as add_loop; add_loop(sub)
-    from regomech.paraview import add_subcommand as add_paraview; add_paraview(sub)
+    from regomech.cli_loop import add_subcommands as add_loop
+    from regomech.cli_sweep import add_subcommands
+    from regomech.paraview import add_subcommand as add_paraview
+
+    add_subcommands(sub)
+    add_loop(sub)
+    add_paraview(sub)
     return p
 
 

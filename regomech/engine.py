@@ -524,8 +524,7 @@ def failure_excerpt(log: Path, screen: Path, context: int = 3, max_lines: int = 
             keep: list[int] = []
             for i in hits:
                 keep.extend(range(max(0, i - context), min(len(lines), i + 2)))
-            seen: set[int] = set()
-            sel = [i for i in keep if not (i in seen or seen.add(i))][:max_lines]
+            sel = list(dict.fromkeys(keep))[:max_lines]  # in order, each line once
             parts.append(f"[{path.name}]\n" + "\n".join(lines[i] for i in sel))
             break
     if not parts:

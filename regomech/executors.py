@@ -33,7 +33,6 @@ import fcntl
 import json
 import os
 import shlex
-import signal
 import socket
 import subprocess
 import sys
