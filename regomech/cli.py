@@ -163,6 +163,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _one_line_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                      file: object = None, line: str | None = None) -> None:
+    """Library warnings (overlap, mesh resolution, empty outputs) as one line each, without source."""
+    print(f"regomech: warning: {message}", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     import os
 
@@ -175,6 +181,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_CONFIG
     with warnings.catch_warnings():
         warnings.simplefilter("default")
+        shown = warnings.showwarning
+        warnings.showwarning = _one_line_warning
         try:
             return int(args.func(args))
         except ConfigError as err:
@@ -193,6 +201,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         except KeyboardInterrupt:
             print("regomech: interrupted", file=sys.stderr)
             return 130
+        finally:
+            warnings.showwarning = shown
 
 
 if __name__ == "__main__":  # pragma: no cover

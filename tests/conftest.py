@@ -22,6 +22,19 @@ def _engine_or_skip() -> Engine:
     return engine
 
 
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Markers that mean what they say: a test that uses the ``engine`` fixture (directly or
+    through another fixture) is an ``engine`` test; one that uses the ``cluster`` fixture of
+    test_slurm.py is a ``slurm`` test. So ``-m "not engine"`` never starts LIGGGHTS, and the
+    pure tests of an engine module are not deselected with it."""
+    for item in items:
+        names = getattr(item, "fixturenames", ())
+        if "engine" in names and item.get_closest_marker("engine") is None:
+            item.add_marker(pytest.mark.engine)
+        if "cluster" in names and item.get_closest_marker("slurm") is None:
+            item.add_marker(pytest.mark.slurm)
+
+
 @pytest.fixture(scope="session")
 def engine() -> Engine:
     return _engine_or_skip()

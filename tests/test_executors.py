@@ -23,7 +23,7 @@ from regomech.sweep import load_sweep
 
 from conftest import STUDIES
 
-pytestmark = pytest.mark.engine
+# engine tests are marked by the fixtures they use (conftest.pytest_collection_modifyitems)
 
 TINY = STUDIES / "sweep_tiny.toml"  # 4 cases: contact.friction x gravity, ~200 grains each
 SLURM_WAIT_S = 240.0
@@ -379,6 +379,7 @@ def test_slurm_submission_layout_without_cluster(tmp_path: Path, monkeypatch: py
 
 
 @pytest.mark.slurm
+@pytest.mark.engine
 @pytest.mark.slow
 def test_shipped_wheel_sweep_on_slurm(tmp_path: Path) -> None:
     """studies/sweep_friction_gravity.toml on the real cluster: 6 wheel digs, one table in pandas,

@@ -10,7 +10,7 @@ from regomech.config import study_from_dict
 from regomech.engine import Engine
 from regomech.fill import run_fill
 
-pytestmark = pytest.mark.engine
+# engine tests are marked by the fixtures they use (conftest.pytest_collection_modifyitems)
 
 GRAINS = {"density_kgm3": 2600.0, "size": {"kind": "discrete", "radii_m": [0.004, 0.005], "mass_fractions": [0.5, 0.5]}}
 

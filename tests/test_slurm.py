@@ -24,7 +24,7 @@ from regomech.slurm import (
     wait,
 )
 
-pytestmark = pytest.mark.slurm
+# cluster tests are marked slurm by the `cluster` fixture they use (conftest.pytest_collection_modifyitems)
 
 WAIT_S = 120.0
 LIGGGHTS = Path("/usr/bin/liggghts")

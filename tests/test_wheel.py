@@ -20,7 +20,7 @@ from regomech.errors import ConfigError
 from regomech.fill import run_fill
 from regomech.io import iter_dump_frames, read_dump
 
-pytestmark = pytest.mark.engine
+# engine tests are marked by the fixtures they use (conftest.pytest_collection_modifyitems)
 
 BASE: dict[str, Any] = {
     "name": "wheeltest",
@@ -91,8 +91,12 @@ def test_outputs_written(earth_dig: tuple[dict, pd.DataFrame, Path]) -> None:
 
 
 def test_centre_stays_on_arm_circle(earth_dig: tuple[dict, pd.DataFrame, Path]) -> None:
-    summary, ts, _ = earth_dig
-    r = np.hypot(ts["centre_x_m"] - ts["pivot_x_m"], ts["centre_z_m"] - ts["centre_z_m"].iloc[0])
+    summary, ts, out = earth_dig
+    # the pivot height as the deck sets it (the first time-series row is already a little lower:
+    # the wheel drops onto the soil during the settle)
+    deck = (out / "wheel" / "wheel.in").read_text().splitlines()
+    pz = float(next(ln for ln in deck if ln.startswith("variable pz ")).split()[-1])
+    r = np.hypot(ts["centre_x_m"] - ts["pivot_x_m"], ts["centre_z_m"] - pz)
     assert np.max(np.abs(r / 0.947 - 1.0)) < 1e-6
     assert summary["arm_radius_max_rel_error"] < 1e-6
     assert ts["sinkage_m"].iloc[-1] > 0.002  # it did dig in
