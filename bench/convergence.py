@@ -17,6 +17,7 @@ every smaller one pass is safe. Run: ``.venv/bin/python bench/convergence.py [--
 """
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -33,17 +34,8 @@ from regomech.errors import EngineError  # noqa: E402
 BAND = 0.02
 FACTORS = {"quick": [1.4, 1.0, 0.5], "default": [1.4, 1.0, 0.5, 0.25]}
 
-RIG: dict[str, Any] = {
-    "name": "rig_soft",
-    "steps": ["fill", "triaxial"],
-    "grains": {"density_kgm3": 2600.0,
-               "size": {"kind": "discrete", "radii_m": [0.003, 0.0035, 0.004], "mass_fractions": [0.3, 0.4, 0.3]}},
-    "contact": {"youngs_modulus_Pa": 5e6, "friction": 0.5, "rolling_model": "off", "rolling_friction": 0.0},
-    "overlap": {"max_ratio": 0.25},
-    "triaxial": {"confining_pressures_Pa": [10000.0, 20000.0, 40000.0], "sample_width_m": 0.07,
-                 "consolidation_friction": None, "axial_strain_rate_per_s": 0.5, "max_axial_strain": 0.06,
-                 "consolidation_s": 0.3},
-}
+#: the independent soft-grain rig of issue #11
+RIG: dict[str, Any] = C.read_study_dict(C.STUDIES / "rig_soft_triaxial.toml")
 
 
 def at_step(study: Study, dt: float) -> Study:
@@ -80,27 +72,44 @@ def triaxial_rows(factors: list[float], pressures: list[float]) -> list[dict[str
     return rows
 
 
+#: start-gap perturbations (m) of the replicates at the automatic step: any perturbation changes
+#: a granular run, so their spread is the chaotic scatter a step effect must be told from
+GAP_REPLICATES = (1e-5, 2e-5)
+
+
 def wheel_rows(factors: list[float], mode: str) -> list[dict[str, Any]]:
     d = C.read_study_dict(C.STUDIES / "quickstart.toml")
     d["engine"] = {"ranks": 1}
     d["steps"] = ["fill", "wheel"]
-    d["wheel"] = {**d["wheel"], "settle_s": 0.3, "dig_s": 0.3 if mode == "quick" else 0.5, "render": False}
+    d["wheel"] = {**d["wheel"], "settle_s": 0.3, "dig_s": 0.3 if mode == "quick" else 0.8, "render": False}
     base = C.study(d)
     bed_dir = C.ensure_bed(base, ranks=1, engine=C.make_engine(1, rusage=False))
     auto = base.dt_s("wheel")
+    runs = [(f, 0.0) for f in factors] + [(1.0, g) for g in (GAP_REPLICATES if mode != "quick" else GAP_REPLICATES[:1])]
     rows = []
-    for f in factors:
+    for f, gap in runs:
         st = at_step(base, f * auto)
-        out = C.OUT / "convergence" / f"wheel_{f:g}"
+        if gap:
+            st = st.model_copy(update={"wheel": st.wheel.model_copy(update={"start_gap_m": st.wheel.start_gap_m + gap})})
+        out = C.OUT / "convergence" / (f"wheel_{f:g}" + (f"_gap{gap * 1e6:g}um" if gap else ""))
         err = None
         try:
             s = wheel_step.run(st, out, C.make_engine(1, rusage=False), None, bed_dir)
         except EngineError as e:
             err, s = str(e).splitlines()[0], {}
-        rows.append({"experiment": "wheel", "factor": f, "dt_s": f * auto,
+        rows.append({"experiment": "wheel", "factor": f, "replicate_gap_um": gap * 1e6, "dt_s": f * auto,
                      "torque_Nm": s.get("steady_torque_mean_Nm"), "final_sinkage_m": s.get("final_sinkage_m"),
                      "mean_overlap": (s.get("overlap") or {}).get("mean_overlap_ratio"), "error": err})
     return rows
+
+
+def chaos_scatter(rows: list[dict[str, Any]], key: str) -> float:
+    """Largest relative difference between the automatic-step run and its perturbed replicates."""
+    ref = next(r for r in rows if r["factor"] == 1.0 and not r.get("replicate_gap_um"))
+    reps = [r for r in rows if r.get("replicate_gap_um") and r.get(key) is not None]
+    if ref.get(key) is None or not reps:
+        return float("nan")
+    return max(abs(rel(r[key], ref[key])) for r in reps)
 
 
 def mark(rows: list[dict[str, Any]], keys: list[str], group: str | None) -> None:
@@ -125,31 +134,40 @@ def mark(rows: list[dict[str, Any]], keys: list[str], group: str | None) -> None
 
 def main(argv: list[str] | None = None) -> int:
     p = C.mode_from_argv(argv, __doc__.splitlines()[0])
+    p.add_argument("--only", choices=("triaxial", "wheel"), help="run one experiment; keep the other's recorded rows")
     args = p.parse_args(argv)
     mode = "quick" if args.quick else "default"
     factors = FACTORS[mode]
     mach = C.machine()
     print(f"convergence ({mode}) on {C.machine_line(mach)}; factors of the automatic step {factors}", flush=True)
     pressures = [10000.0, 40000.0] if mode == "quick" else [10000.0, 20000.0, 40000.0]
-    tri = triaxial_rows(factors, pressures)
+    recorded = C.RESULTS / f"convergence{'_quick' if mode == 'quick' else ''}.json"
+    old = json.loads(recorded.read_text()) if args.only and recorded.is_file() else {}
+    tri = old.get("triaxial", []) if args.only == "wheel" else triaxial_rows(factors, pressures)
     mark(tri, ["q5_Pa", "qpeak_Pa", "void_ratio_consolidated"], "sigma3_Pa")
     print(C.table(tri, [("sigma3_Pa", "sigma3 (Pa)", ".0f"), ("factor", "x auto", ""), ("dt_s", "dt (s)", ".3g"),
                         ("q5_Pa", "q at 5 % (Pa)", ".0f"), ("q5_Pa_vs_smallest", "vs smallest", "+.3f"),
                         ("qpeak_Pa", "peak q (Pa)", ".0f"), ("qpeak_Pa_vs_smallest", "vs smallest", "+.3f"),
                         ("void_ratio_consolidated", "e after consolidation", ".4f"),
                         ("void_ratio_consolidated_vs_smallest", "vs smallest", "+.4f"), ("converged", "within 2 %", "")]))
-    wh = wheel_rows(factors, mode)
-    mark(wh, ["torque_Nm", "final_sinkage_m"], None)
-    print(C.table(wh, [("factor", "x auto", ""), ("dt_s", "dt (s)", ".3g"), ("torque_Nm", "dig torque (N m)", ".4f"),
+    wh = old.get("wheel", []) if args.only == "triaxial" else wheel_rows(factors, mode)
+    steps_only = [r for r in wh if not r.get("replicate_gap_um")]
+    mark(steps_only, ["torque_Nm", "final_sinkage_m"], None)
+    scatter = {k: chaos_scatter(wh, k) for k in ("torque_Nm", "final_sinkage_m")}
+    print(C.table(wh, [("factor", "x auto", ""), ("replicate_gap_um", "start gap + (um)", ".0f"),
+                       ("dt_s", "dt (s)", ".3g"), ("torque_Nm", "dig torque (N m)", ".4f"),
                        ("torque_Nm_vs_smallest", "vs smallest", "+.3f"), ("final_sinkage_m", "final sinkage (m)", ".4f"),
                        ("final_sinkage_m_vs_smallest", "vs smallest", "+.3f"), ("mean_overlap", "mean overlap / r", ".4f"),
                        ("converged", "within 2 %", "")]))
+    print(f"wheel chaotic scatter (start gap +{', +'.join(f'{g * 1e6:g}' for g in GAP_REPLICATES)} um at the "
+          f"automatic step): torque {scatter['torque_Nm']:.1%}, sinkage {scatter['final_sinkage_m']:.1%}")
     verdict = {}
-    for name, rows in (("triaxial", tri), ("wheel", wh)):
+    for name, rows in (("triaxial", tri), ("wheel", steps_only)):
         bad = sorted({r["factor"] for r in rows if not r.get("converged")})
         verdict[name] = {"not_converged_factors": bad, "auto_converged": 1.0 not in bad and 0.5 not in bad}
         print(f"{name}: automatic step {'converged' if verdict[name]['auto_converged'] else 'NOT converged'} "
               f"within {BAND:.0%} (factors outside the band: {bad or 'none'})")
+    verdict["wheel"]["chaotic_scatter"] = scatter
     C.write_results("convergence", {"mode": mode, "machine": mach, "band": BAND, "factors": factors,
                                     "triaxial": tri, "wheel": wh, "verdict": verdict, "loadavg_at_end": C.loadavg()}, mode)
     return 0

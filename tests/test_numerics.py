@@ -16,24 +16,15 @@ import pandas as pd
 import pytest
 
 from regomech import numerics, triaxial
-from regomech.config import Study, Timestep, load_study, study_from_dict
+from regomech.config import Study, Timestep, load_study, read_study_dict, study_from_dict
 from regomech.engine import Engine
 from regomech.errors import ConfigError, EngineError
 
 from conftest import STUDIES
 
-# The independent rig of issue #11: 3-4 mm spheres, E = 5 MPa, Hertz-Mindlin, friction 0.5.
-RIG: dict[str, Any] = {
-    "name": "rig",
-    "steps": ["fill", "triaxial"],
-    "grains": {"density_kgm3": 2600.0,
-               "size": {"kind": "discrete", "radii_m": [0.003, 0.0035, 0.004], "mass_fractions": [0.3, 0.4, 0.3]}},
-    "contact": {"youngs_modulus_Pa": 5e6, "friction": 0.5, "rolling_model": "off", "rolling_friction": 0.0},
-    "overlap": {"max_ratio": 0.25},
-    "triaxial": {"confining_pressures_Pa": [10000.0, 40000.0], "sample_width_m": 0.07,
-                 "consolidation_friction": None, "axial_strain_rate_per_s": 0.5, "max_axial_strain": 0.06,
-                 "consolidation_s": 0.3},
-}
+# The independent rig of issue #11 (studies/rig_soft_triaxial.toml), at 10 and 40 kPa here.
+RIG: dict[str, Any] = read_study_dict(STUDIES / "rig_soft_triaxial.toml")
+RIG["triaxial"]["confining_pressures_Pa"] = [10000.0, 40000.0]
 
 
 def rig(**sections: dict[str, Any]) -> Study:
