@@ -23,6 +23,7 @@ from pydantic import (
 )
 
 from regomech.errors import ConfigError
+from regomech.strict import Int, Num
 from regomech.wheel_geometry import WheelGeometry
 from regomech.numerics import rayleigh_time_s
 
@@ -60,10 +61,10 @@ class EngineConfig(_Model):
     """
 
     executable: str = Field("liggghts", description="fixed; set REGOMECH_LIGGGHTS or the user engine.toml")
-    ranks: int = Field(1, ge=1, le=4096, description="MPI ranks per run")
+    ranks: Int = Field(1, ge=1, le=4096, description="MPI ranks per run")
     mpirun: str = Field("mpirun", description="fixed; set REGOMECH_MPIRUN or the user engine.toml")
     mpirun_args: tuple[str, ...] = Field((), description="fixed; set REGOMECH_MPIRUN_ARGS or the user engine.toml")
-    walltime_s: float = Field(4 * 3600.0, gt=0, le=30 * 86400, description="wall-time limit of one run")
+    walltime_s: Num = Field(4 * 3600.0, gt=0, le=30 * 86400, description="wall-time limit of one run")
 
     @model_validator(mode="before")
     @classmethod
@@ -91,8 +92,8 @@ class DiscreteSizes(_Model):
     """A discrete size distribution: radii with their mass fractions."""
 
     kind: Literal["discrete"] = "discrete"
-    radii_m: tuple[Annotated[float, Field(gt=1e-6, lt=0.5)], ...] = Field(..., min_length=1, max_length=20)
-    mass_fractions: tuple[Annotated[float, Field(gt=0, le=1)], ...] = Field(..., min_length=1, max_length=20)
+    radii_m: tuple[Annotated[Num, Field(gt=1e-6, lt=0.5)], ...] = Field(..., min_length=1, max_length=20)
+    mass_fractions: tuple[Annotated[Num, Field(gt=0, le=1)], ...] = Field(..., min_length=1, max_length=20)
 
     @model_validator(mode="after")
     def _consistent(self) -> "DiscreteSizes":
@@ -116,10 +117,10 @@ class LogNormalSizes(_Model):
     """Log-normal radius distribution (by mass), discretised into ``n_bins`` radii for the engine."""
 
     kind: Literal["lognormal"] = "lognormal"
-    median_radius_m: float = Field(..., gt=1e-6, lt=0.5)
-    sigma: float = Field(..., gt=0.0, le=1.0, description="standard deviation of ln(radius)")
-    n_bins: int = Field(5, ge=2, le=20)
-    truncate_sigmas: float = Field(2.0, gt=0.5, le=4.0)
+    median_radius_m: Num = Field(..., gt=1e-6, lt=0.5)
+    sigma: Num = Field(..., gt=0.0, le=1.0, description="standard deviation of ln(radius)")
+    n_bins: Int = Field(5, ge=2, le=20)
+    truncate_sigmas: Num = Field(2.0, gt=0.5, le=4.0)
 
     def bins(self) -> list[tuple[float, float]]:
         """Equal-width bins in ln r over +-truncate_sigmas, mass fraction from the normal CDF."""
@@ -146,8 +147,8 @@ class ClumpShape(_Model):
     """A rigid multisphere clump of 2-3 equal spheres in a row; aspect = length / width."""
 
     kind: Literal["multisphere"] = "multisphere"
-    n_spheres: int = Field(2, ge=2, le=3)
-    aspect_ratio: float = Field(1.5, ge=1.05, le=3.0)
+    n_spheres: Int = Field(2, ge=2, le=3)
+    aspect_ratio: Num = Field(1.5, ge=1.05, le=3.0)
 
     @model_validator(mode="after")
     def _reachable(self) -> "ClumpShape":
@@ -165,7 +166,7 @@ GrainShape = Annotated[Union[SphereShape, ClumpShape], Field(discriminator="kind
 
 
 class Grains(_Model):
-    density_kgm3: float = Field(2600.0, gt=100.0, lt=25000.0, description="particle (solid) density")
+    density_kgm3: Num = Field(2600.0, gt=100.0, lt=25000.0, description="particle (solid) density")
     size: SizeDistribution = DiscreteSizes(radii_m=(0.007, 0.008, 0.009), mass_fractions=(0.3, 0.4, 0.3))
     shape: GrainShape = SphereShape()
 
@@ -220,22 +221,22 @@ RollingModel = Literal["off", "cdt", "epsd", "epsd2", "epsd3"]
 class Contact(_Model):
     """Hertz-Mindlin contact with optional rolling resistance and SJKR cohesion."""
 
-    youngs_modulus_Pa: float = Field(
+    youngs_modulus_Pa: Num = Field(
         5e6, ge=5e6, lt=1e12, description="LIGGGHTS refuses softer grains in SI units (its soft_particles limit)"
     )
-    poisson_ratio: float = Field(0.3, gt=0.0, lt=0.5)
-    restitution: float = Field(0.3, gt=0.05, le=1.0, description="LIGGGHTS needs more than 0.05")
-    friction: float = Field(0.5, ge=0.0, le=2.0, description="particle-particle sliding friction")
-    wall_friction: float = Field(0.5, ge=0.0, le=2.0, description="particle-wall (and wheel) friction")
+    poisson_ratio: Num = Field(0.3, gt=0.0, lt=0.5)
+    restitution: Num = Field(0.3, gt=0.05, le=1.0, description="LIGGGHTS needs more than 0.05")
+    friction: Num = Field(0.5, ge=0.0, le=2.0, description="particle-particle sliding friction")
+    wall_friction: Num = Field(0.5, ge=0.0, le=2.0, description="particle-wall (and wheel) friction")
     rolling_model: RollingModel = "epsd2"
-    rolling_friction: float = Field(0.1, ge=0.0, le=1.0)
-    rolling_viscous_damping: float = Field(
+    rolling_friction: Num = Field(0.1, ge=0.0, le=1.0)
+    rolling_viscous_damping: Num = Field(
         0.3, ge=0.0, le=1.0, description="viscous rolling damping of the epsd and epsd3 models (unused otherwise)"
     )
-    rolling_stiffness_coeff: float = Field(
+    rolling_stiffness_coeff: Num = Field(
         1.0, gt=0.0, le=100.0, description="epsd3 rolling stiffness prefactor (Ai et al. 2011; unused otherwise)"
     )
-    cohesion_energy_density_Jm3: float = Field(
+    cohesion_energy_density_Jm3: Num = Field(
         0.0, ge=0.0, le=1e8, description="SJKR cohesion energy density (0 = no cohesion)"
     )
 
@@ -293,14 +294,14 @@ def check_cohesion(contact: "Contact", field: str) -> None:
 class ContactOverride(_Model):
     """Per-layer contact overrides (only the fields given replace the study's)."""
 
-    friction: float | None = Field(None, ge=0.0, le=2.0)
-    rolling_friction: float | None = Field(None, ge=0.0, le=1.0)
-    cohesion_energy_density_Jm3: float | None = Field(None, ge=0.0, le=1e8)
-    restitution: float | None = Field(None, gt=0.05, le=1.0)
+    friction: Num | None = Field(None, ge=0.0, le=2.0)
+    rolling_friction: Num | None = Field(None, ge=0.0, le=1.0)
+    cohesion_energy_density_Jm3: Num | None = Field(None, ge=0.0, le=1e8)
+    restitution: Num | None = Field(None, gt=0.05, le=1.0)
 
 
 class GrainOverride(_Model):
-    density_kgm3: float | None = Field(None, gt=100.0, lt=25000.0)
+    density_kgm3: Num | None = Field(None, gt=100.0, lt=25000.0)
     size: SizeDistribution | None = None
 
 
@@ -309,17 +310,17 @@ class Layer(_Model):
     """A horizontal layer, listed bottom-up. Its grains are poured and settled on the one below."""
 
     name: str = Field(..., pattern=r"^[A-Za-z][A-Za-z0-9_]{0,31}$")
-    thickness_m: float = Field(..., gt=0.0, lt=10.0)
+    thickness_m: Num = Field(..., gt=0.0, lt=10.0)
     grains: GrainOverride = GrainOverride()
     contact: ContactOverride = ContactOverride()
-    fill_friction: float | None = Field(
+    fill_friction: Num | None = Field(
         None,
         ge=0.0,
         le=5.0,
         description="friction used while this layer is poured: lower pours denser "
         "(e.g. 0 for a dense crust); restored to the layer's friction afterwards",
     )
-    target_bulk_density_kgm3: float | None = Field(
+    target_bulk_density_kgm3: Num | None = Field(
         None, gt=100.0, lt=25000.0, description="reached by calibrated pouring (see Compaction); "
         "replaces fill_friction"
     )
@@ -341,10 +342,10 @@ class Compaction(_Model):
     restart is written. Layers with targets are calibrated one after another, bottom-up."""
 
     method: Literal["pour_friction"] = "pour_friction"
-    tolerance: float = Field(0.015, gt=0.001, le=0.2, description="relative density error accepted")
-    max_fills: int = Field(7, ge=2, le=30, description="fills per calibrated layer at most")
-    friction_min: float = Field(0.0, ge=0.0, le=2.0)
-    friction_max: float = Field(2.0, ge=0.0, le=5.0)
+    tolerance: Num = Field(0.015, gt=0.001, le=0.2, description="relative density error accepted")
+    max_fills: Int = Field(7, ge=2, le=30, description="fills per calibrated layer at most")
+    friction_min: Num = Field(0.0, ge=0.0, le=2.0)
+    friction_max: Num = Field(2.0, ge=0.0, le=5.0)
 
     @model_validator(mode="after")
     def _range(self) -> "Compaction":
@@ -356,25 +357,25 @@ class Compaction(_Model):
 class Bed(_Model):
     """A rectangular bed in a box with frictional walls; x along the wheel's travel."""
 
-    length_m: float = Field(0.5, gt=0.0, lt=20.0, description="box size along x")
-    width_m: float = Field(0.3, gt=0.0, lt=20.0, description="box size along y")
-    fill_height_m: float = Field(0.1, gt=0.0, lt=10.0, description="target settled bed height")
-    box_height_m: float | None = Field(None, gt=0.0, lt=20.0, description="domain height (default 3 x fill)")
-    seed: int = Field(12345, ge=1, lt=2**31, description="random seed for insertion")
-    fill_friction: float | None = Field(
+    length_m: Num = Field(0.5, gt=0.0, lt=20.0, description="box size along x")
+    width_m: Num = Field(0.3, gt=0.0, lt=20.0, description="box size along y")
+    fill_height_m: Num = Field(0.1, gt=0.0, lt=10.0, description="target settled bed height")
+    box_height_m: Num | None = Field(None, gt=0.0, lt=20.0, description="domain height (default 3 x fill)")
+    seed: Int = Field(12345, ge=1, lt=2**31, description="random seed for insertion")
+    fill_friction: Num | None = Field(
         None, ge=0.0, le=5.0, description="friction while pouring (default: the contact friction)"
     )
-    target_bulk_density_kgm3: float | None = Field(None, gt=100.0, lt=25000.0)
-    target_porosity: float | None = Field(None, gt=0.2, lt=0.9)
+    target_bulk_density_kgm3: Num | None = Field(None, gt=100.0, lt=25000.0)
+    target_porosity: Num | None = Field(None, gt=0.2, lt=0.9)
     compaction: Compaction = Compaction()
     layers: tuple[Layer, ...] = ()
-    settle_ke_ratio: float = Field(
+    settle_ke_ratio: Num = Field(
         1e-5,
         gt=0.0,
         le=1e-1,
         description="settled when kinetic energy per grain < ratio x (m g d) of a mean grain",
     )
-    settle_max_s: float = Field(3.0, gt=0.0, le=1000.0, description="give up settling after this time")
+    settle_max_s: Num = Field(3.0, gt=0.0, le=1000.0, description="give up settling after this time")
 
     @model_validator(mode="after")
     def _consistent(self) -> "Bed":
@@ -417,13 +418,13 @@ class Timestep(_Model):
     expected overlap (regomech.numerics). An explicit step must not exceed either cap."""
 
     mode: Literal["auto", "explicit"] = "auto"
-    rayleigh_fraction: float = Field(DEFAULT_RAYLEIGH_FRACTION, gt=0.0, le=MAX_RAYLEIGH_FRACTION)
-    collision_fraction: float = Field(
+    rayleigh_fraction: Num = Field(DEFAULT_RAYLEIGH_FRACTION, gt=0.0, le=MAX_RAYLEIGH_FRACTION)
+    collision_fraction: Num = Field(
         0.05, gt=0.0, le=0.07,
         description="fraction of the Hertz collision time at the experiment's peak overlap (converged "
         "up to 0.07 at 40 kPa on E = 5 MPa grains; bench/timestep.py)",
     )
-    dt_s: float | None = Field(None, gt=0.0, lt=1.0)
+    dt_s: Num | None = Field(None, gt=0.0, lt=1.0)
 
     @model_validator(mode="after")
     def _explicit(self) -> "Timestep":
@@ -440,8 +441,8 @@ class OverlapLimits(_Model):
     refused above ``max_ratio``. Soft grains (a common DEM speed-up) overlap more under load;
     raising ``max_ratio`` accepts that explicitly."""
 
-    warn_ratio: float = Field(0.01, gt=0.0, le=0.4)
-    max_ratio: float = Field(
+    warn_ratio: Num = Field(0.01, gt=0.0, le=0.4)
+    max_ratio: Num = Field(
         0.05, gt=0.0, le=0.4, description="refusal limit; above 0.05 a study opts in to soft contacts explicitly"
     )
 
@@ -465,27 +466,27 @@ class WheelConfig(_Model):
     stl_file: str | None = Field(
         None, pattern=r"^[A-Za-z0-9_./+-]+\.stl$", description="a user STL instead of the generated wheel"
     )
-    arm_length_m: float = Field(0.947, gt=0.05, le=10.0, description="pivot to wheel centre (Knuth et al. 2012)")
-    effective_mass_kg: float = Field(11.0, gt=0.01, le=2000.0, description="mass carried at the wheel (Knuth et al. 2012)")
-    spin_rate_rads: float = Field(0.3, ge=0.0, le=50.0, description="wheel angular speed (Knuth et al. 2012: 0.3 rad/s)")
+    arm_length_m: Num = Field(0.947, gt=0.05, le=10.0, description="pivot to wheel centre (Knuth et al. 2012)")
+    effective_mass_kg: Num = Field(11.0, gt=0.01, le=2000.0, description="mass carried at the wheel (Knuth et al. 2012)")
+    spin_rate_rads: Num = Field(0.3, ge=0.0, le=50.0, description="wheel angular speed (Knuth et al. 2012: 0.3 rad/s)")
     spin_direction: Literal[1, -1] = Field(
         1, description="+1 spins so the bottom of the wheel moves toward the pivot (-x): the soil's reaction pushes the wheel away"
     )
     arm_model: Literal["dynamic", "quasi_static"] = "dynamic"
-    arm_damping_Nsm: float = Field(0.0, ge=0.0, le=1e5, description="viscous damping on the arm (dynamic model)")
-    quasi_static_gain_radsNm: float = Field(
+    arm_damping_Nsm: Num = Field(0.0, ge=0.0, le=1e5, description="viscous damping on the arm (dynamic model)")
+    quasi_static_gain_radsNm: Num = Field(
         1e-3, gt=0.0, le=10.0, description="arm rate per unit net moment (quasi-static model); converges in a "
         "time ~1/(gain L^2 k_soil) and chatters when too high (a 10 kg/8 cm wheel test: 1.5e-2 converged in 0.3 s, 5e-2 chattered)"
     )
-    max_arm_rate_rads: float = Field(0.1, gt=0.0, le=10.0, description="clamp on the arm angular speed")
-    start_gap_m: float = Field(0.002, ge=0.0, le=0.5, description="gap between the lowest grouser and the bed surface at the start")
-    settle_s: float = Field(0.3, ge=0.0, le=100.0, description="static-arm time before the spin starts (wheel comes to rest on the soil)")
-    dig_s: float = Field(3.0, gt=0.0, le=10000.0, description="spinning time")
-    carriage_speed_ms: float = Field(
+    max_arm_rate_rads: Num = Field(0.1, gt=0.0, le=10.0, description="clamp on the arm angular speed")
+    start_gap_m: Num = Field(0.002, ge=0.0, le=0.5, description="gap between the lowest grouser and the bed surface at the start")
+    settle_s: Num = Field(0.3, ge=0.0, le=100.0, description="static-arm time before the spin starts (wheel comes to rest on the soil)")
+    dig_s: Num = Field(3.0, gt=0.0, le=10000.0, description="spinning time")
+    carriage_speed_ms: Num = Field(
         0.0, ge=-10.0, le=10.0, description="pivot translation speed along x (0 = digging in place, slip 1)"
     )
-    output_every_s: float = Field(0.005, gt=0.0, le=10.0, description="time between time-series rows")
-    steady_window_fraction: float = Field(
+    output_every_s: Num = Field(0.005, gt=0.0, le=10.0, description="time between time-series rows")
+    steady_window_fraction: Num = Field(
         0.5, gt=0.0, le=1.0, description="steady-state statistics over this last fraction of the dig"
     )
     render: bool = Field(True, description="write render.png (pyvista, off-screen)")
@@ -495,9 +496,9 @@ class TimeScalingConfig(_Model):
     """The same dig at 1x and k x the spin rate (and the arm's carriage speed), each for the
     same number of revolutions, to show whether a DEM speed-up changes torque and sinkage."""
 
-    factors: tuple[Annotated[float, Field(gt=0.0, le=1000.0)], ...] = Field((1.0, 4.0), min_length=2, max_length=8)
-    torque_tolerance: float = Field(0.15, gt=0.0, le=1.0, description="relative change deemed safe")
-    sinkage_tolerance: float = Field(0.25, gt=0.0, le=1.0)
+    factors: tuple[Annotated[Num, Field(gt=0.0, le=1000.0)], ...] = Field((1.0, 4.0), min_length=2, max_length=8)
+    torque_tolerance: Num = Field(0.15, gt=0.0, le=1.0, description="relative change deemed safe")
+    sinkage_tolerance: Num = Field(0.25, gt=0.0, le=1.0)
 
     @field_validator("factors")
     @classmethod
@@ -540,15 +541,15 @@ class TestbedConfig(_Model):
     stl_file: str | None = Field(
         None, pattern=r"^[A-Za-z0-9_./+-]+\.stl$", description="a user STL (axle along y, centred) instead of the generated wheel"
     )
-    normal_load_N: float | None = Field(
+    normal_load_N: Num | None = Field(
         None, gt=0.0, le=1e5, description="vertical load carried by the slide; its mass is normal_load_N / g "
         "(default 25 N when neither this nor effective_mass_kg is given)"
     )
-    effective_mass_kg: float | None = Field(
+    effective_mass_kg: Num | None = Field(
         None, gt=0.0, le=1e4, description="instead of normal_load_N: the slide's mass (load = m g)"
     )
-    slip: float = Field(0.2, ge=-1.0, le=0.95, description="commanded slip i = 1 - v_x/(omega r); negative = braked")
-    slip_angle_deg: float = Field(
+    slip: Num = Field(0.2, ge=-1.0, le=0.95, description="commanded slip i = 1 - v_x/(omega r); negative = braked")
+    slip_angle_deg: Num = Field(
         0.0, ge=-60.0, le=60.0, description="yaw beta of the wheel about +z; the carriage keeps moving along +x"
     )
     slip_radius: Literal["rim", "grouser_tip"] = Field(
@@ -556,28 +557,28 @@ class TestbedConfig(_Model):
         "lowest grouser tip does not slide over the ground; on the rim radius i = 0 already sweeps the tips "
         "backward by h/r) or the rim; the slip on both radii is recorded"
     )
-    carriage_speed_ms: float = Field(0.05, gt=0.0, le=5.0, description="carriage speed along +x")
-    travel_m: float = Field(0.2, gt=0.0, le=50.0, description="carriage travel while driving")
-    start_gap_m: float = Field(0.002, ge=0.0, le=0.5, description="gap between the lowest grouser and the bed surface at the start")
-    wall_margin_diameters: float = Field(
+    carriage_speed_ms: Num = Field(0.05, gt=0.0, le=5.0, description="carriage speed along +x")
+    travel_m: Num = Field(0.2, gt=0.0, le=50.0, description="carriage travel while driving")
+    start_gap_m: Num = Field(0.002, ge=0.0, le=0.5, description="gap between the lowest grouser and the bed surface at the start")
+    wall_margin_diameters: Num = Field(
         3.0, ge=0.0, le=100.0, description="clearance from the end walls at start and end of travel, in largest grain diameters"
     )
-    load_tolerance: float = Field(
+    load_tolerance: Num = Field(
         0.05, gt=0.0, le=0.5, description="settled when the vertical soil force over a settle chunk is within this fraction of the load"
     )
-    rest_speed_ms: float = Field(0.002, gt=0.0, le=1.0, description="settled when the slide speed is below this")
-    settle_chunk_s: float = Field(0.02, gt=0.0, le=10.0, description="settle check interval (forces averaged over it)")
-    settle_min_s: float = Field(0.1, ge=0.0, le=100.0, description="settle at least this long")
-    settle_max_s: float = Field(1.0, gt=0.0, le=1000.0, description="give up settling after this long (the run then fails loudly)")
-    settle_damping_Nsm: float | None = Field(
+    rest_speed_ms: Num = Field(0.002, gt=0.0, le=1.0, description="settled when the slide speed is below this")
+    settle_chunk_s: Num = Field(0.02, gt=0.0, le=10.0, description="settle check interval (forces averaged over it)")
+    settle_min_s: Num = Field(0.1, ge=0.0, le=100.0, description="settle at least this long")
+    settle_max_s: Num = Field(1.0, gt=0.0, le=1000.0, description="give up settling after this long (the run then fails loudly)")
+    settle_damping_Nsm: Num | None = Field(
         None, ge=0.0, le=1e6, description="viscous damping on the slide while settling (default: critical for a soil "
         "stiffness of load / mean grain diameter, 2 m sqrt(g/d))"
     )
-    drive_damping_Nsm: float = Field(0.0, ge=0.0, le=1e6, description="viscous damping on the slide while driving")
-    output_every_s: float = Field(0.005, gt=0.0, le=10.0, description="time between time-series rows")
-    n_blocks: int = Field(10, ge=4, le=200, description="blocks of the drive for the steady-state drift test")
-    min_steady_blocks: int = Field(4, ge=3, le=100, description="shortest steady window, in blocks")
-    drift_t: float = Field(
+    drive_damping_Nsm: Num = Field(0.0, ge=0.0, le=1e6, description="viscous damping on the slide while driving")
+    output_every_s: Num = Field(0.005, gt=0.0, le=10.0, description="time between time-series rows")
+    n_blocks: Int = Field(10, ge=4, le=200, description="blocks of the drive for the steady-state drift test")
+    min_steady_blocks: Int = Field(4, ge=3, le=100, description="shortest steady window, in blocks")
+    drift_t: Num = Field(
         2.0, gt=0.0, le=10.0, description="a channel drifts when |slope of its block means| > drift_t x its standard error"
     )
     render: bool = Field(True, description="write render.png (pyvista, off-screen)")
@@ -646,34 +647,34 @@ def check_testbed_fits(study: "Study") -> None:
 class ServoGains(_Model):
     """PI gains of the lateral stress servo (LIGGGHTS mesh/surface/stress/servo, ctrlPV force)."""
 
-    kp: float = Field(1.0, gt=0.0, le=100.0)
-    ki: float = Field(200.0, ge=0.0, le=1e4, description="integral gain: 20 left a ~1.3 % bias in shear, 200 holds sigma3 within 0.3 %")
-    vel_max_ms: float = Field(0.1, gt=0.0, le=10.0)
+    kp: Num = Field(1.0, gt=0.0, le=100.0)
+    ki: Num = Field(200.0, ge=0.0, le=1e4, description="integral gain: 20 left a ~1.3 % bias in shear, 200 holds sigma3 within 0.3 %")
+    vel_max_ms: Num = Field(0.1, gt=0.0, le=10.0)
 
 
 class TriaxialConfig(_Model):
     """A true-triaxial style cell with six planar walls: lateral walls servo sigma3 x face area,
     the platens consolidate to sigma3 and then shear at a constant axial strain rate."""
 
-    confining_pressures_Pa: tuple[Annotated[float, Field(ge=50.0, le=1e8)], ...] = Field(
+    confining_pressures_Pa: tuple[Annotated[Num, Field(ge=50.0, le=1e8)], ...] = Field(
         (5e3, 10e3, 20e3, 40e3), min_length=1, max_length=20
     )
-    sample_width_m: float = Field(0.06, gt=0.001, le=2.0)
-    height_to_width: float = Field(1.0, ge=0.5, le=3.0)
-    initial_solid_fraction: float = Field(0.35, gt=0.05, le=0.5, description="loose cloud the sample is poured into")
-    consolidation_friction: float | None = Field(
+    sample_width_m: Num = Field(0.06, gt=0.001, le=2.0)
+    height_to_width: Num = Field(1.0, ge=0.5, le=3.0)
+    initial_solid_fraction: Num = Field(0.35, gt=0.05, le=0.5, description="loose cloud the sample is poured into")
+    consolidation_friction: Num | None = Field(
         None, ge=0.0, le=2.0, description="friction during consolidation (lower = denser sample); default: contact.friction"
     )
-    axial_strain_rate_per_s: float = Field(0.5, gt=0.0, le=100.0)
-    max_axial_strain: float = Field(0.15, gt=0.005, le=0.6)
-    consolidation_s: float = Field(0.3, gt=0.0, le=100.0)
+    axial_strain_rate_per_s: Num = Field(0.5, gt=0.0, le=100.0)
+    max_axial_strain: Num = Field(0.15, gt=0.005, le=0.6)
+    consolidation_s: Num = Field(0.3, gt=0.0, le=100.0)
     servo: ServoGains = ServoGains()
-    lateral_stress_band: float = Field(
+    lateral_stress_band: Num = Field(
         0.05, gt=0.0, le=0.5, description="fail if the mean lateral stress during shear leaves sigma3 x (1 +- band)"
     )
     gravity: bool = Field(False, description="apply the study's gravity to the sample (off: the cell tests the soil, not its weight)")
     cohesion: Literal["free", "zero"] = "free"
-    output_every_strain: float = Field(0.001, gt=0.0, le=0.05)
+    output_every_strain: Num = Field(0.001, gt=0.0, le=0.05)
 
     @field_validator("confining_pressures_Pa")
     @classmethod
@@ -685,8 +686,8 @@ class TriaxialConfig(_Model):
 
 # ---------------------------------------------------------------- study
 class Output(_Model):
-    thermo_every: int = Field(1000, ge=1, le=10**8, description="steps between log thermo lines")
-    dump_every_s: float = Field(
+    thermo_every: Int = Field(1000, ge=1, le=10**8, description="steps between log thermo lines")
+    dump_every_s: Num = Field(
         0.0, ge=0.0, le=1e4, description="time between particle and wheel-mesh dumps during a dig (0 = final only)"
     )
     dump_format: Literal["binary", "text"] = Field(
@@ -705,7 +706,7 @@ class Study(_Model):
 
     name: str = Field("study", pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
     description: str = ""
-    gravity: float | Literal["earth", "mars", "moon"] = "earth"
+    gravity: Num | Literal["earth", "mars", "moon"] = "earth"
     engine: EngineConfig = EngineConfig()
     grains: Grains = Grains()
     contact: Contact = Contact()

@@ -87,6 +87,10 @@ def bed_box(study: Study) -> BoxGeometry:
     )
 
 
+#: Above this Young's modulus (Pa) LIGGGHTS needs ``hard_particles yes`` (fix property/global check).
+HARD_PARTICLES_ABOVE_PA = 1e9
+
+
 def neighbor_skin_m(study: Study) -> float:
     """Skin of half the smallest grain radius: builds stay rare, lists stay short."""
     return 0.5 * min(g.min_radius_m() for g in study.layer_grains())
@@ -117,4 +121,6 @@ def common_context(study: Study, ranks: int, deck_title: str) -> dict[str, Any]:
         "wall_group": "all",
         "thermo_every": study.output.thermo_every,
         "shape": {"kind": study.grains.shape.kind},
+        # LIGGGHTS refuses youngsModulus > 1e9 in SI units unless told the grains are hard
+        "hard_particles": max(mat.youngs_Pa) > HARD_PARTICLES_ABOVE_PA,
     }

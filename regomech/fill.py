@@ -470,5 +470,41 @@ def run_fill(
         "calibration_fills": history,
     }
     report["fill_key"] = fill_key(study)
+    problems = bed_physics_problems(report)
+    if problems:
+        # kept for diagnosis under another name: a bed.json would mark the fill finished
+        (run_dir / "bed.json").unlink(missing_ok=True)
+        write_json_atomic(run_dir / REJECTED_BED_JSON, report)
+        raise EngineError(
+            f"fill in {run_dir} is not a usable bed: " + "; ".join(problems) + f" (measurements in {REJECTED_BED_JSON})",
+            run_dir=str(run_dir),
+        )
     write_json_atomic(run_dir / "bed.json", report)
     return report
+
+
+#: Densest packing of equal spheres (pi / sqrt(18)); a bed above it has grains pulled into each other.
+MAX_SOLID_FRACTION = 0.74
+REJECTED_BED_JSON = "bed_rejected.json"
+
+
+def bed_physics_problems(report: dict[str, Any]) -> list[str]:
+    """Why a final bed's physics went wrong (empty when it is fine): unsettled, denser than the
+    densest sphere packing, or grains lost. A calibration trial may be unsettled; the bed the
+    other steps start from may not, or they would measure a bed still moving."""
+    problems = []
+    if not report.get("settled", False):
+        problems.append(
+            f"not settled: kinetic energy {report.get('kinetic_energy_J', float('nan')):.4g} J is above the threshold "
+            f"{report.get('settle_threshold_J', float('nan')):.4g} J after bed.settle_max_s (raise bed.settle_max_s, "
+            "or check cohesion and stiffness)"
+        )
+    phi = report.get("solid_fraction")
+    if isinstance(phi, float) and math.isfinite(phi) and phi > MAX_SOLID_FRACTION:
+        problems.append(
+            f"solid fraction {phi:.3f} is above {MAX_SOLID_FRACTION} (the densest sphere packing): grains overlap "
+            "deeply (cohesion too strong for the stiffness, or too soft grains)"
+        )
+    if report.get("lost_grains", 0):
+        problems.append(f"{report['lost_grains']} of {report.get('inserted_grains')} grains were lost")
+    return problems

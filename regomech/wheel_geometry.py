@@ -9,6 +9,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from regomech.strict import Int, Num
+
 _MAX_DIAMETER_M = 5.0
 _MAX_WIDTH_M = 2.0
 _MAX_GROUSERS = 200
@@ -31,7 +33,7 @@ class WheelGeometry(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    diameter_m: float = Field(
+    diameter_m: Num = Field(
         default=0.26,
         gt=0.0,
         lt=_MAX_DIAMETER_M,
@@ -41,7 +43,7 @@ class WheelGeometry(BaseModel):
             "'26 centimeters in diameter')."
         ),
     )
-    width_m: float = Field(
+    width_m: Num = Field(
         default=0.16,
         gt=0.0,
         lt=_MAX_WIDTH_M,
@@ -50,7 +52,7 @@ class WheelGeometry(BaseModel):
             "(Knuth et al. 2012); assumption: not re-verified against a primary drawing."
         ),
     )
-    grouser_count: int = Field(
+    grouser_count: Int = Field(
         default=31,
         ge=0,
         le=_MAX_GROUSERS,
@@ -59,7 +61,7 @@ class WheelGeometry(BaseModel):
             "by Knuth et al. 2012); not re-verified against a primary drawing."
         ),
     )
-    grouser_height_m: float = Field(
+    grouser_height_m: Num = Field(
         default=0.007,
         gt=0.0,
         description=(
@@ -68,7 +70,7 @@ class WheelGeometry(BaseModel):
             "the wheel radius."
         ),
     )
-    grouser_thickness_m: float = Field(
+    grouser_thickness_m: Num = Field(
         default=0.004,
         gt=0.0,
         description=(
@@ -83,7 +85,7 @@ class WheelGeometry(BaseModel):
             "(assumption on the profile)."
         ),
     )
-    rim_lip_height_m: float = Field(
+    rim_lip_height_m: Num = Field(
         default=0.0,
         ge=0.0,
         description=(
@@ -91,7 +93,7 @@ class WheelGeometry(BaseModel):
             "grouser_thickness_m); 0 = no lip. Assumption: none on the default wheel."
         ),
     )
-    mesh_size_m: float = Field(
+    mesh_size_m: Num = Field(
         default=0.03,
         gt=0.0,
         description=(

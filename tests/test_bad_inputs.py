@@ -69,8 +69,9 @@ STUDY_ROWS: list[Row] = [
     Row("type-steps-str", 'steps = "fill"\n', "steps"),
     Row("type-ranks-str", '[engine]\nranks = "two"\n', "engine.ranks"),
     Row("type-ranks-float", "[engine]\nranks = 1.5\n", "engine.ranks"),
-    Row("type-bool-num", "[contact]\nfriction = true\n", "contact.friction",
-        xfail="issue 13 item 6 (strict numbers) is not part of this change"),
+    Row("type-bool-num", "[contact]\nfriction = true\n", "contact.friction: a boolean (true) where a number is expected"),
+    Row("type-bool-int", "[bed]\nseed = true\n", "bed.seed: a boolean"),
+    Row("type-bool-wheel", "[wheel.geometry]\ndiameter_m = false\n", "wheel.geometry.diameter_m: a boolean"),
     Row("type-table-for-number", "[bed]\nlength_m = { a = 1 }\n", "bed.length_m"),
     Row("type-list-for-number", "[contact]\nfriction = [0.5]\n", "contact.friction"),
     # ranges
@@ -117,8 +118,9 @@ STUDY_ROWS: list[Row] = [
     Row("rolling-off", '[contact]\nrolling_model = "off"\nrolling_friction = 0.1\n', "rolling_friction"),
     Row("cohesion-strong", "[contact]\ncohesion_energy_density_Jm3 = 1e7\n", "cohesion_energy_density_Jm3"),
     Row("box-too-low-pour", "[bed]\nfill_height_m = 0.025\nbox_height_m = 0.0375\n", "box_height_m"),
-    Row("youngs-above-1e9", "[contact]\nyoungs_modulus_Pa = 9e11\n", "youngs_modulus_Pa",
-        xfail="issue 13 item 6 (validator and engine agree on E > 1e9) is not part of this change"),
+    # youngs_modulus_Pa in (1e9, 1e12) is no longer a bad input: the decks say hard_particles yes
+    # (tests/test_engine_agreement.py runs a 2e9 Pa fill); 1e12 and above stay refused
+    Row("youngs-1e12", "[contact]\nyoungs_modulus_Pa = 1e12\n", "contact.youngs_modulus_Pa"),
     # units
     Row("unit-radius-mm", '[grains]\nsize = { kind = "discrete", radii_m = [4.0, 5.0], mass_fractions = [0.5, 0.5] }\n',
         "grains.size.radii_m"),
