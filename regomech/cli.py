@@ -58,7 +58,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _sigterm)  # unwind like Ctrl-C: the engine is stopped too
     from regomech.cost import check_cost, estimate_cost
 
+    from regomech.geometry_checks import check_study_geometry
+
     study = load_study(args.study)
+    check_study_geometry(study)  # a bad STL or a wheel too large for the bed, before any engine run
     engine = _engine(study.engine, args.ranks)
     cost = estimate_cost(study, engine.ranks)
     if not args.no_cost_limits:
@@ -91,7 +94,10 @@ def cmd_render(args: argparse.Namespace) -> int:
 
     from regomech.cost import estimate_cost
 
+    from regomech.geometry_checks import check_study_geometry
+
     study = load_study(args.study)
+    check_study_geometry(study)
     ensure_output_dir(Path(args.out))
     paths = render_study(study, Path(args.out), args.ranks)
     for p in paths:

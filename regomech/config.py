@@ -899,6 +899,22 @@ def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+#: Tables whose ``stl_file`` names a user mesh: resolved against the study file's folder.
+_STL_TABLES = ("wheel", "testbed")
+
+
+def _resolve_stl_paths(data: dict[str, Any], study_path: Path) -> None:
+    """Make a relative ``stl_file`` absolute against the folder of the file that names it (as
+    ``extends`` is), so a study runs the same from any working directory. Other types are
+    left for validation to refuse."""
+    for table in _STL_TABLES:
+        section = data.get(table)
+        if isinstance(section, dict) and isinstance(section.get("stl_file"), str):
+            value = section["stl_file"]
+            if value and not Path(value).is_absolute():
+                section["stl_file"] = str((study_path.parent / value).resolve())
+
+
 def read_study_dict(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict[str, Any]:
     """The raw TOML of a study, with ``extends = "other.toml"`` (relative to this file)
     resolved: this file's tables are deep-merged over the other's."""
@@ -911,6 +927,7 @@ def read_study_dict(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict[str,
         data = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ConfigError(f"{p}: not valid TOML: {err}") from None
+    _resolve_stl_paths(data, p)
     base = data.pop("extends", None)
     if base is None:
         return data

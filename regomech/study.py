@@ -12,6 +12,7 @@ from regomech import experiments
 from regomech.config import Study
 from regomech.engine import Engine, ProgressCallback
 from regomech.errors import EngineError
+from regomech.geometry_checks import check_study_geometry
 from regomech.numerics import warn_overlaps
 from regomech.fill import fill_key, load_bed, plan_fill, run_fill, write_fill_inputs
 from regomech.util import write_json_atomic
@@ -21,6 +22,7 @@ ProgressFactory = Callable[[str], ProgressCallback | None]
 
 def render_study(study: Study, out_dir: Path, ranks: int | None = None) -> list[Path]:
     """Write every step's deck (and the files it reads) without running anything."""
+    check_study_geometry(study)
     warn_overlaps(study)
     ranks = ranks or study.engine.ranks
     written = [write_fill_inputs(plan_fill(study, ranks), study, Path(out_dir) / "fill")]
@@ -87,6 +89,7 @@ def run_study(
     (each finished step leaves ``<step>/step_done.json``), so a killed run continues.
     """
     out_dir = Path(out_dir)
+    check_study_geometry(study)  # a bad STL or a wheel too large for the bed fails before the fill
     warn_overlaps(study)
     out_dir.mkdir(parents=True, exist_ok=True)
 

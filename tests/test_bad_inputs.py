@@ -54,6 +54,8 @@ def _sweep(body: str, mode: str = "list") -> str:
 
 
 _LAYERS2 = ('[[bed.layers]]\nname = "a"\nthickness_m = 0.01\n[[bed.layers]]\nname = "b"\nthickness_m = 0.01\n')
+# a wheel step on the tiny base (its soft grains overlap more under the default wheel)
+_WHEEL = 'steps = ["fill", "wheel"]\n[overlap]\nwarn_ratio = 0.4\nmax_ratio = 0.4\n'
 RUN = ("run",)
 RUN_RENDER = ("run", "render")
 
@@ -206,9 +208,14 @@ STUDY_ROWS: list[Row] = [
     Row("env-exe-not-on-path", "", "not on PATH", rc=3, env={"REGOMECH_LIGGGHTS": "no-such-liggghts-xyz"}, commands=RUN),
     Row("env-max-grains", "", "REGOMECH_MAX_GRAINS", env={"REGOMECH_MAX_GRAINS": "-5"}, commands=RUN),
     Row("env-max-steps-text", "", "REGOMECH_MAX_STEPS", env={"REGOMECH_MAX_STEPS": "lots"}, commands=RUN),
-    # geometry checks that still come after the fill (issue 13 item 5, not part of this change)
-    Row("stl-missing", '[wheel]\nstl_file = "/nonexistent/wheel.stl"\n', "wheel.stl",
-        xfail="issue 13 item 5 (geometry checked before the fill) is not part of this change", commands=RUN),
+    # geometry checked before the fill (issue 13 item 5; the STL defects in tests/test_geometry_checks.py)
+    Row("stl-missing", _WHEEL + '[wheel]\nstl_file = "/nonexistent/wheel.stl"\n', "wheel.stl_file: mesh file",
+        commands=RUN_RENDER),
+    Row("trav-stl", _WHEEL + '[wheel]\nstl_file = "../../../../../../../../etc/passwd.stl"\n', "/etc/passwd.stl",
+        commands=RUN_RENDER),
+    Row("stl-relative-missing", _WHEEL + '[wheel]\nstl_file = "cube.stl"\n', "row/cube.stl", commands=RUN_RENDER),
+    Row("wheel-gt-bed", _WHEEL + "[wheel.geometry]\ndiameter_m = 0.5\n", "is too large for bed.length_m",
+        commands=RUN_RENDER),
 ]
 
 
