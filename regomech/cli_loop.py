@@ -27,6 +27,9 @@ def cmd_loop(args: argparse.Namespace) -> int:
     candidates = None
     if args.candidates:
         candidates = [c.strip() for c in args.candidates.split(",") if c.strip()]
+    if args.dry_run:
+        return _dry_run(args, candidates)
+    _check_inputs(args)  # [free] bounds and unit slips, before the run cache is made or a DEM run starts
     out = Path(args.out)
     cache = Path(args.cache) if args.cache else out / "loop" / "runs"
     ev = Evaluator(cache, jobs=args.jobs, log=log)
@@ -47,6 +50,40 @@ def cmd_loop(args: argparse.Namespace) -> int:
             err = f"; error against the other measurement {p['error']['total']:.4g}" if p.get("error") else ""
             print(f"prediction of the {p['kind']} test: {pred}{err}")
         print(f"report: {out / 'loop' / 'report.md'}")
+    return 0
+
+
+def _check_inputs(args: argparse.Namespace) -> None:
+    from regomech.config import read_study_dict
+    from regomech.loop import model_study_dict
+    from regomech.loop_checks import check_loop_inputs
+    from regomech.measured import load_measured
+
+    measured = load_measured(args.measured)
+    check_loop_inputs(measured, model_study_dict(read_study_dict(args.study), measured))
+
+
+def _dry_run(args: argparse.Namespace, candidates: list[str] | None) -> int:
+    """Validate everything and print the first batch of DEM runs with their cost; run nothing."""
+    from regomech.config import read_study_dict
+    from regomech.loop import plan_loop
+    from regomech.measured import load_measured
+
+    measured = load_measured(args.measured)
+    plan = plan_loop(measured, read_study_dict(args.study), candidates=candidates)
+    if args.other is not None:
+        load_measured(args.other)
+    if args.other_study is not None:
+        read_study_dict(args.other_study)
+    print(f"loop {measured.kind} measurement {measured.name}: inputs valid; free "
+          + (", ".join(f"{k} [{lo:g}, {hi:g}]" for k, (lo, hi) in plan["free"].items()) or "none")
+          + f"; candidates {', '.join(plan['candidates']) or 'none'}")
+    print(f"batch 1: {len(plan['runs'])} DEM run(s), about {plan['core_hours']:.3g} core-hours in all:")
+    for i, run in enumerate(plan["runs"]):
+        params = ", ".join(f"{k}={v:.4g}" for k, v in run["params"].items()) or "-"
+        print(f"  {i:3d}  {run['role']:24s} {params}  ({run['cost'].summary()})")
+    print(f"later batches (confirmation fits, up to --max-rounds {args.max_rounds} effects, the prediction) "
+          "depend on these results; nothing was run")
     return 0
 
 
@@ -71,4 +108,6 @@ def add_subcommands(subparsers: Any) -> None:
     p.add_argument("--max-rounds", type=int, default=3, help="effects added at most (default 3)")
     p.add_argument("--no-predict", action="store_true", help="do not run the other test")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--dry-run", action="store_true",
+                   help="validate everything and print the first batch of DEM runs with their estimated cost; run nothing")
     p.set_defaults(func=cmd_loop)

@@ -62,7 +62,7 @@ import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pandas as pd
@@ -891,14 +891,15 @@ class _Loop:
         return req
 
     # -- the procedure
-    def execute(self) -> dict[str, Any]:
-        t0 = time.monotonic()
-        m = self.m
-        log = self.log
-        ref = {s.key: _snap(s.lo + 0.5 * (s.hi - s.lo), s.lo, s.hi) for s in self.free}
-        log(f"loop: {m.kind} measurement {m.name} ({len(m.frame)} rows, {self.comp.size} bins, channels "
-            f"{', '.join(m.channels)}); free {', '.join(s.key for s in self.free) or 'none'}; candidates "
-            f"{', '.join(e.name for e in self.cands) or 'none'}")
+    def reference_params(self) -> dict[str, float]:
+        """The free parameters at the middle of their bounds: the reference run."""
+        return {s.key: _snap(s.lo + 0.5 * (s.hi - s.lo), s.lo, s.hi) for s in self.free}
+
+    def batch1_requests(
+        self, ref: dict[str, float]
+    ) -> tuple[list[tuple[dict[str, float], str]], dict[str, list[dict[str, float]]]]:
+        """The first batch of DEM runs (its requests and each candidate's design points); shared by
+        :meth:`execute` and the dry run, so ``loop --dry-run`` lists exactly what would run first."""
         # batch 1: reference, star design of the free parameters, replicate, candidate designs
         reqs: list[tuple[dict[str, float], str]] = [(dict(ref), "reference")]
         for s in self.free:
@@ -918,6 +919,17 @@ class _Loop:
                     req = {**ref, ps.key: _snap(v, ps.lo, ps.hi)}
                     designs.setdefault(e.name, []).append(req)
                     reqs.append((req, f"design:{e.name}"))
+        return reqs, designs
+
+    def execute(self) -> dict[str, Any]:
+        t0 = time.monotonic()
+        m = self.m
+        log = self.log
+        ref = self.reference_params()
+        log(f"loop: {m.kind} measurement {m.name} ({len(m.frame)} rows, {self.comp.size} bins, channels "
+            f"{', '.join(m.channels)}); free {', '.join(s.key for s in self.free) or 'none'}; candidates "
+            f"{', '.join(e.name for e in self.cands) or 'none'}")
+        reqs, designs = self.batch1_requests(ref)
         log(f"batch 1: reference, {len(self.free) * len(DESIGN_FRACTIONS)} design run(s) of the free parameters, "
             f"{'1 replicate, ' if self.use_replicate else ''}{sum(len(v) for v in designs.values())} candidate design run(s)")
         outs = self.run(reqs)
@@ -1177,6 +1189,9 @@ def run_loop(
     to the test). Returns the summary (as written).
     """
     log = log or (lambda msg: None)
+    from regomech.loop_checks import check_loop_inputs
+
+    check_loop_inputs(measured, model_study_dict(base, measured))  # before anything is written or run
     out = Path(out_dir) / LOOP_DIR
     out.mkdir(parents=True, exist_ok=True)
     if candidates is not None:
@@ -1203,6 +1218,42 @@ def run_loop(
         f"{', '.join(e['name'] for e in summary['effects_added']) or 'none'}; {summary['dem_runs']} DEM run(s); "
         f"report in {out / 'report.md'}")
     return summary
+
+
+def plan_loop(
+    measured: Measured,
+    base: Mapping[str, Any],
+    *,
+    candidates: Sequence[str] | None = None,
+    model_noise: bool = True,
+    ranks: int = 1,
+) -> dict[str, Any]:
+    """What ``regomech loop --dry-run`` shows: every input checked (sidecar, study, ``[free]``
+    bounds, unit slips), and the first batch of DEM runs with each run's estimated cost. Runs
+    nothing and writes nothing. Later batches depend on the first one's results."""
+    from regomech.cost import estimate_cost
+    from regomech.loop_checks import check_loop_inputs
+
+    check_loop_inputs(measured, model_study_dict(base, measured))
+    if candidates is not None:
+        for c in candidates:
+            get_effect(c)
+    # no evaluator: the dry run only builds requests, it never runs one
+    lp = _Loop(measured, base, cast(Evaluator, None), candidates, lambda msg: None, MAX_ROUNDS, model_noise)
+    reqs, _ = lp.batch1_requests(lp.reference_params())
+    runs: list[dict[str, Any]] = []
+    for params, role in reqs:
+        dem_params = {k: v for k, v in params.items() if ":" not in k or get_effect(k.split(":")[0]).needs_dem}
+        study = study_from_dict(lp.study_for(dem_params, role), source=f"loop run {role}")
+        runs.append({"role": role, "params": dem_params, "cost": estimate_cost(study, ranks)})
+    return {
+        "kind": measured.kind,
+        "free": {s.key: [s.lo, s.hi] for s in lp.free},
+        "candidates": [e.name for e in lp.cands],
+        "not_applicable": lp.not_applicable,
+        "runs": runs,
+        "core_hours": sum(r["cost"].core_hours for r in runs),
+    }
 
 
 def loop_from_files(measured_path: Path, study_path: Path, out_dir: Path, *, other_path: Path | None = None,
