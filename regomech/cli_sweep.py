@@ -60,7 +60,7 @@ def _out_dir(study: Path, out: Path | None) -> Path:
 
 def _entries(study: Path, out_dir: Path) -> list[dict[str, Any]]:
     """Cases of the study file (when given) or of the directory's sweep.json."""
-    from regomech.executors import sweep_entries
+    from regomech.execution.status import sweep_entries
     from regomech.sweep import load_sweep
 
     if study.is_dir():
@@ -101,7 +101,7 @@ def _print_event(event: Any) -> None:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from regomech import executors
+    from regomech.execution import local, slurm_submit
     from regomech.sweep import load_sweep
 
     from regomech.sweep import check_out_dir_reuse
@@ -123,13 +123,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     on_event = None if args.quiet else _print_event
     _exit_on_sigterm()
     if args.executor == "local":
-        outcome = executors.run_local(plan, out_dir, jobs=args.jobs, retry_failed=args.retry_failed, on_event=on_event)
+        outcome = local.run_local(plan, out_dir, jobs=args.jobs, retry_failed=args.retry_failed, on_event=on_event)
     else:
-        settings = executors.SlurmSettings(
+        settings = slurm_submit.SlurmSettings(
             partition=args.partition, time_limit=args.time, mem_per_task=args.mem, account=args.account,
             extra_sbatch_lines=tuple(args.sbatch_line or ()), max_parallel=args.max_parallel,
         )
-        outcome = executors.run_slurm(
+        outcome = slurm_submit.run_slurm(
             plan, out_dir, settings, retry_failed=args.retry_failed, wait=not args.no_wait,
             poll_s=args.poll, timeout_s=args.timeout, on_event=on_event,
         )
@@ -158,7 +158,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------- status / collect
 def cmd_status(args: argparse.Namespace) -> int:
-    from regomech.executors import status_counts, study_status
+    from regomech.execution.status import status_counts, study_status
 
     out_dir = _out_dir(args.study, args.out)
     statuses = study_status(out_dir, _entries(args.study, out_dir))
@@ -204,7 +204,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------- one task
 def cmd_case(args: argparse.Namespace) -> int:
-    from regomech.executors import run_case
+    from regomech.execution.runner import run_case
 
     _exit_on_sigterm()
     rec = run_case(args.case_dir, bed_dir=args.bed_dir, force=args.force)
@@ -215,7 +215,7 @@ def cmd_case(args: argparse.Namespace) -> int:
 
 
 def cmd_bed(args: argparse.Namespace) -> int:
-    from regomech.executors import run_bed
+    from regomech.execution.runner import run_bed
 
     _exit_on_sigterm()
     rec = run_bed(args.bed_dir, force=args.force)

@@ -23,16 +23,8 @@ import pandas as pd
 
 from regomech import experiments
 from regomech.errors import ExecutorError, ParseError
-from regomech.executors import (
-    CASE_JSON,
-    STEP_OUTPUTS,
-    SUMMARIES_JSON,
-    bed_root,
-    case_dir,
-    read_record,
-    study_status,
-    sweep_entries,
-)
+from regomech.execution.layout import CASE_JSON, STEP_OUTPUTS, SUMMARIES_JSON, bed_root, case_dir, read_record
+from regomech.execution.status import study_status, sweep_entries
 from regomech.util import write_bytes_atomic, write_text_atomic
 
 RESULTS_PARQUET = "results.parquet"

@@ -137,7 +137,7 @@ def run_study_exclusive(
     holder that died (even by SIGKILL) leaves no stale lock. Engines a killed runner left
     working in ``out_dir`` are stopped before anything runs.
     """
-    from regomech.executors import stop_stale_engines, study_lock
+    from regomech.execution.locks import stop_stale_engines, study_lock
 
     out_dir = Path(out_dir)
     engine.version()  # the executable is LIGGGHTS before anything is written or locked

@@ -338,6 +338,7 @@ def test_results_table_flattening(tmp_path: Path) -> None:
 def test_slurm_submission_layout_without_cluster(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Scripts, task lists, dependencies and records of a submission (sbatch faked)."""
     from regomech import slurm
+    from regomech.execution import local  # select_work looks _slurm_states up there
 
     submitted: list[tuple[Path, tuple[str, ...], str]] = []
 
@@ -346,7 +347,7 @@ def test_slurm_submission_layout_without_cluster(tmp_path: Path, monkeypatch: py
         return str(500 + len(submitted))
 
     monkeypatch.setattr(slurm, "submit", fake_submit)
-    monkeypatch.setattr(executors, "_slurm_states", lambda ids: {})
+    monkeypatch.setattr(local, "_slurm_states", lambda ids: {})
     study = _study(tmp_path, '[sweep]\nmode = "grid"\n[sweep.parameters]\n'
                              '"contact.friction" = [0.3, 0.5]\n"triaxial.max_axial_strain" = [0.1, 0.2]\n')
     plan = load_sweep(study)
@@ -373,7 +374,7 @@ def test_slurm_submission_layout_without_cluster(tmp_path: Path, monkeypatch: py
     sub = json.loads((out / "slurm" / "001" / "submission.json").read_text())
     assert [g["job"] for g in sub["cases"]] == ["502", "503"] and outcome.job_ids == ["501", "502", "503"]
     # queued jobs are not submitted twice
-    monkeypatch.setattr(executors, "_slurm_states", lambda ids: {i: "PENDING" for i in ids})
+    monkeypatch.setattr(local, "_slurm_states", lambda ids: {i: "PENDING" for i in ids})
     again = executors.submit_slurm(plan, out, settings, python="/opt/py/bin/python")
     assert again.job_ids == [] and len(submitted) == 3
 
