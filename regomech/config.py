@@ -399,7 +399,8 @@ class Bed(_Model):
             names = [layer.name for layer in self.layers]
             if len(set(names)) != len(names):
                 raise ValueError(f"layer names must be unique, got {names}")
-        if self.box_height_m is not None and self.box_height_m < 1.5 * self.fill_height_m:
+        # relative slack: 1.5 x 0.025 is 0.037500000000000006 in floating point, and 0.0375 is meant
+        if self.box_height_m is not None and self.box_height_m < 1.5 * self.fill_height_m * (1.0 - 1e-9):
             raise ValueError(
                 f"box_height_m = {self.box_height_m} m must be at least 1.5 x fill_height_m "
                 f"= {1.5 * self.fill_height_m:.6g} m"

@@ -119,7 +119,12 @@ STUDY_ROWS: list[Row] = [
     Row("gravity-preset", 'gravity = "jupiter"\n', "gravity"),
     Row("rolling-off", '[contact]\nrolling_model = "off"\nrolling_friction = 0.1\n', "rolling_friction"),
     Row("cohesion-strong", "[contact]\ncohesion_energy_density_Jm3 = 1e7\n", "cohesion_energy_density_Jm3"),
-    Row("box-too-low-pour", "[bed]\nfill_height_m = 0.025\nbox_height_m = 0.0375\n", "box_height_m"),
+    # exactly 1.5 x fill passes the Bed check (no float round-off in its message); the fill plan
+    # refuses it for the pour (run, render), which `plan` (a listing of cases) does not make
+    Row("box-too-low-pour", "[bed]\nfill_height_m = 0.025\nbox_height_m = 0.0375\n",
+        "bed.box_height_m: the pour needs a domain at least", commands=RUN_RENDER),
+    Row("box-below-1.5-fill", "[bed]\nfill_height_m = 0.025\nbox_height_m = 0.0374\n",
+        "box_height_m = 0.0374 m must be at least 1.5 x fill_height_m = 0.0375 m"),
     # youngs_modulus_Pa in (1e9, 1e12) is no longer a bad input: the decks say hard_particles yes
     # (tests/test_engine_agreement.py runs a 2e9 Pa fill); 1e12 and above stay refused
     Row("youngs-1e12", "[contact]\nyoungs_modulus_Pa = 1e12\n", "contact.youngs_modulus_Pa"),
