@@ -183,7 +183,7 @@ def plan_fill(study: Study, ranks: int = 1, pour_friction: dict[str, float] | No
 def write_fill_inputs(plan: FillPlan, study: Study, run_dir: Path) -> Path:
     """Write the deck and the resolved study into ``run_dir``."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "study.json").write_text(json.dumps(study.model_dump(mode="json"), indent=2))
+    write_json_atomic(run_dir / "study.json", study.model_dump(mode="json"))
     return plan.deck.write(run_dir)
 
 

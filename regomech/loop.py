@@ -73,7 +73,7 @@ from regomech.config import Study, read_study_dict, study_from_dict
 from regomech.effects import CATALOGUE, Effect, effects_for, get_effect
 from regomech.errors import ConfigError, EngineError, RegomechError
 from regomech.measured import Measured, load_measured
-from regomech.util import write_json_atomic, write_text_atomic
+from regomech.util import save_figure_atomic, write_json_atomic, write_text_atomic
 
 __all__ = [
     "DELTA_BIC_MAX",
@@ -1401,7 +1401,7 @@ def write_plots(lp: _Loop, baseline: _State, final: _State, rounds: list[dict[st
     axes[-1].set_xlabel(xlabel)
     added = ", ".join(final.effects) or "no effect added"
     axes[0].set_title(f"{m.name}: measured and model, before (baseline) and after ({added})", fontsize=9)
-    fig.savefig(out / "fit_before_after.png", dpi=110)
+    save_figure_atomic(fig, out / "fit_before_after.png", dpi=110)
     files["fit"] = "fit_before_after.png"
     # residuals
     fig = _figure(7.5, 2.4 * len(chans))
@@ -1421,7 +1421,7 @@ def write_plots(lp: _Loop, baseline: _State, final: _State, rounds: list[dict[st
     axes[0].legend(fontsize=7, ncol=2)
     axes[0].set_title("residuals (model - measured, bin means); grey: 1 sigma (noise + model noise)", fontsize=9)
     axes[-1].set_xlabel(xlabel)
-    fig.savefig(out / "residuals_before_after.png", dpi=110)
+    save_figure_atomic(fig, out / "residuals_before_after.png", dpi=110)
     files["residuals"] = "residuals_before_after.png"
     # candidates
     rows = [(r["round"], c) for r in rounds for c in r["candidates"]]
@@ -1442,7 +1442,7 @@ def write_plots(lp: _Loop, baseline: _State, final: _State, rounds: list[dict[st
     ax.set_xlabel("total error (mean NRMSE over channels) with the candidate")
     ax.legend(fontsize=7)
     ax.set_title("candidate effects (green: significant; light: screened out / failed)", fontsize=9)
-    fig.savefig(out / "candidates.png", dpi=110)
+    save_figure_atomic(fig, out / "candidates.png", dpi=110)
     files["candidates"] = "candidates.png"
     if prediction and prediction.get("_plot"):
         ocomp, oy, orun = prediction["_plot"]
@@ -1462,7 +1462,7 @@ def write_plots(lp: _Loop, baseline: _State, final: _State, rounds: list[dict[st
         axes[0].legend(fontsize=7)
         axes[0].set_title(f"prediction of {om.name} from the calibrated soil (no refit)", fontsize=9)
         axes[-1].set_xlabel("time (s)" if om.kind == "wheel" else "axial strain (-)")
-        fig.savefig(out / "prediction.png", dpi=110)
+        save_figure_atomic(fig, out / "prediction.png", dpi=110)
         files["prediction"] = "prediction.png"
     return files
 

@@ -534,8 +534,9 @@ def _new_figure(width: float, height: float) -> Any:
 def _save(fig: Any, path: str | Path) -> Path:
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, format="png", dpi=120)
-    return out
+    from regomech.util import save_figure_atomic
+
+    return save_figure_atomic(fig, out, dpi=120)
 
 
 def plot_stress_strain(curves: pd.DataFrame, path: str | Path) -> Path:

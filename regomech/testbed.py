@@ -41,7 +41,6 @@ drifting channels; the statistics are then over the last ``min_steady_blocks`` b
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import warnings
@@ -61,7 +60,7 @@ from regomech.io import read_dump, read_fix_print
 from regomech.io.bindump import COLUMNS_SUFFIX
 from regomech.meshes import build_wheel_stl, check_mesh, load_user_stl
 from regomech.render import RenderedDeck, render_template
-from regomech.util import write_json_atomic, write_text_atomic
+from regomech.util import save_figure_atomic, write_json_atomic, write_text_atomic
 
 MESH_DIR = Path(__file__).resolve().parent.parent / "meshes"
 STEP_DIR = "testbed"
@@ -261,7 +260,7 @@ def write_testbed_inputs(plan: TestbedPlan, study: Study, run_dir: Path, bed_dir
     if link.is_symlink() or link.exists():
         link.unlink()
     link.symlink_to(os.path.relpath((Path(bed_dir) / RESTART_NAME).resolve(), run_dir.resolve()))
-    (run_dir / "study.json").write_text(json.dumps(study.model_dump(mode="json"), indent=2))
+    write_json_atomic(run_dir / "study.json", study.model_dump(mode="json"))
     return plan.deck.write(run_dir)
 
 
@@ -574,7 +573,7 @@ def plot_testbed(ts: pd.DataFrame, steady: dict[str, Any], path: Path) -> Path:
     axes[-1].set_xlabel("travel (mm)")
     state = "steady" if steady["steady"] else "NOT steady"
     axes[0].set_title(f"slip {steady['slip_commanded']:g}, beta {steady['slip_angle_deg']:g} deg ({state} window shaded)", fontsize=9)
-    fig.savefig(path, dpi=110)
+    save_figure_atomic(fig, path, dpi=110)
     return path
 
 
@@ -708,7 +707,7 @@ def plot_slip_curve(curve: pd.DataFrame, path: Path) -> Path:
         ax.axhline(0.0, color="0.6", lw=0.6)
     axes[0].legend(fontsize=8)
     axes[-1].set_xlabel("slip i = 1 - v cos(beta) / (omega r)")
-    fig.savefig(path, dpi=110)
+    save_figure_atomic(fig, path, dpi=110)
     return path
 
 

@@ -15,7 +15,7 @@ from typing import Any
 from regomech import wheel as wheel_step
 from regomech.config import Study
 from regomech.engine import Engine, ProgressCallback
-from regomech.util import write_json_atomic
+from regomech.util import save_figure_atomic, write_json_atomic
 
 
 def scaled_study(study: Study, factor: float) -> Study:
@@ -94,7 +94,7 @@ def plot(comparison: dict[str, Any], path: Path) -> Path:
                     textcoords="offset points", xytext=(4, 4))
     ax.legend()
     ax.grid(alpha=0.3)
-    fig.savefig(path, dpi=120)
+    save_figure_atomic(fig, path, dpi=120)
     return path
 
 

@@ -31,12 +31,25 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
+def _file_mode() -> int:
+    """The mode a plain ``open()`` would give a new file (0666 less the umask), read without
+    changing the process umask; mkstemp's 0600 would hide results from the user's group."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return 0o666 & ~int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    return 0o644
+
+
 def write_bytes_atomic(path: Path, data: bytes) -> Path:
-    """Write via a temporary file in the same directory and rename: never a torn file."""
+    """Write via a temporary file in the same directory, fsync and rename: never a torn file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, _file_mode())
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
@@ -54,6 +67,15 @@ def write_json_atomic(path: Path, obj: Any) -> Path:
 
 def write_text_atomic(path: Path, text: str) -> Path:
     return write_bytes_atomic(path, text.encode())
+
+
+def save_figure_atomic(fig: Any, path: Path, dpi: int = 120) -> Path:
+    """A matplotlib figure as PNG, written atomically like every other result file."""
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    return write_bytes_atomic(Path(path), buf.getvalue())
 
 
 def free_bytes(path: Path) -> int:

@@ -43,7 +43,7 @@ from regomech.io.bindump import COLUMNS_SUFFIX
 from regomech.meshes import build_wheel_stl, check_mesh, load_user_stl, mesh_cache_dir
 from regomech.numerics import record_and_check_overlap
 from regomech.render import RenderedDeck, render_template
-from regomech.util import write_json_atomic, write_text_atomic
+from regomech.util import save_figure_atomic, write_json_atomic, write_text_atomic
 
 TIMESERIES_RAW = "wheel_raw.txt"
 TIMESERIES_COLUMNS = ["step", "Fx", "Fy", "Fz", "Tx", "Ty", "Tz", "cx", "cz", "px", "w_arm", "w_spin", "r_arm"]
@@ -344,7 +344,7 @@ def plot_torque_sinkage(ts: pd.DataFrame, path: Path) -> Path:
         for ax in (ax1, ax2):
             ax.axvline(float(dig["time_s"].iloc[0]), color="0.5", ls="--", lw=0.8)
         ax1.text(float(dig["time_s"].iloc[0]), ax1.get_ylim()[1], " spin starts", va="top", fontsize=8, color="0.4")
-    fig.savefig(path, dpi=120)
+    save_figure_atomic(fig, path, dpi=120)
     return path
 
 
