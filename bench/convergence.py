@@ -8,9 +8,9 @@ with ``model_copy``, so probes above the caps still run). Differences are agains
 - triaxial: the soft-grain rig of issue #11 (3-4 mm spheres, E = 5 MPa, Hertz-Mindlin, friction
   0.5, no rolling resistance, 720 grains), sigma3 = 10, 20 and 40 kPa: q at 5 % axial strain,
   peak q (to 6 %), void ratio after consolidation;
-- wheel: the quickstart wheel (10 cm, 1.5 kg on the 947 mm arm, 3 rad/s) on one common bed:
-  mean dig torque, final sinkage;
-- fill: the quickstart bed: bulk density.
+- wheel: the quickstart wheel (10 cm, 1.5 kg on the 947 mm arm, 3 rad/s, 0.8 s dig) on one
+  common bed: mean dig torque, final sinkage; plus two replicates at the automatic step with the
+  wheel started 10 and 20 um higher, whose spread is the chaotic scatter.
 
 "converged" means within 2 % of the smallest step (the issue's band); a factor whose run and
 every smaller one pass is safe. Run: ``.venv/bin/python bench/convergence.py [--quick]``
