@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 import shutil
 import warnings
@@ -335,6 +336,16 @@ def analyse_bed(study: Study, plan: FillPlan, run_dir: Path, result: RunResult |
     report["overlap"] = record_and_check_overlap(study, "fill", soil, run_dir, None)
     report["timestep"] = "timestep.json"
     return report
+
+
+def link_bed_restart(run_dir: Path, bed_dir: Path) -> Path:
+    """Link ``run_dir/bed.restart`` to the bed's restart, relatively, so a study directory
+    (beds/ and cases/ side by side) can be moved; an older link is replaced."""
+    link = Path(run_dir) / RESTART_NAME
+    if link.is_symlink() or link.exists():
+        link.unlink()
+    link.symlink_to(os.path.relpath((Path(bed_dir) / RESTART_NAME).resolve(), Path(run_dir).resolve()))
+    return link
 
 
 def load_bed(bed_dir: Path) -> dict[str, Any]:

@@ -55,7 +55,7 @@ from regomech.config import Study
 from regomech.decks import common_context
 from regomech.engine import Engine, ProgressCallback, RunResult
 from regomech.errors import ConfigError, EngineError
-from regomech.fill import RESTART_NAME, load_bed
+from regomech.fill import RESTART_NAME, link_bed_restart, load_bed
 from regomech.io import read_dump, read_fix_print
 from regomech.io.bindump import COLUMNS_SUFFIX
 from regomech.meshes import build_wheel_stl, check_mesh, load_user_stl
@@ -256,10 +256,7 @@ def write_testbed_inputs(plan: TestbedPlan, study: Study, run_dir: Path, bed_dir
     if study.output.dump_every_s > 0 and study.output.dump_format == "binary":
         write_text_atomic(run_dir / (MOVIE_DUMP["binary"] + COLUMNS_SUFFIX), " ".join(MOVIE_COLUMNS) + "\n")
     write_yawed_stl(plan.wheel_stl, run_dir / WHEEL_STL, plan.slip_angle_rad)
-    link = run_dir / RESTART_NAME
-    if link.is_symlink() or link.exists():
-        link.unlink()
-    link.symlink_to(os.path.relpath((Path(bed_dir) / RESTART_NAME).resolve(), run_dir.resolve()))
+    link_bed_restart(run_dir, bed_dir)
     write_json_atomic(run_dir / "study.json", study.model_dump(mode="json"))
     return plan.deck.write(run_dir)
 

@@ -21,9 +21,7 @@ equilibrium without inertia and is useful for very slow rigs.
 """
 from __future__ import annotations
 
-import json
 import math
-import os
 import shutil
 import warnings
 from dataclasses import dataclass
@@ -37,7 +35,7 @@ from regomech.config import Study
 from regomech.decks import common_context
 from regomech.engine import Engine, ProgressCallback, RunResult
 from regomech.errors import ConfigError, EngineError
-from regomech.fill import RESTART_NAME, load_bed
+from regomech.fill import RESTART_NAME, link_bed_restart, load_bed
 from regomech.io import read_dump, read_fix_print
 from regomech.io.bindump import COLUMNS_SUFFIX
 from regomech.meshes import build_wheel_stl, check_mesh, load_user_stl, mesh_cache_dir
@@ -164,12 +162,8 @@ def write_wheel_inputs(plan: WheelPlan, study: Study, run_dir: Path, bed_dir: Pa
             run_dir / (MOVIE_DUMP["binary"] + COLUMNS_SUFFIX), " ".join(MOVIE_COLUMNS) + "\n"
         )
     shutil.copyfile(plan.wheel_stl, run_dir / "wheel.stl")
-    link = run_dir / RESTART_NAME
-    if link.is_symlink() or link.exists():
-        link.unlink()
-    # relative, so a study directory (beds/ and cases/ side by side) can be moved
-    link.symlink_to(os.path.relpath((Path(bed_dir) / RESTART_NAME).resolve(), run_dir.resolve()))
-    (run_dir / "study.json").write_text(json.dumps(study.model_dump(mode="json"), indent=2))
+    link_bed_restart(run_dir, bed_dir)
+    write_json_atomic(run_dir / "study.json", study.model_dump(mode="json"))
     return plan.deck.write(run_dir)
 
 

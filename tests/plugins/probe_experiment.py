@@ -12,7 +12,7 @@ from regomech.config import Study
 from regomech.decks import common_context
 from regomech.engine import Engine, ProgressCallback
 from regomech.errors import EngineError
-from regomech.fill import RESTART_NAME, load_bed
+from regomech.fill import RESTART_NAME, link_bed_restart, load_bed
 from regomech.render import RenderedDeck, render_template
 from regomech.util import write_json_atomic
 
@@ -31,10 +31,7 @@ def _write(study: Study, out_dir: Path, ranks: int, bed_dir: Path) -> tuple[Path
     deck, steps = plan(study, ranks)
     run_dir = Path(out_dir) / "probe"
     run_dir.mkdir(parents=True, exist_ok=True)
-    link = run_dir / RESTART_NAME
-    if link.is_symlink() or link.exists():
-        link.unlink()
-    link.symlink_to((Path(bed_dir) / RESTART_NAME).resolve())
+    link_bed_restart(run_dir, bed_dir)
     return deck.write(run_dir), steps
 
 
