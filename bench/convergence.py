@@ -112,6 +112,47 @@ def chaos_scatter(rows: list[dict[str, Any]], key: str) -> float:
     return max(abs(rel(r[key], ref[key])) for r in reps)
 
 
+#: a small testbed (tests/test_testbed.py's scale): 2.3k grains of 4-5 mm, a 9 cm wheel under 7 N,
+#: 0.1 m/s over 80 mm at slip 0.3
+TESTBED: dict[str, Any] = {
+    "name": "conv_testbed",
+    "steps": ["fill", "testbed"],
+    "grains": {"size": {"kind": "discrete", "radii_m": [0.004, 0.005], "mass_fractions": [0.5, 0.5]}},
+    "bed": {"length_m": 0.24, "width_m": 0.13, "fill_height_m": 0.045, "box_height_m": 0.18, "seed": 21},
+    "overlap": {"max_ratio": 0.15},
+    "testbed": {"normal_load_N": 7.0, "carriage_speed_ms": 0.1, "travel_m": 0.08, "slip": 0.3,
+                "wall_margin_diameters": 2.0, "render": False,
+                "geometry": {"diameter_m": 0.09, "width_m": 0.04, "grouser_count": 10, "grouser_height_m": 0.005,
+                             "grouser_thickness_m": 0.003, "mesh_size_m": 0.008}},
+}
+
+
+def testbed_rows(factors: list[float], mode: str) -> list[dict[str, Any]]:
+    from regomech import testbed as tb_step
+
+    base = C.study(TESTBED)
+    bed_dir = C.ensure_bed(base, ranks=1, engine=C.make_engine(1, rusage=False))
+    auto = base.dt_s("testbed")
+    runs = [(f, 0.0) for f in factors] + [(1.0, g) for g in (GAP_REPLICATES if mode != "quick" else GAP_REPLICATES[:1])]
+    rows = []
+    for f, gap in runs:
+        st = at_step(base, f * auto)
+        if gap:
+            st = st.model_copy(update={"testbed": st.testbed.model_copy(update={"start_gap_m": st.testbed.start_gap_m + gap})})
+        out = C.OUT / "convergence" / (f"testbed_{f:g}" + (f"_gap{gap * 1e6:g}um" if gap else ""))
+        err = None
+        try:
+            summ = tb_step.run(st, out, C.make_engine(1, rusage=False), None, bed_dir)
+        except EngineError as e:
+            err, summ = str(e).splitlines()[0], {}
+        ch = (summ.get("channels") or {})
+        rows.append({"experiment": "testbed", "factor": f, "replicate_gap_um": gap * 1e6, "dt_s": f * auto,
+                     "drawbar_pull_N": (ch.get("drawbar_pull_N") or {}).get("mean"),
+                     "torque_Nm": (ch.get("torque_Nm") or {}).get("mean"),
+                     "sinkage_m": (ch.get("sinkage_m") or {}).get("mean"), "steady": summ.get("steady"), "error": err})
+    return rows
+
+
 def mark(rows: list[dict[str, Any]], keys: list[str], group: str | None) -> None:
     """Relative difference of each quantity against the smallest step of its group."""
     groups: dict[Any, list[dict[str, Any]]] = {}
@@ -134,7 +175,7 @@ def mark(rows: list[dict[str, Any]], keys: list[str], group: str | None) -> None
 
 def main(argv: list[str] | None = None) -> int:
     p = C.mode_from_argv(argv, __doc__.splitlines()[0])
-    p.add_argument("--only", choices=("triaxial", "wheel"), help="run one experiment; keep the other's recorded rows")
+    p.add_argument("--only", choices=("triaxial", "wheel", "testbed"), help="run one experiment; keep the others' recorded rows")
     args = p.parse_args(argv)
     mode = "quick" if args.quick else "default"
     factors = FACTORS[mode]
@@ -143,14 +184,14 @@ def main(argv: list[str] | None = None) -> int:
     pressures = [10000.0, 40000.0] if mode == "quick" else [10000.0, 20000.0, 40000.0]
     recorded = C.RESULTS / f"convergence{'_quick' if mode == 'quick' else ''}.json"
     old = json.loads(recorded.read_text()) if args.only and recorded.is_file() else {}
-    tri = old.get("triaxial", []) if args.only == "wheel" else triaxial_rows(factors, pressures)
+    tri = old.get("triaxial", []) if args.only in ("wheel", "testbed") else triaxial_rows(factors, pressures)
     mark(tri, ["q5_Pa", "qpeak_Pa", "void_ratio_consolidated"], "sigma3_Pa")
     print(C.table(tri, [("sigma3_Pa", "sigma3 (Pa)", ".0f"), ("factor", "x auto", ""), ("dt_s", "dt (s)", ".3g"),
                         ("q5_Pa", "q at 5 % (Pa)", ".0f"), ("q5_Pa_vs_smallest", "vs smallest", "+.3f"),
                         ("qpeak_Pa", "peak q (Pa)", ".0f"), ("qpeak_Pa_vs_smallest", "vs smallest", "+.3f"),
                         ("void_ratio_consolidated", "e after consolidation", ".4f"),
                         ("void_ratio_consolidated_vs_smallest", "vs smallest", "+.4f"), ("converged", "within 2 %", "")]))
-    wh = old.get("wheel", []) if args.only == "triaxial" else wheel_rows(factors, mode)
+    wh = old.get("wheel", []) if args.only in ("triaxial", "testbed") else wheel_rows(factors, mode)
     steps_only = [r for r in wh if not r.get("replicate_gap_um")]
     mark(steps_only, ["torque_Nm", "final_sinkage_m"], None)
     scatter = {k: chaos_scatter(wh, k) for k in ("torque_Nm", "final_sinkage_m")}
@@ -161,15 +202,30 @@ def main(argv: list[str] | None = None) -> int:
                        ("converged", "within 2 %", "")]))
     print(f"wheel chaotic scatter (start gap +{', +'.join(f'{g * 1e6:g}' for g in GAP_REPLICATES)} um at the "
           f"automatic step): torque {scatter['torque_Nm']:.1%}, sinkage {scatter['final_sinkage_m']:.1%}")
+    tbr = old.get("testbed", []) if args.only in ("triaxial", "wheel") else testbed_rows(factors, mode)
+    tb_steps = [r for r in tbr if not r.get("replicate_gap_um")]
+    mark(tb_steps, ["drawbar_pull_N", "torque_Nm", "sinkage_m"], None)
+    tb_scatter = {k: chaos_scatter(tbr, k) for k in ("drawbar_pull_N", "torque_Nm", "sinkage_m")} if tbr else {}
+    if tbr:
+        print(C.table(tbr, [("factor", "x auto", ""), ("replicate_gap_um", "start gap + (um)", ".0f"), ("dt_s", "dt (s)", ".3g"),
+                            ("drawbar_pull_N", "DP (N)", ".3f"), ("drawbar_pull_N_vs_smallest", "vs smallest", "+.3f"),
+                            ("torque_Nm", "torque (N m)", ".4f"), ("torque_Nm_vs_smallest", "vs smallest", "+.3f"),
+                            ("sinkage_m", "sinkage (m)", ".4f"), ("sinkage_m_vs_smallest", "vs smallest", "+.3f"),
+                            ("steady", "steady", "")]))
+        print("testbed chaotic scatter: " + ", ".join(f"{k} {v:.1%}" for k, v in tb_scatter.items()))
     verdict = {}
-    for name, rows in (("triaxial", tri), ("wheel", steps_only)):
+    for name, rows in (("triaxial", tri), ("wheel", steps_only), ("testbed", tb_steps)):
+        if not rows:
+            continue
         bad = sorted({r["factor"] for r in rows if not r.get("converged")})
         verdict[name] = {"not_converged_factors": bad, "auto_converged": 1.0 not in bad and 0.5 not in bad}
         print(f"{name}: automatic step {'converged' if verdict[name]['auto_converged'] else 'NOT converged'} "
               f"within {BAND:.0%} (factors outside the band: {bad or 'none'})")
     verdict["wheel"]["chaotic_scatter"] = scatter
+    if "testbed" in verdict:
+        verdict["testbed"]["chaotic_scatter"] = tb_scatter
     C.write_results("convergence", {"mode": mode, "machine": mach, "band": BAND, "factors": factors,
-                                    "triaxial": tri, "wheel": wh, "verdict": verdict, "loadavg_at_end": C.loadavg()}, mode)
+                                    "triaxial": tri, "wheel": wh, "testbed": tbr, "verdict": verdict, "loadavg_at_end": C.loadavg()}, mode)
     return 0
 
 

@@ -74,6 +74,12 @@ def rayleigh_time_s(radius_m: float, density_kgm3: float, youngs_Pa: float, pois
     return math.pi * radius_m * math.sqrt(density_kgm3 / shear) / (0.1631 * poisson + 0.8766)
 
 
+def inertial_number(shear_rate_per_s: Any, grain_diameter_m: float, density_kgm3: float, pressure_Pa: Any) -> Any:
+    """The inertial number I = gamma_dot d sqrt(rho_p / p) (quasi-static below ~1e-3), one formula for
+    every experiment; works on floats and numpy arrays (p > 0)."""
+    return shear_rate_per_s * grain_diameter_m * (density_kgm3 / pressure_Pa) ** 0.5
+
+
 def effective_modulus_Pa(youngs_Pa: float, poisson: float) -> float:
     """E* of two grains of the same material."""
     return youngs_Pa / (2.0 * (1.0 - poisson**2))

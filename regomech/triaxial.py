@@ -60,7 +60,7 @@ from regomech.io.avetime import read_fix_print
 from regomech.io.dump import read_dump
 from regomech.materials import MaterialTables, material_tables, processor_grid, seed_primes
 from regomech.meshes import write_rectangle_stl
-from regomech.numerics import record_and_check_overlap
+from regomech.numerics import inertial_number, record_and_check_overlap
 from regomech.mohr_coulomb import (
     extract_states,
     fit_states,
@@ -489,7 +489,7 @@ def shear_curve(
     d_mean = 2.0 * study.grains.mean_radius_m()
     rho = study.grains.density_kgm3
     with np.errstate(divide="ignore", invalid="ignore"):
-        inertial = np.where(p > 0, tri.axial_strain_rate_per_s * d_mean * np.sqrt(rho / np.where(p > 0, p, 1.0)), np.nan)
+        inertial = np.where(p > 0, inertial_number(tri.axial_strain_rate_per_s, d_mean, rho, np.where(p > 0, p, 1.0)), np.nan)
     return pd.DataFrame(
         {
             "sigma3_Pa": s3,
@@ -545,10 +545,10 @@ def _cell_report(
         "shear": {
             "strain_rate_per_s": study.triaxial.axial_strain_rate_per_s,
             "platen_speed_ms": 0.5 * study.triaxial.axial_strain_rate_per_s * float(curve["height_m"].iloc[0]),
-            "inertial_number_mean": float(
-                study.triaxial.axial_strain_rate_per_s * 2.0 * study.grains.mean_radius_m()
-                * math.sqrt(study.grains.density_kgm3 / float(curve["mean_stress_Pa"].iloc[1:].mean()))
-            ),
+            "inertial_number_mean": float(inertial_number(
+                study.triaxial.axial_strain_rate_per_s, 2.0 * study.grains.mean_radius_m(),
+                study.grains.density_kgm3, float(curve["mean_stress_Pa"].iloc[1:].mean()),
+            )),
             "inertial_number_max": float(np.nanmax(curve["inertial_number"].to_numpy()[1:])),
             "inertial_number_definition": "I = rate * d_mean * sqrt(rho_p / p), p = mean stress (mean over shear for _mean)",
             "lateral_stress_error_mean": mean_err,

@@ -39,6 +39,7 @@ from regomech.fill import RESTART_NAME, link_bed_restart, load_bed
 from regomech.io import read_dump, read_fix_print
 from regomech.io.bindump import COLUMNS_SUFFIX
 from regomech.meshes import build_wheel_stl, check_mesh, load_user_stl, mesh_cache_dir
+from regomech.numerics import inertial_number as shear_inertial_number
 from regomech.numerics import record_and_check_overlap
 from regomech.render import RenderedDeck, render_template
 from regomech.util import save_figure_atomic, write_json_atomic, write_text_atomic
@@ -236,7 +237,7 @@ def inertial_number(
     contact = math.sqrt(2.0 * outer_radius_m * z)
     p = mass_kg * g / (width_m * contact)
     gamma = spin_rate_rads * outer_radius_m / (10.0 * d_mean_m)
-    return gamma * d_mean_m / math.sqrt(p / rho_p)
+    return float(shear_inertial_number(gamma, d_mean_m, rho_p, p))
 
 
 def summarise(ts: pd.DataFrame, study: Study, plan: WheelPlan, width_m: float, wall_s: float | None) -> dict[str, Any]:
