@@ -26,7 +26,7 @@ from conftest import STUDIES
 # engine tests are marked by the fixtures they use (conftest.pytest_collection_modifyitems)
 
 TINY = STUDIES / "sweep_tiny.toml"  # 4 cases: contact.friction x gravity, ~200 grains each
-SLURM_WAIT_S = 240.0
+SLURM_WAIT_S = 600.0  # a loaded 2-core machine took over 240 s for the 4 tiny cases
 
 
 def _study(tmp_path: Path, sweep: str, name: str = "t") -> Path:

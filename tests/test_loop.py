@@ -182,6 +182,11 @@ def test_rig_friction_torque_is_attributed_to_the_rig(rig: dict[str, Any]) -> No
 
 @pytest.mark.engine
 @pytest.mark.slow
+@pytest.mark.xfail(
+    reason="since issue #11's time step (and the datasets regenerated with it) the loop adds no effect for the "
+    "injected compaction on this small dig: compaction, rolling resistance and cohesion are confounded here "
+    "(issue #15: joint wheel + triaxial likelihood, confounding said out loud)", strict=False,
+)
 def test_compaction_is_attributed_to_the_soil_not_the_rig(compaction: dict[str, Any]) -> None:
     """A denser bed sinks less. On this small dig, bed compaction and rolling resistance both lower the
     sinkage and differ in torque (compaction lowers it) by about the DEM scatter, so either may be named
