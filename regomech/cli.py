@@ -161,12 +161,28 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=cmd_info)
     from regomech.cli_loop import add_subcommands as add_loop
     from regomech.cli_sweep import add_subcommands
-    from regomech.paraview import add_subcommand as add_paraview
 
     add_subcommands(sub)
     add_loop(sub)
-    add_paraview(sub)
+    x = sub.add_parser(
+        "export-paraview", help="write a ParaView time series (.pvd) of a wheel or testbed run's movie dumps"
+    )
+    x.add_argument("run_dir", type=Path, help="a step directory with movie/ (e.g. OUT/testbed or OUT/wheel)")
+    x.add_argument("--out", type=Path, default=None, help="output folder (default RUN_DIR/paraview)")
+    x.set_defaults(func=cmd_export_paraview)
     return p
+
+
+def cmd_export_paraview(args: argparse.Namespace) -> int:
+    """``regomech export-paraview RUN_DIR [--out DIR]``."""
+    import json
+
+    from regomech.paraview import export_paraview
+
+    pvd = export_paraview(args.run_dir, args.out)
+    info = json.loads((pvd.parent / "frames.json").read_text())
+    print(f"{info['frames']} frame(s), {info['wheel_frames']} wheel frame(s) -> {pvd}  (open it in ParaView)")
+    return 0
 
 
 def _one_line_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,

@@ -12,11 +12,9 @@ reads and writes .vtu but not .vtp, and ParaView shows either the same way (grai
 """
 from __future__ import annotations
 
-import argparse
 import json
 import re
 from pathlib import Path
-from typing import Any
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
@@ -93,20 +91,3 @@ def export_paraview(run_dir: str | Path, out_dir: str | Path | None = None) -> P
     (out / "frames.json").write_text(json.dumps(
         {"frames": frames, "wheel_frames": sum(1 for e in entries if e[2] == 1), "dt_s": dt, "first_step": first_step}, indent=2))
     return pvd
-
-
-def _cmd(args: argparse.Namespace) -> int:
-    pvd = export_paraview(args.run_dir, args.out)
-    info = json.loads((pvd.parent / "frames.json").read_text())
-    print(f"{info['frames']} frame(s), {info['wheel_frames']} wheel frame(s) -> {pvd}  (open it in ParaView)")
-    return 0
-
-
-def add_subcommand(subparsers: Any) -> None:
-    """``regomech export-paraview RUN_DIR [--out DIR]``."""
-    p = subparsers.add_parser(
-        "export-paraview", help="write a ParaView time series (.pvd) of a wheel or testbed run's movie dumps"
-    )
-    p.add_argument("run_dir", type=Path, help="a step directory with movie/ (e.g. OUT/testbed or OUT/wheel)")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default RUN_DIR/paraview)")
-    p.set_defaults(func=_cmd)
