@@ -2,7 +2,7 @@
 
 Every figure the benches report is a *ratio* of cases measured in the same invocation,
 interleaved and repeated (the machine is shared and absolute timings are noisy), together
-with the machine it ran on. Engine runs go through :class:`regomech.engine.Engine` with a
+with the machine it ran on. Engine runs go through :class:`regomech.engine.liggghts.Engine` with a
 small wrapper executable that records each rank's CPU time and peak RSS (``os.wait4``),
 so the wall time (LIGGGHTS' ``Loop time``) and the CPU time of the same run are both kept.
 """
@@ -25,8 +25,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from regomech.config import Study, read_study_dict, study_from_dict  # noqa: E402
-from regomech.engine import Engine  # noqa: E402
+from regomech.study.models import Study, read_study_dict, study_from_dict  # noqa: E402
+from regomech.engine.liggghts import Engine  # noqa: E402
 from regomech.errors import EngineError  # noqa: E402
 from regomech.io import read_log  # noqa: E402
 
@@ -149,7 +149,7 @@ def make_engine(ranks: int, rusage: bool = True, walltime_s: float = 3 * 3600.0)
 
 def ensure_bed(st: Study, ranks: int = 1, quiet: bool = False, engine: Engine | None = None) -> Path:
     """A finished fill of ``st`` under bench/out/beds/<name>_<fill_key>/fill, made once and reused."""
-    from regomech.fill import fill_key, load_bed, run_fill
+    from regomech.experiments.fill import fill_key, load_bed, run_fill
 
     key = fill_key(st)
     base = OUT / "beds" / f"{st.name}_{key}"
@@ -442,8 +442,8 @@ def wheel_deck(base: Mapping[str, Any], bed_dir: Path, run_dir: Path, ranks: int
                over: Mapping[str, Any] | None = None) -> tuple[Path, Any]:
     """Render the package's wheel deck for ``base`` + ``over`` with a settle phase of ``warm``
     steps and a dig of ``n`` steps into a fresh ``run_dir``; returns (deck path, plan)."""
-    from regomech.fill import load_bed
-    from regomech.wheel import plan_wheel, write_wheel_inputs
+    from regomech.experiments.fill import load_bed
+    from regomech.experiments.wheel import plan_wheel, write_wheel_inputs
 
     dt = study(dict(base)).dt_s("wheel")
     d = deep_merge(dict(base), {"wheel": {"settle_s": warm * dt, "dig_s": n * dt, "render": False}})
@@ -478,7 +478,7 @@ def reduced_reference(length: float, width: float, height: float, name: str) -> 
 
 def reference_bed_if_present() -> tuple[dict[str, Any], Path] | None:
     """The reference study's own fill (runs/mer_wheel_jsc1a/fill) when it matches the study."""
-    from regomech.fill import fill_key, load_bed
+    from regomech.experiments.fill import fill_key, load_bed
 
     ref = reference_dict()
     try:
@@ -490,7 +490,7 @@ def reference_bed_if_present() -> tuple[dict[str, Any], Path] | None:
         return ref, REFERENCE_FILL
     # the package may have gained study fields since the fill (a different key, the same bed):
     # accept the fill when every fill input it recorded equals the current study's
-    from regomech.fill import fill_inputs
+    from regomech.experiments.fill import fill_inputs
 
     try:
         old = json.loads((REFERENCE_FILL / "study.json").read_text())
@@ -509,7 +509,7 @@ def _subset_equal(old: Any, new: Any) -> bool:
 
 
 def bed_grains(bed_dir: Path) -> int:
-    from regomech.fill import load_bed
+    from regomech.experiments.fill import load_bed
 
     b = load_bed(bed_dir)
     return int(b.get("n_spheres", b["n_grains"]))

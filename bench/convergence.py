@@ -1,6 +1,6 @@
 """Is each experiment's automatic time step converged? Quantities of interest against the step.
 
-The automatic step (regomech.numerics: the smaller of 0.15 Rayleigh times and 0.05 Hertz
+The automatic step (regomech.analysis.numerics: the smaller of 0.15 Rayleigh times and 0.05 Hertz
 collision times at the experiment's peak overlap) is run at factors x {1.4, 1, 0.5, 0.25} (the
 1.4x probe is above the default, to show the margin; explicit steps are set on a validated study
 with ``model_copy``, so probes above the caps still run). Differences are against the smallest step.
@@ -27,8 +27,10 @@ import _common as C  # noqa: E402
 
 import pandas as pd  # noqa: E402
 
-from regomech import triaxial, wheel as wheel_step  # noqa: E402
-from regomech.config import Study, Timestep  # noqa: E402
+from regomech.experiments import triaxial  # noqa: E402
+
+from regomech.experiments import wheel as wheel_step  # noqa: E402
+from regomech.study.models import Study, Timestep  # noqa: E402
 from regomech.errors import EngineError  # noqa: E402
 
 BAND = 0.02
@@ -128,7 +130,7 @@ TESTBED: dict[str, Any] = {
 
 
 def testbed_rows(factors: list[float], mode: str) -> list[dict[str, Any]]:
-    from regomech import testbed as tb_step
+    from regomech.experiments import testbed as tb_step
 
     base = C.study(TESTBED)
     bed_dir = C.ensure_bed(base, ranks=1, engine=C.make_engine(1, rusage=False))

@@ -31,7 +31,7 @@ from typing import Any, Callable
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-from regomech.config import Study  # noqa: E402
+from regomech.study.models import Study  # noqa: E402
 
 TARGET = 1.10
 # the wheel starts touching the bed (0.5 mm gap instead of 2 mm) so that a short warm-up
@@ -107,7 +107,7 @@ def write_case(case: dict[str, Any], base: dict[str, Any], bed_dir: Path, run_di
 
 
 def mesh_triangles(st: Study) -> int:
-    from regomech.wheel import wheel_mesh
+    from regomech.experiments.wheel import wheel_mesh
 
     path, _, _ = wheel_mesh(st)
     data = path.read_bytes()
@@ -182,7 +182,7 @@ def whitelist_cost(base: dict[str, Any], bed_dir: Path, run_root: Path, ranks: i
     dump = read_dump(bed_dir / "bed_final.dump")
     dump = dump[dump["step"] == dump["step"].max()]
     n_types = int(dump["type"].max())
-    from regomech.decks import bed_box, neighbor_skin_m
+    from regomech.experiments.decks import bed_box, neighbor_skin_m
 
     box = bed_box(st)
     data = [f"bench data file from {bed_dir.name}/bed_final.dump", "", f"{len(dump)} atoms", f"{max(n_types, 2)} atom types",
@@ -255,7 +255,7 @@ def whitelist_cost(base: dict[str, Any], bed_dir: Path, run_root: Path, ranks: i
 
 
 def _grid(ranks: int, box: Any) -> tuple[int, int, int]:
-    from regomech.materials import processor_grid
+    from regomech.experiments.materials import processor_grid
 
     return processor_grid(ranks, box.xhi - box.xlo, box.yhi - box.ylo)
 
@@ -266,9 +266,9 @@ def _grid(ranks: int, box: Any) -> tuple[int, int, int]:
 def triaxial_overhead(base: dict[str, Any], run_root: Path, ranks: int, repeats: int, n_cap: int) -> dict[str, Any]:
     """Shear phase of the triaxial deck vs the same specimen held by fixed primitive walls."""
     try:
-        from regomech.triaxial import _write_cell, plan_cell
+        from regomech.experiments.triaxial import _write_cell, plan_cell
     except Exception as err:  # module absent or mid-edit
-        return {"skipped": f"regomech.triaxial not importable: {type(err).__name__}: {err}"}
+        return {"skipped": f"regomech.experiments.triaxial not importable: {type(err).__name__}: {err}"}
     st = C.study(C.deep_merge(base, {"steps": ["fill", "triaxial"]}))
     s3 = st.triaxial.confining_pressures_Pa[0]
     try:
@@ -511,8 +511,8 @@ def main(argv: list[str] | None = None) -> int:
     wl = probe_whitelist(root / "whitelist")
     hertz_ok = [r["model"] for r in wl if r["whitelisted"] and r["normal"] == "hertz"]
     print("whitelisted hertz models:", *hertz_ok, sep="\n  ")
-    from regomech.decks import gran_model_words
-    from regomech.materials import material_tables
+    from regomech.experiments.decks import gran_model_words
+    from regomech.experiments.materials import material_tables
 
     study_model = " ".join(gran_model_words(material_tables(st)))
     result["whitelist"] = {"probe": wl, "hertz_whitelisted": hertz_ok, "study_model": study_model,

@@ -7,7 +7,7 @@ reduced bed of the same grains filled here (said so in the output). A short sett
 
 - ``deck 1 rank``;
 - ``deck 2 ranks auto``: the ``processors`` grid regomech chooses from the box shape
-  (``regomech.materials.processor_grid``);
+  (``regomech.experiments.materials.processor_grid``);
 - ``deck 2 ranks other``: the other two-rank grid (``2 1 1`` <-> ``1 2 1``);
 - ``bare 1 rank`` / ``bare 2 ranks auto``: the bare bed (restart, walls, gravity, nve only),
   the engine's own scaling limit for the same grains.
@@ -25,8 +25,8 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
-from regomech.decks import bed_box  # noqa: E402
-from regomech.materials import processor_grid  # noqa: E402
+from regomech.experiments.decks import bed_box  # noqa: E402
+from regomech.experiments.materials import processor_grid  # noqa: E402
 
 TARGET = 1.8
 

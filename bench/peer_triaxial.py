@@ -24,7 +24,7 @@ Figures: wall (and CPU) time of the shear phase only, per particle per step, in 
 wall clock and process CPU time around ``O.run(shear_steps)``), their ratio Yade/regomech per
 interleaved round; peak friction angle per test, phi = asin((s1 - s3)/(s1 + s3)) at the peak
 deviator (c = 0), from wall forces over current face areas (both codes through
-``regomech.triaxial.shear_curve``), and a Mohr-Coulomb fit (``regomech.mohr_coulomb``) per code
+``regomech.experiments.triaxial.shear_curve``), and a Mohr-Coulomb fit (``regomech.analysis.mohr_coulomb``) per code
 when two or more sigma3 ran.
 
 If ``yade`` is not on PATH the script installs Debian's package when it runs as root
@@ -55,8 +55,8 @@ import _common as C  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from regomech.mohr_coulomb import extract_states, fit_states  # noqa: E402
-from regomech.triaxial import (  # noqa: E402
+from regomech.analysis.mohr_coulomb import extract_states, fit_states  # noqa: E402
+from regomech.experiments.triaxial import (  # noqa: E402
     HISTORY_COLUMNS,
     _parse_screen,
     _write_cell,
@@ -340,8 +340,8 @@ print("YADE_DONE", out["shear_steps"], out["shear_wall_s"])
 
 def yade_cell(exe: str, st: Any, idx: int, s3: float, run_dir: Path, cloud: pd.DataFrame, use_en: bool,
               avoid_ratcheting: bool = False) -> tuple[dict[str, Any], pd.DataFrame]:
-    from regomech.decks import neighbor_skin_m
-    from regomech.triaxial import cell_study
+    from regomech.experiments.decks import neighbor_skin_m
+    from regomech.experiments.triaxial import cell_study
 
     plan = plan_cell(st, idx, s3, 1)
     if run_dir.exists():

@@ -28,7 +28,7 @@ SIZES = {"quick": [2000, 4000, 8000], "default": [2000, 5000, 10000, 20000],
 
 
 def bed_dict(n_target: int) -> dict[str, Any]:
-    from regomech.fill import POUR_SOLID_FRACTION, _grain_count
+    from regomech.experiments.fill import POUR_SOLID_FRACTION, _grain_count
 
     d = C.read_study_dict(C.STUDIES / "quickstart.toml")
     st = C.study(d)

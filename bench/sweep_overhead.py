@@ -21,10 +21,11 @@ import _common as C  # noqa: E402
 
 REPO = C.REPO
 
-from regomech.executors import SlurmSettings, run_local, run_slurm  # noqa: E402
-from regomech.results import collect  # noqa: E402
-from regomech.slurm import slurm_available  # noqa: E402
-from regomech.sweep import load_sweep  # noqa: E402
+from regomech.execution.local import run_local  # noqa: E402
+from regomech.execution.slurm_submit import SlurmSettings, run_slurm  # noqa: E402
+from regomech.execution.results import collect  # noqa: E402
+from regomech.execution.slurm import slurm_available  # noqa: E402
+from regomech.study.sweep import load_sweep  # noqa: E402
 
 STUDY = REPO / "studies" / "sweep_tiny.toml"
 

@@ -2,7 +2,7 @@
 refused above 0.25) stable, and as large as it can safely be?
 
 Since issue #11 the automatic step is also bounded by 0.05 Hertz collision times at the
-experiment's peak overlap (regomech.numerics), which for the quickstart wheel is 0.125 Rayleigh
+experiment's peak overlap (regomech.analysis.numerics), which for the quickstart wheel is 0.125 Rayleigh
 times: here the collision fraction is set to its cap (0.07, about 0.17 Rayleigh times for this
 wheel), so the fractions above that coincide. bench/convergence.py probes the automatic step
 itself, per experiment; this script is kept for the Rayleigh-fraction history (session 1).
@@ -12,7 +12,7 @@ For each fraction the quickstart study (4 and 5 mm spheres, E = 5 MPa, epsd2; 0.
 
 1. filled at that step: kinetic energy when settled (vs the settling threshold), settling time,
    dangerous neighbour builds, largest grain-grain / grain-wall overlap in the final dump,
-   bulk density (central-region grid sampling, regomech.fill);
+   bulk density (central-region grid sampling, regomech.experiments.fill);
 2. dug with the wheel at that step on one common bed (filled at the smallest fraction, so the
    bed is identical and only the wheel's step differs): static phase (no spin) vertical force
    vs m g over its last half (force balance of the arm), then a spinning phase: mean torque
@@ -39,7 +39,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
-from regomech.engine import Engine  # noqa: E402
+from regomech.engine.liggghts import Engine  # noqa: E402
 from regomech.io import read_dump, read_log  # noqa: E402
 
 # up to the package's cap (MAX_RAYLEIGH_FRACTION = 0.25): a 0.3 probe, run when the cap was
@@ -107,8 +107,8 @@ def settle_chunks(screen: Path) -> int:
 
 
 def fill_record(frac: float, seed: int | None, mode: str) -> dict[str, Any]:
-    from regomech.decks import bed_box
-    from regomech.fill import load_bed
+    from regomech.experiments.decks import bed_box
+    from regomech.experiments.fill import load_bed
 
     d = study_dict(frac, seed, mode=mode)
     st = C.study(d)
@@ -126,8 +126,8 @@ def fill_record(frac: float, seed: int | None, mode: str) -> dict[str, Any]:
 
 
 def wheel_record(frac: float, bed_dir: Path, tag: str, mode: str, wheel: dict[str, Any] | None = None) -> dict[str, Any]:
-    from regomech import wheel as wheel_step
-    from regomech.decks import bed_box
+    from regomech.experiments import wheel as wheel_step
+    from regomech.experiments.decks import bed_box
     from regomech.errors import EngineError
 
     d = study_dict(frac, wheel=wheel, mode=mode)

@@ -11,7 +11,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 def load_study(path: Any) -> "pd.DataFrame":
     """The results table of a study directory (or study file): one row per case, the swept
-    parameters and every step's summary metrics. See :func:`regomech.results.load_study`."""
-    from regomech.results import load_study as _load
+    parameters and every step's summary metrics. See :func:`regomech.execution.results.load_study`."""
+    from regomech.execution.results import load_study as _load
 
     return _load(path)

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from regomech.config import EngineConfig
-from regomech.engine import Engine
+from regomech.study.models import EngineConfig
+from regomech.engine.liggghts import Engine
 
 REPO = Path(__file__).resolve().parent.parent
 STUDIES = REPO / "studies"

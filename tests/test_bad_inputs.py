@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from regomech.cli import main
+from regomech.cli.main import main
 from regomech.errors import ParseError
 
 from conftest import STUDIES

@@ -17,7 +17,7 @@ def _cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess[str
     full_env = dict(os.environ)
     if env:
         full_env.update(env)
-    return subprocess.run([sys.executable, "-m", "regomech.cli", *args], capture_output=True, text=True, env=full_env)
+    return subprocess.run([sys.executable, "-m", "regomech.cli.main", *args], capture_output=True, text=True, env=full_env)
 
 
 @pytest.mark.parametrize("cmd", [[], ["run"], ["render"], ["info"]])
@@ -84,7 +84,7 @@ def test_killed_run_resumes(engine, tmp_path: Path) -> None:  # type: ignore[no-
         'grouser_thickness_m = 0.003\nmesh_size_m = 0.006\n'
     )
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "regomech.cli", "run", str(study), "--out", str(out), "-q"],
+    proc = subprocess.Popen([sys.executable, "-m", "regomech.cli.main", "run", str(study), "--out", str(out), "-q"],
                             start_new_session=True)
     deadline = time.monotonic() + 120
     while not (out / "wheel" / "wheel_raw.txt").exists() and time.monotonic() < deadline:

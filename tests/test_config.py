@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from regomech.config import MAX_RAYLEIGH_FRACTION, load_study, study_from_dict
+from regomech.study.models import MAX_RAYLEIGH_FRACTION, load_study, study_from_dict
 from regomech.errors import ConfigError
 
 from conftest import STUDIES
@@ -90,7 +90,7 @@ def test_explicit_step_above_stable_limit() -> None:
 
 def test_rayleigh_time_known_value() -> None:
     # field notes: r = 7 mm, E = 5 MPa, nu = 0.3, rho = 2600 -> about 8.7e-4 s
-    from regomech.config import rayleigh_time_s
+    from regomech.study.models import rayleigh_time_s
 
     assert rayleigh_time_s(0.007, 2600, 5e6, 0.3) == pytest.approx(8.7e-4, rel=0.03)
 
@@ -124,7 +124,7 @@ def test_cli_render_refuses_bad_study_and_writes_nothing(tmp_path: Path) -> None
     p.write_text("name = 'x'\n[contact]\nfriction = -1.0\n")
     out = tmp_path / "out"
     proc = subprocess.run(
-        [sys.executable, "-m", "regomech.cli", "render", str(p), "--out", str(out)],
+        [sys.executable, "-m", "regomech.cli.main", "render", str(p), "--out", str(out)],
         capture_output=True, text=True,
     )
     assert proc.returncode == 2

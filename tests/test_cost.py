@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from regomech.config import load_study
-from regomech.cost import DEFAULT_CAPS, check_cost, cost_caps, estimate_cost
+from regomech.study.models import load_study
+from regomech.experiments.cost import DEFAULT_CAPS, check_cost, cost_caps, estimate_cost
 from regomech.errors import ConfigError
 
 from conftest import STUDIES
@@ -20,7 +20,7 @@ BASE = STUDIES / "sweep_tiny.toml"
 def _cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     full = dict(os.environ)
     full.update(env or {})
-    return subprocess.run([sys.executable, "-m", "regomech.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "regomech.cli.main", *args], capture_output=True, text=True,
                           timeout=120, env=full)
 
 

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from regomech.config import EngineConfig
-from regomech.engine import Engine
+from regomech.study.models import EngineConfig
+from regomech.engine.liggghts import Engine
 from regomech.errors import EngineError
 
 TINY_DECK = """\

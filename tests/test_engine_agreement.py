@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from regomech.config import load_study, study_from_dict
-from regomech.engine import Engine
+from regomech.study.models import load_study, study_from_dict
+from regomech.engine.liggghts import Engine
 from regomech.errors import ConfigError, EngineError
-from regomech.fill import REJECTED_BED_JSON, bed_physics_problems, plan_fill, run_fill
+from regomech.experiments.fill import REJECTED_BED_JSON, bed_physics_problems, plan_fill, run_fill
 
 from conftest import STUDIES
 

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from regomech.config import EngineConfig, study_from_dict
-from regomech.engine import Engine, check_mpirun_args, engine_settings
+from regomech.study.models import EngineConfig, study_from_dict
+from regomech.engine.liggghts import Engine, check_mpirun_args, engine_settings
 from regomech.errors import ConfigError, EngineError
 
 from conftest import STUDIES
@@ -20,7 +20,7 @@ BASE = STUDIES / "sweep_tiny.toml"
 def _cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     full = dict(os.environ)
     full.update(env or {})
-    return subprocess.run([sys.executable, "-m", "regomech.cli", *args], capture_output=True, text=True, env=full,
+    return subprocess.run([sys.executable, "-m", "regomech.cli.main", *args], capture_output=True, text=True, env=full,
                           timeout=120)
 
 

@@ -13,13 +13,16 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from regomech import executors
-from regomech.cli import main
-from regomech.engine import Engine
-from regomech.executors import CASE_JSON, case_dir, run_local
-from regomech.results import load_study
-from regomech.slurm import slurm_available
-from regomech.sweep import load_sweep
+from regomech.engine import liggghts
+
+from regomech.execution import runner, slurm_submit, status
+from regomech.cli.main import main
+from regomech.engine.liggghts import Engine
+from regomech.execution.layout import CASE_JSON, case_dir
+from regomech.execution.local import run_local
+from regomech.execution.results import load_study
+from regomech.execution.slurm import slurm_available
+from regomech.study.sweep import load_sweep
 
 from conftest import STUDIES
 
@@ -52,7 +55,7 @@ def _engine_pids_in(directory: Path) -> list[int]:
             cwd = Path(os.readlink(entry / "cwd"))
         except OSError:
             continue
-        if comm in executors.ENGINE_PROCESS_NAMES and (cwd == directory or directory in cwd.parents):
+        if comm in liggghts.ENGINE_PROCESS_NAMES and (cwd == directory or directory in cwd.parents):
             found.append(int(entry.name))
     return found
 
@@ -136,7 +139,7 @@ def test_case_command_without_shared_bed(engine: Engine, tmp_path: Path) -> None
     study = _study(tmp_path, '[sweep]\nmode = "list"\n[sweep.parameters]\n"bed.seed" = [7]\n')
     plan = load_sweep(study)
     out = tmp_path / "out"
-    executors.prepare(plan, out)
+    runner.prepare(plan, out)
     cdir = case_dir(out, plan.cases[0].case_id)
     assert main(["case", str(cdir)]) == 0
     rec = json.loads((cdir / CASE_JSON).read_text())
@@ -154,7 +157,7 @@ def test_sigkill_mid_sweep_then_resume(engine: Engine, tmp_path: Path) -> None:
     out = tmp_path / "out"
     log = open(tmp_path / "runner.out", "wb")  # noqa: SIM115
     proc = subprocess.Popen(
-        [sys.executable, "-m", "regomech.cli", "sweep", str(study), "--out", str(out), "--jobs", "1"],
+        [sys.executable, "-m", "regomech.cli.main", "sweep", str(study), "--out", str(out), "--jobs", "1"],
         stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
     )
     try:
@@ -184,7 +187,7 @@ def test_sigkill_mid_sweep_then_resume(engine: Engine, tmp_path: Path) -> None:
     assert 1 <= len(done_before) < 4
     for p in out.rglob("*.json"):
         json.loads(p.read_text())
-    statuses = {s.case_id: s for s in executors.study_status(out)}
+    statuses = {s.case_id: s for s in status.study_status(out)}
     assert all(statuses[cid].state == "done" for cid in done_before)
     assert all(s.state == "pending" for cid, s in statuses.items() if cid not in done_before)
 
@@ -245,7 +248,7 @@ def test_slurm_matches_local(local_run: tuple[Path, pd.DataFrame], tmp_path: Pat
                  "--time", "00:10:00", "--mem", "500M", "--sbatch-line", "#SBATCH --comment=regomech-test"]) == 0
     t_end = time.monotonic() + SLURM_WAIT_S
     while time.monotonic() < t_end:
-        counts = executors.status_counts(executors.study_status(out))
+        counts = status.status_counts(status.study_status(out))
         if counts["done"] + counts["failed"] == 4:
             break
         time.sleep(1.0)
@@ -256,9 +259,9 @@ def test_slurm_matches_local(local_run: tuple[Path, pd.DataFrame], tmp_path: Pat
     # scripts and task lists are kept; tasks use this interpreter and absolute paths
     sub = out / "slurm" / "001"
     fills = (sub / "fills-r1.txt").read_text().splitlines()
-    assert len(fills) == 4 and all(f"{sys.executable} -m regomech.cli bed {out}/beds/" in ln for ln in fills)
+    assert len(fills) == 4 and all(f"{sys.executable} -m regomech.cli.main bed {out}/beds/" in ln for ln in fills)
     case_lines = [ln for p in sorted(sub.glob("cases-*.txt")) for ln in p.read_text().splitlines()]
-    assert len(case_lines) == 4 and all(f"{sys.executable} -m regomech.cli case {out}/cases/c-" in ln for ln in case_lines)
+    assert len(case_lines) == 4 and all(f"{sys.executable} -m regomech.cli.main case {out}/cases/c-" in ln for ln in case_lines)
     assert all("--comment=regomech-test" in p.read_text() for p in sub.glob("*.sbatch"))
     submission = json.loads((sub / "submission.json").read_text())
     assert all(group["dependency"] for group in submission["cases"])  # each case array waits for its fill
@@ -275,7 +278,7 @@ def test_slurm_matches_local(local_run: tuple[Path, pd.DataFrame], tmp_path: Pat
             assert list(df[col]) == list(local[col]), col
 
     # nothing left to do: a second submission submits nothing
-    outcome = executors.run_slurm(load_sweep(TINY), out, executors.SlurmSettings(time_limit="00:10:00"))
+    outcome = slurm_submit.run_slurm(load_sweep(TINY), out, slurm_submit.SlurmSettings(time_limit="00:10:00"))
     assert outcome.job_ids == [] and outcome.ok
 
 
@@ -309,7 +312,7 @@ def _fake_study_dir(out: Path) -> None:
 
 
 def test_results_table_flattening(tmp_path: Path) -> None:
-    from regomech.results import collect, load_timeseries
+    from regomech.execution.results import collect, load_timeseries
 
     out = tmp_path / "study"
     _fake_study_dir(out)
@@ -337,7 +340,7 @@ def test_results_table_flattening(tmp_path: Path) -> None:
 
 def test_slurm_submission_layout_without_cluster(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Scripts, task lists, dependencies and records of a submission (sbatch faked)."""
-    from regomech import slurm
+    from regomech.execution import slurm
     from regomech.execution import local  # select_work looks _slurm_states up there
 
     submitted: list[tuple[Path, tuple[str, ...], str]] = []
@@ -352,9 +355,9 @@ def test_slurm_submission_layout_without_cluster(tmp_path: Path, monkeypatch: py
                              '"contact.friction" = [0.3, 0.5]\n"triaxial.max_axial_strain" = [0.1, 0.2]\n')
     plan = load_sweep(study)
     out = tmp_path / "out"
-    settings = executors.SlurmSettings(partition="debug", time_limit="00:20:00", mem_per_task="1G", account="proj",
+    settings = slurm_submit.SlurmSettings(partition="debug", time_limit="00:20:00", mem_per_task="1G", account="proj",
                                        extra_sbatch_lines=("#SBATCH --qos=short",))
-    outcome = executors.submit_slurm(plan, out, settings, python="/opt/py/bin/python")
+    outcome = slurm_submit.submit_slurm(plan, out, settings, python="/opt/py/bin/python")
     assert len(plan.beds()) == 2 and len(submitted) == 3  # one fill array, one case array per bed
     fill_script, deps, _ = submitted[0]
     assert fill_script.name == "fills-r1.sbatch" and deps == ()
@@ -365,7 +368,7 @@ def test_slurm_submission_layout_without_cluster(tmp_path: Path, monkeypatch: py
                  "#SBATCH --mem-per-cpu=1024M", "#SBATCH --qos=short", "#SBATCH --ntasks=1", "#SBATCH --array=0-1"):
         assert line in text.splitlines()
     tasks = (fill_script.parent / "fills-r1.txt").read_text().splitlines()
-    assert all("/opt/py/bin/python -m regomech.cli bed " + str(out.absolute() / "beds") in t for t in tasks)
+    assert all("/opt/py/bin/python -m regomech.cli.main bed " + str(out.absolute() / "beds") in t for t in tasks)
     for case in plan.cases:
         rec = json.loads((case_dir(out, case.case_id) / CASE_JSON).read_text())
         assert rec["state"] == "pending" and rec["slurm_job"].startswith(("502_", "503_"))
@@ -375,7 +378,7 @@ def test_slurm_submission_layout_without_cluster(tmp_path: Path, monkeypatch: py
     assert [g["job"] for g in sub["cases"]] == ["502", "503"] and outcome.job_ids == ["501", "502", "503"]
     # queued jobs are not submitted twice
     monkeypatch.setattr(local, "_slurm_states", lambda ids: {i: "PENDING" for i in ids})
-    again = executors.submit_slurm(plan, out, settings, python="/opt/py/bin/python")
+    again = slurm_submit.submit_slurm(plan, out, settings, python="/opt/py/bin/python")
     assert again.job_ids == [] and len(submitted) == 3
 
 
@@ -406,5 +409,5 @@ def test_shipped_wheel_sweep_on_slurm(tmp_path: Path) -> None:
         assert torque["moon"] < torque["mars"] < torque["earth"], mu
         static = by_g["wheel.sinkage_at_spin_start_m"]
         assert static["moon"] < static["earth"], mu
-    ts = regomech.results.load_timeseries(out, step="wheel", file="timeseries.csv")
+    ts = regomech.execution.results.load_timeseries(out, step="wheel", file="timeseries.csv")
     assert {"case_id", "time_s", "torque_Nm"} <= set(ts.columns) and ts["case_id"].nunique() == 6

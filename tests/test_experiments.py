@@ -1,4 +1,4 @@
-"""The experiment registry (regomech.experiments): every consumer of step names derives from it.
+"""The experiment registry (regomech.experiments.registry): every consumer of step names derives from it.
 
 Pure checks of the registry and of study validation, then the real engine: a sweep whose cases
 run ``["fill", "time_scaling"]`` completes and its metrics reach the collected table (it used
@@ -14,14 +14,16 @@ from pathlib import Path
 
 import pytest
 
-from regomech import executors, experiments
-from regomech.cli import main
-from regomech.config import read_study_dict, study_from_dict
-from regomech.engine import Engine
+from regomech.execution import layout, runner, status
+
+from regomech.experiments import registry as experiments
+from regomech.cli.main import main
+from regomech.study.models import read_study_dict, study_from_dict
+from regomech.engine.liggghts import Engine
 from regomech.errors import ConfigError
-from regomech.results import load_study as load_results
-from regomech.study import render_study
-from regomech.sweep import plan_sweep
+from regomech.execution.results import load_study as load_results
+from regomech.experiments.pipeline import render_study
+from regomech.study.sweep import plan_sweep
 
 from conftest import STUDIES
 
@@ -52,8 +54,8 @@ def _tiny(steps: list[str]) -> dict:
 def test_registry_order_and_outputs() -> None:
     assert experiments.names()[:3] == ("fill", "wheel", "triaxial")
     assert {"time_scaling", "testbed"} <= set(experiments.names())
-    assert executors.STEP_OUTPUTS["time_scaling"] == "time_scaling/comparison.json"
-    assert dict(executors.STEP_OUTPUTS) == {n: experiments.get(n).summary_file for n in experiments.names()}
+    assert layout.STEP_OUTPUTS["time_scaling"] == "time_scaling/comparison.json"
+    assert dict(layout.STEP_OUTPUTS) == {n: experiments.get(n).summary_file for n in experiments.names()}
     with pytest.raises(ConfigError, match="unknown experiment 'plate'.*registered: fill, wheel"):
         experiments.get("plate")
 
@@ -64,7 +66,7 @@ def test_steps_are_validated_against_the_registry(probe: experiments.Experiment)
     with pytest.raises(ConfigError, match="in the order fill, wheel, triaxial"):
         study_from_dict(_tiny(["fill", "triaxial", "wheel"]))
     assert study_from_dict(_tiny(["fill", "probe"])).steps == ("fill", "probe")
-    assert executors.STEP_OUTPUTS["probe"] == "probe/summary.json"  # a live view
+    assert layout.STEP_OUTPUTS["probe"] == "probe/summary.json"  # a live view
 
 
 def test_registered_experiment_renders_through_the_runner(probe: experiments.Experiment, tmp_path: Path) -> None:
@@ -75,7 +77,7 @@ def test_registered_experiment_renders_through_the_runner(probe: experiments.Exp
 
 
 def test_validating_a_study_imports_no_heavy_library() -> None:
-    code = ("import sys; from regomech.config import load_study; load_study(sys.argv[1]); "
+    code = ("import sys; from regomech.study.models import load_study; load_study(sys.argv[1]); "
             "heavy = [m for m in ('meshio', 'gmsh', 'pyvista', 'matplotlib', 'scipy') if m in sys.modules]; "
             "print(heavy); raise SystemExit(1 if heavy else 0)")
     r = subprocess.run([sys.executable, "-c", code, str(STUDIES / "quickstart.toml")], capture_output=True, text=True)
@@ -90,13 +92,13 @@ def test_registered_experiment_runs_through_executor_and_results(
     d["sweep"] = {"mode": "grid", "parameters": {"contact.friction": [0.4]}}
     plan = plan_sweep(study_from_dict(d))
     out = tmp_path / "study"
-    executors.prepare(plan, out)
+    runner.prepare(plan, out)
     (case,) = plan.cases
-    bed = executors.bed_root(out, case.fill_key)
-    executors.run_bed(bed, engine)
-    rec = executors.run_case(executors.case_dir(out, case.case_id), engine=engine)
+    bed = layout.bed_root(out, case.fill_key)
+    runner.run_bed(bed, engine)
+    rec = runner.run_case(layout.case_dir(out, case.case_id), engine=engine)
     assert rec["state"] == "done" and rec["outputs"]["probe"] == "probe/summary.json"
-    assert executors.case_complete(executors.case_dir(out, case.case_id))
+    assert status.case_complete(layout.case_dir(out, case.case_id))
     df = load_results(out)
     assert df.loc[0, "state"] == "done"
     # mass conservation through the plugin's own run: every grain of the bed is still there
@@ -114,7 +116,7 @@ def test_time_scaling_sweep_completes_and_is_collected(tmp_path: Path) -> None:
     d["time_scaling"] = {"factors": [1.0, 2.0]}
     d["sweep"] = {"mode": "grid", "parameters": {"wheel.effective_mass_kg": [0.8]}}
     d.pop("triaxial", None)
-    from regomech.measured import toml_dumps
+    from regomech.calibration.measured import toml_dumps
 
     path = tmp_path / "ts.toml"
     path.write_text(toml_dumps(d))

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from regomech.config import study_from_dict
-from regomech.engine import Engine
-from regomech.fill import run_fill
+from regomech.study.models import study_from_dict
+from regomech.engine.liggghts import Engine
+from regomech.experiments.fill import run_fill
 
 # engine tests are marked by the fixtures they use (conftest.pytest_collection_modifyitems)
 
@@ -107,7 +107,7 @@ def test_multisphere_clumps_fill(engine: Engine, tmp_path: Path) -> None:
 
 def test_multisphere_refuses_several_ranks() -> None:
     from regomech.errors import ConfigError
-    from regomech.fill import plan_fill
+    from regomech.experiments.fill import plan_fill
 
     study = study_from_dict({"grains": {"shape": {"kind": "multisphere", "n_spheres": 2, "aspect_ratio": 1.5}}})
     with pytest.raises(ConfigError, match="1 MPI rank"):

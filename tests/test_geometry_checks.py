@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from regomech.cli import main
-from regomech.config import load_study
-from regomech.geometry_checks import check_study_geometry
+from regomech.cli.main import main
+from regomech.study.models import load_study
+from regomech.experiments.geometry_checks import check_study_geometry
 
 from conftest import STUDIES
 

@@ -1,4 +1,4 @@
-"""The measured-data loop (regomech.loop) against the real engine, on the shipped synthetic datasets.
+"""The measured-data loop (regomech.calibration.loop) against the real engine, on the shipped synthetic datasets.
 
 The datasets (studies/measured/, made by make_datasets.py) hide an effect the sidecar does not
 declare; NAME.truth.json says which, and with what magnitude. The loop runs with the same base
@@ -21,10 +21,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from regomech import effects as fx
-from regomech.config import read_study_dict, study_from_dict
-from regomech.loop import Comparison, Evaluator, run_loop
-from regomech.measured import load_measured
+from regomech.calibration import effects as fx
+from regomech.study.models import read_study_dict, study_from_dict
+from regomech.calibration.loop import Comparison, Evaluator, run_loop
+from regomech.calibration.measured import load_measured
 
 REPO = Path(__file__).resolve().parent.parent
 MEASURED = REPO / "studies" / "measured"
@@ -291,7 +291,7 @@ def test_repeated_loop_is_served_from_the_cache(rig: dict[str, Any], evaluator: 
 @pytest.mark.engine
 @pytest.mark.slow
 def test_cli_loop(rig: dict[str, Any], evaluator: Evaluator, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from regomech.cli import main
+    from regomech.cli.main import main
 
     rc = main(["loop", str(MEASURED / "wheel_rig_torque.toml"), "--study", str(MEASURED / "base_wheel.toml"),
                "--out", str(tmp_path), "--cache", str(evaluator.cache_dir), "--candidates", ",".join(WHEEL_CANDIDATES),
@@ -302,7 +302,7 @@ def test_cli_loop(rig: dict[str, Any], evaluator: Evaluator, tmp_path: Path, cap
 
 
 def test_cli_refuses_a_bad_measurement(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from regomech.cli import main
+    from regomech.cli.main import main
 
     (tmp_path / "m.csv").write_text("time_s,torque_Nmm,sinkage_m\n0,1,0\n0.1,1,0\n0.2,1,0\n0.3,1,0\n")
     (tmp_path / "m.toml").write_text('kind = "wheel"\ndata = "m.csv"\n')

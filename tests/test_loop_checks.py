@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from regomech.cli import main
-from regomech.loop_checks import field_bounds
+from regomech.cli.main import main
+from regomech.calibration.checks import field_bounds
 
 REPO = Path(__file__).resolve().parent.parent
 MEASURED = REPO / "studies" / "measured"

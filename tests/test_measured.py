@@ -1,4 +1,4 @@
-"""Measured-data format (regomech.measured): shipped files load, bad files are refused clearly.
+"""Measured-data format (regomech.calibration.measured): shipped files load, bad files are refused clearly.
 
 No engine needed: every check happens before anything runs.
 """
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from regomech.errors import ConfigError
-from regomech.measured import load_measured, read_measured_csv, toml_dumps, write_sidecar
+from regomech.calibration.measured import load_measured, read_measured_csv, toml_dumps, write_sidecar
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -12,7 +12,7 @@ import pytest
 from pydantic import ValidationError
 
 from regomech.errors import MeshError
-from regomech.meshes import (
+from regomech.experiments.meshes import (
     MeshReport,
     MeshResolutionWarning,
     WheelGeometry,

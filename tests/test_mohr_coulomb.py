@@ -1,4 +1,4 @@
-"""Tests of the Mohr-Coulomb fitting of triaxial tests (regomech.mohr_coulomb)."""
+"""Tests of the Mohr-Coulomb fitting of triaxial tests (regomech.analysis.mohr_coulomb)."""
 from __future__ import annotations
 
 import json
@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 
 from regomech.errors import ConfigError, FitError
-from regomech.mohr_coulomb import (
+from regomech.analysis.mohr_coulomb import (
     MohrCoulombFit,
     extract_states,
     fit_mohr_coulomb,

@@ -1,4 +1,4 @@
-"""Time step and contact overlap from the contact physics (regomech.numerics, issue #11).
+"""Time step and contact overlap from the contact physics (regomech.analysis.numerics, issue #11).
 
 Pure checks of the formulas (analytic limits, scalings, refusals), then the real engine: a
 soft-grain triaxial at 40 kPa with the automatic step agrees with the same run at half the step,
@@ -15,9 +15,11 @@ from typing import Any
 import pandas as pd
 import pytest
 
-from regomech import numerics, triaxial
-from regomech.config import Study, Timestep, load_study, read_study_dict, study_from_dict
-from regomech.engine import Engine
+from regomech.analysis import numerics
+
+from regomech.experiments import triaxial
+from regomech.study.models import Study, Timestep, load_study, read_study_dict, study_from_dict
+from regomech.engine.liggghts import Engine
 from regomech.errors import ConfigError, EngineError
 
 from conftest import STUDIES

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from regomech.engine import Engine
+from regomech.engine.liggghts import Engine
 from regomech.errors import EngineError, OutputError
 from regomech.util import ensure_output_dir
 
@@ -20,7 +20,7 @@ BASE = STUDIES / "sweep_tiny.toml"
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "regomech.cli", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "regomech.cli.main", *args], capture_output=True, text=True, timeout=120)
 
 
 def _base(tmp_path: Path) -> Path:

@@ -27,14 +27,14 @@ def _fill_study(tmp_path: Path, settle_max_s: float = 1.0, name: str = "t") -> P
 def _cli(*args: str, env: dict[str, str] | None = None, timeout: float = 120) -> subprocess.CompletedProcess[str]:
     full = dict(os.environ)
     full.update(env or {})
-    return subprocess.run([sys.executable, "-m", "regomech.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "regomech.cli.main", *args], capture_output=True, text=True,
                           env=full, timeout=timeout)
 
 
 def _start(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
     full = dict(os.environ)
     full.update(env or {})
-    return subprocess.Popen([sys.executable, "-m", "regomech.cli", *args], stdout=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "regomech.cli.main", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=full)
 
 
@@ -103,7 +103,7 @@ def test_second_run_on_same_out_is_refused(engine, tmp_path: Path) -> None:  # t
 
 def test_run_and_sweep_share_the_lock(tmp_path: Path) -> None:
     """A directory held by one runner (here this test) refuses `run` without running anything."""
-    from regomech.executors import study_lock
+    from regomech.execution.locks import study_lock
 
     study = _fill_study(tmp_path)
     out = tmp_path / "out"
@@ -116,7 +116,7 @@ def test_run_and_sweep_share_the_lock(tmp_path: Path) -> None:
 
 def test_stale_lock_file_is_taken_over(tmp_path: Path) -> None:
     """A lock file left by a dead holder (its text says who) does not block the next run."""
-    from regomech.executors import study_lock
+    from regomech.execution.locks import study_lock
 
     out = tmp_path / "out"
     out.mkdir()
@@ -146,7 +146,7 @@ def _fake(tmp_path: Path, end: str) -> Path:
 
 
 def _gone(pids: list[int], timeout_s: float = 15.0) -> bool:
-    from regomech.engine import process_alive as _alive
+    from regomech.engine.liggghts import process_alive as _alive
 
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
@@ -158,9 +158,9 @@ def _gone(pids: list[int], timeout_s: float = 15.0) -> bool:
 
 def test_setsid_grandchild_of_an_engine_is_stopped(tmp_path: Path) -> None:
     """An engine that detaches a grandchild and exits: the grandchild does not survive the run."""
-    from regomech.engine import Engine
+    from regomech.engine.liggghts import Engine
     from regomech.errors import EngineError
-    from regomech.engine import engine_processes_in
+    from regomech.engine.liggghts import engine_processes_in
 
     run_dir = tmp_path / "run"
     run_dir.mkdir()
@@ -174,13 +174,13 @@ def test_setsid_grandchild_of_an_engine_is_stopped(tmp_path: Path) -> None:
 
 
 def test_runner_sigkill_stops_fake_engine_and_grandchild(tmp_path: Path) -> None:
-    from regomech.engine import engine_processes_in
+    from regomech.engine.liggghts import engine_processes_in
 
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     (run_dir / "x.in").write_text("# nothing\n")
     exe = _fake(tmp_path, "sleep 300")
-    code = (f"from pathlib import Path\nfrom regomech.engine import Engine\n"
+    code = (f"from pathlib import Path\nfrom regomech.engine.liggghts import Engine\n"
             f"Engine(executable={str(exe)!r}).run(Path({str(run_dir / 'x.in')!r}))\n")
     runner = subprocess.Popen([sys.executable, "-c", code])
     t_end = time.monotonic() + 30
@@ -196,7 +196,7 @@ def test_runner_sigkill_stops_fake_engine_and_grandchild(tmp_path: Path) -> None
 @pytest.mark.engine
 def test_resume_stops_a_leftover_engine_first(engine, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     """A process still marked as an engine of --out (left by some earlier runner) is ended first."""
-    from regomech.engine import ENV_ENGINE_DIR
+    from regomech.engine.liggghts import ENV_ENGINE_DIR
 
     study = _fill_study(tmp_path)
     out = tmp_path / "out"

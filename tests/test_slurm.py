@@ -1,4 +1,4 @@
-"""regomech.slurm against the real one-node Slurm cluster (.ci/slurm_up.sh brings it up).
+"""regomech.execution.slurm against the real one-node Slurm cluster (.ci/slurm_up.sh brings it up).
 
 The cluster tests skip when ``slurm_available()`` is false; the script-rendering tests need no
 cluster (they only render text) and run everywhere.
@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from regomech.errors import ExecutorError
-from regomech.slurm import (
+from regomech.execution.slurm import (
     SlurmOptions,
     SlurmOptionsError,
     cancel,

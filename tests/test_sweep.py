@@ -10,11 +10,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from regomech.cli import main
-from regomech.config import study_from_dict
+from regomech.cli.main import main
+from regomech.study.models import study_from_dict
 from regomech.errors import ConfigError
-from regomech.fill import fill_key
-from regomech.sweep import case_id, load_sweep, plan_sweep
+from regomech.experiments.fill import fill_key
+from regomech.study.sweep import case_id, load_sweep, plan_sweep
 
 from conftest import STUDIES
 

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from regomech import executors
+from regomech.execution import layout, locks, runner
 from regomech.errors import ExecutorError
-from regomech.sweep import check_out_dir_reuse, load_sweep
+from regomech.study.sweep import check_out_dir_reuse, load_sweep
 
 from conftest import STUDIES
 
@@ -19,7 +19,7 @@ TINY = STUDIES / "sweep_tiny.toml"
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "regomech.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "regomech.cli.main", *args], capture_output=True, text=True,
                           timeout=120, env=dict(os.environ))
 
 
@@ -30,16 +30,16 @@ def _study(tmp_path: Path, values: str, name: str) -> Path:
     return path
 
 
-def _running_elsewhere(out: Path, study: Path) -> executors.FileLock:
+def _running_elsewhere(out: Path, study: Path) -> locks.FileLock:
     """Prepare the sweep and make its only case 'running' in another runner (this test holds its lock)."""
     plan = load_sweep(study)
-    executors.prepare(plan, out)
-    cdir = executors.case_dir(out, plan.cases[0].case_id)
-    lock = executors.FileLock(cdir / executors.LOCK_NAME)
+    runner.prepare(plan, out)
+    cdir = layout.case_dir(out, plan.cases[0].case_id)
+    lock = locks.FileLock(cdir / locks.LOCK_NAME)
     assert lock.acquire()
-    rec = json.loads((cdir / executors.CASE_JSON).read_text())
+    rec = json.loads((cdir / layout.CASE_JSON).read_text())
     rec.update(state="running", host="elsewhere")
-    (cdir / executors.CASE_JSON).write_text(json.dumps(rec))
+    (cdir / layout.CASE_JSON).write_text(json.dumps(rec))
     return lock
 
 
@@ -65,7 +65,7 @@ def test_reusing_out_for_another_sweep_is_refused(tmp_path: Path) -> None:
     first = _study(tmp_path, "0.3", "first")
     other = _study(tmp_path, "0.6", "other")
     out = tmp_path / "out"
-    executors.prepare(load_sweep(first), out)
+    runner.prepare(load_sweep(first), out)
     before = (out / "sweep.json").read_bytes()
     proc = _cli("sweep", str(other), "--out", str(out), "--jobs", "1")
     assert proc.returncode == 1
@@ -78,6 +78,6 @@ def test_reusing_out_for_another_sweep_is_refused(tmp_path: Path) -> None:
 
 def test_extending_a_sweep_is_not_reuse(tmp_path: Path) -> None:
     out = tmp_path / "out"
-    executors.prepare(load_sweep(_study(tmp_path, "0.3", "first")), out)
+    runner.prepare(load_sweep(_study(tmp_path, "0.3", "first")), out)
     check_out_dir_reuse(load_sweep(_study(tmp_path, "0.3, 0.6", "more")), out)  # adds a case: accepted
     check_out_dir_reuse(load_sweep(_study(tmp_path, "0.3", "same")), out)

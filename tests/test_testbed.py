@@ -17,11 +17,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from regomech import testbed as tb_step
-from regomech.config import study_from_dict
-from regomech.engine import Engine
+from regomech.experiments import testbed as tb_step
+from regomech.study.models import study_from_dict
+from regomech.engine.liggghts import Engine
 from regomech.errors import ConfigError
-from regomech.fill import run_fill
+from regomech.experiments.fill import run_fill
 
 BASE: dict[str, Any] = {
     "name": "testbedtest",
@@ -233,15 +233,15 @@ def test_outputs_and_plot(point, tmp_path: Path) -> None:  # type: ignore[no-unt
 @pytest.mark.engine
 @pytest.mark.slow
 def test_collect_on_slip_sweep_writes_slip_curve(engine: Engine, tmp_path: Path) -> None:
-    from regomech import executors
-    from regomech.results import collect
-    from regomech.sweep import plan_sweep
+    from regomech.execution import local
+    from regomech.execution.results import collect
+    from regomech.study.sweep import plan_sweep
 
     d = _study_dict(travel_m=0.03, settle_min_s=0.05, n_blocks=6)
     d["sweep"] = {"mode": "list", "parameters": {"testbed.slip": [-0.2, 0.2, 0.5]}}
     plan = plan_sweep(study_from_dict(d))
     out = tmp_path / "sweep"
-    outcome = executors.run_local(plan, out, jobs=1)
+    outcome = local.run_local(plan, out, jobs=1)
     assert outcome.counts().get("done") == 3, outcome.states
     df, _, _ = collect(out)
     curve = pd.read_csv(out / tb_step.SLIP_CURVE_CSV)
@@ -257,8 +257,8 @@ def test_collect_on_slip_sweep_writes_slip_curve(engine: Engine, tmp_path: Path)
 def test_paraview_export_one_frame_per_dump(engine: Engine, bed_dir: Path, tmp_path: Path) -> None:
     import meshio
 
-    from regomech.cli import main
-    from regomech.paraview import PVD_NAME
+    from regomech.cli.main import main
+    from regomech.analysis.paraview import PVD_NAME
 
     d = _study_dict(travel_m=0.02, settle_min_s=0.05, n_blocks=4)
     d["output"] = {"dump_every_s": 0.05, "dump_format": "binary"}

@@ -13,11 +13,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from regomech import wheel as wheel_step
-from regomech.config import study_from_dict
-from regomech.engine import Engine
+from regomech.experiments import wheel as wheel_step
+from regomech.study.models import study_from_dict
+from regomech.engine.liggghts import Engine
 from regomech.errors import ConfigError
-from regomech.fill import run_fill
+from regomech.experiments.fill import run_fill
 from regomech.io import iter_dump_frames, read_dump
 
 # engine tests are marked by the fixtures they use (conftest.pytest_collection_modifyitems)
@@ -27,7 +27,7 @@ BASE: dict[str, Any] = {
     "steps": ["fill", "wheel"],
     "grains": {"size": {"kind": "discrete", "radii_m": [0.004, 0.005], "mass_fractions": [0.5, 0.5]}},
     "bed": {"length_m": 0.24, "width_m": 0.08, "fill_height_m": 0.04, "box_height_m": 0.17, "seed": 21},
-    # soft 5 MPa grains under a 1 kg, 4 cm wide wheel: about 6 % mean overlap (regomech.numerics)
+    # soft 5 MPa grains under a 1 kg, 4 cm wide wheel: about 6 % mean overlap (regomech.analysis.numerics)
     "overlap": {"max_ratio": 0.15},
     "wheel": {
         "effective_mass_kg": 1.0,
@@ -168,7 +168,7 @@ def test_wheel_too_big_for_box_is_refused(bed_dir: Path) -> None:
 
 
 def test_time_scaling_compares_rates_through_the_same_angle(engine: Engine, bed_dir: Path, tmp_path: Path) -> None:
-    from regomech import timescale
+    from regomech.experiments import time_scaling as timescale
 
     d = copy.deepcopy(BASE)
     d["steps"] = ["fill", "time_scaling"]

@@ -7,6 +7,8 @@
 - :mod:`~regomech.execution.local`: choosing the work and the local process pool;
 - :mod:`~regomech.execution.slurm_submit`: job arrays on Slurm and reconciling their end.
 
-None of them imports :mod:`regomech.results` or the CLI. :mod:`regomech.executors` re-exports
-their names for older callers.
+- :mod:`~regomech.execution.slurm`: a typed wrapper of sbatch, squeue and sacct;
+- :mod:`~regomech.execution.results`: the collected table of a study directory.
+
+None of the runners imports :mod:`regomech.execution.results` or the CLI.
 """

@@ -24,7 +24,7 @@ again only with ``retry_failed``. Every record is written atomically (temp file 
 and changed only by the holder of the directory's ``.lock`` (``fcntl.flock``: released by
 the kernel when a holder dies, even by SIGKILL).
 
-Each case or bed runs in its own process (``python -m regomech.cli case|bed DIR``), both in the
+Each case or bed runs in its own process (``python -m regomech.cli.main case|bed DIR``), both in the
 local pool and as a Slurm array task, so one crashing case never takes others down.
 """
 from __future__ import annotations
@@ -36,7 +36,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from regomech import experiments
+from regomech.experiments import registry as experiments
 
 SWEEP_JSON = "sweep.json"
 CASE_JSON = "case.json"

@@ -1,7 +1,7 @@
 """Running a sweep on this machine: choosing the work, and a pool of case and bed processes.
 
 Shared fills run first, then their cases, in parallel on the cores this process may use.
-Each bed and case runs in its own process (``python -m regomech.cli bed|case DIR``), so one
+Each bed and case runs in its own process (``python -m regomech.cli.main bed|case DIR``), so one
 crashing case never takes others down. :func:`select_work` and :class:`SweepOutcome` are
 shared with the Slurm executor (:mod:`regomech.execution.slurm_submit`).
 """
@@ -34,7 +34,7 @@ from regomech.execution.layout import (
 from regomech.execution.locks import LOCK_NAME, _mark, study_lock
 from regomech.execution.runner import prepare
 from regomech.execution.status import _queued, _slurm_states, bed_done, case_status, study_status
-from regomech.sweep import Case, SweepPlan
+from regomech.study.sweep import Case, SweepPlan
 
 
 def available_cores() -> int:
@@ -146,8 +146,8 @@ def _package_root() -> str:
 
 
 def cli_command(python: str, *args: str) -> list[str]:
-    """``python -m regomech.cli ARGS`` as an argument list."""
-    return [python, "-m", "regomech.cli", *args]
+    """``python -m regomech.cli.main ARGS`` as an argument list."""
+    return [python, "-m", "regomech.cli.main", *args]
 
 
 def _child_env() -> dict[str, str]:
@@ -190,7 +190,7 @@ def run_local(
 
     ``jobs`` is the number of core slots (default: the cores this process may use); a case
     with ``engine.ranks = n`` takes n slots (a case needing more than all of them runs alone).
-    Each bed and case runs as ``python -m regomech.cli bed|case DIR`` in this process group.
+    Each bed and case runs as ``python -m regomech.cli.main bed|case DIR`` in this process group.
     """
     out_dir = Path(out_dir).absolute()
     slots = jobs if jobs is not None else available_cores()

@@ -14,8 +14,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from regomech.engine import _ancestors as _engine_ancestors
-from regomech.engine import process_alive, stop_engines_in
+from regomech.engine.liggghts import _ancestors as _engine_ancestors
+from regomech.engine.liggghts import process_alive, stop_engines_in
 from regomech.errors import ExecutorError
 from regomech.execution.layout import now_iso, read_record
 from regomech.util import write_json_atomic
@@ -131,7 +131,7 @@ _alive = process_alive
 
 
 def stop_stale_engines(directory: Path, extra_names: Sequence[str] = (), timeout_s: float = 10.0) -> list[int]:
-    """Stop engine processes still working in ``directory``: :func:`regomech.engine.stop_engines_in`."""
+    """Stop engine processes still working in ``directory``: :func:`regomech.engine.liggghts.stop_engines_in`."""
     return stop_engines_in(directory, extra_names, timeout_s)
 
 

@@ -1,6 +1,6 @@
 """Running one case or one shared bed in its directory, and keeping its record.
 
-:func:`run_case` and :func:`run_bed` are what ``python -m regomech.cli case|bed DIR`` runs,
+:func:`run_case` and :func:`run_bed` are what ``python -m regomech.cli.main case|bed DIR`` runs,
 in the local pool and as Slurm array tasks. Each takes its directory's lock, records
 ``running``, then ``done`` or ``failed`` (reason and LIGGGHTS excerpt; a failure is recorded,
 not raised) or, when interrupted, ``pending`` again. :func:`prepare` writes the study
@@ -18,8 +18,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from regomech.config import Study, study_from_dict
-from regomech.engine import Engine, failure_excerpt
+from regomech.study.models import Study, study_from_dict
+from regomech.engine.liggghts import Engine, failure_excerpt
 from regomech.errors import ConfigError, EngineError, ExecutorError, RegomechError
 from regomech.execution.layout import (
     BED_STATE_JSON,
@@ -34,8 +34,8 @@ from regomech.execution.layout import (
 )
 from regomech.execution.locks import LOCK_NAME, FileLock, _try_lock, stop_stale_engines
 from regomech.execution.status import bed_done, case_complete, fill_done
-from regomech.fill import fill_key, run_fill
-from regomech.sweep import Case, SweepPlan
+from regomech.experiments.fill import fill_key, run_fill
+from regomech.study.sweep import Case, SweepPlan
 from regomech.util import write_json_atomic
 
 
@@ -160,7 +160,7 @@ def run_case(cdir: Path, bed_dir: Path | None = None, engine: Engine | None = No
                 state = read_record(bed.parent / BED_STATE_JSON) or {}
                 why = f": {state['reason']}" if state.get("reason") else ""
                 raise EngineError(f"shared bed {bed} is not filled{why}", excerpt=state.get("excerpt") or "")
-            from regomech.study import run_study
+            from regomech.experiments.pipeline import run_study
 
             results = run_study(study, cdir, engine or Engine.from_config(study.engine), bed_dir=bed)
             write_json_atomic(cdir / SUMMARIES_JSON, results)

@@ -1,8 +1,8 @@
 """Running a sweep on Slurm: job arrays of fills and cases, and reconciling what Slurm ended.
 
 Fills go first, one array task per bed; the cases of a bed filled now depend on its task
-(``afterok``). Each task runs ``python -m regomech.cli bed|case DIR``, as the local pool does.
-The typed sbatch/squeue/sacct wrapper is :mod:`regomech.slurm`, imported when used.
+(``afterok``). Each task runs ``python -m regomech.cli.main bed|case DIR``, as the local pool does.
+The typed sbatch/squeue/sacct wrapper is :mod:`regomech.execution.slurm`, imported when used.
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from regomech.config import Study
+from regomech.study.models import Study
 from regomech.errors import ExecutorError
 from regomech.execution.layout import (
     BED_STATE_JSON,
@@ -30,14 +30,14 @@ from regomech.execution.local import SweepOutcome, _fail_dependants, _final_stat
 from regomech.execution.locks import LOCK_NAME, _mark, study_lock
 from regomech.execution.runner import prepare
 from regomech.execution.status import bed_done
-from regomech.sweep import Case, SweepPlan
+from regomech.study.sweep import Case, SweepPlan
 from regomech.util import write_json_atomic
 
 
 # ---------------------------------------------------------------- Slurm executor
 @dataclass(frozen=True)
 class SlurmSettings:
-    """sbatch settings of a sweep (see :class:`regomech.slurm.SlurmOptions`); ``ntasks`` of each
+    """sbatch settings of a sweep (see :class:`regomech.execution.slurm.SlurmOptions`); ``ntasks`` of each
     array is the MPI ranks of its cases, ``mem_per_task`` is per rank."""
 
     partition: str | None = None
@@ -48,7 +48,7 @@ class SlurmSettings:
     max_parallel: int | None = None
 
     def options(self, ntasks: int, job_name: str) -> Any:
-        from regomech.slurm import SlurmOptions
+        from regomech.execution.slurm import SlurmOptions
 
         return SlurmOptions(
             partition=self.partition, time_limit=self.time_limit, mem_per_task=self.mem_per_task,
@@ -95,7 +95,7 @@ def submit_slurm(
     filled now form an array that depends on its fill task (``afterok``); cases whose bed is
     already filled form arrays without dependencies. Scripts, task lists, logs and
     ``submission.json`` are kept in ``STUDYDIR/slurm/<NNN>/``; each task runs
-    ``python -m regomech.cli bed|case DIR`` with this interpreter (absolute paths).
+    ``python -m regomech.cli.main bed|case DIR`` with this interpreter (absolute paths).
     """
     out_dir = Path(out_dir).absolute()
     with study_lock(out_dir):
@@ -107,7 +107,7 @@ def _submit(
     on_event: EventCallback | None,
 ) -> SweepOutcome:
     """:func:`submit_slurm` for a caller holding the study lock."""
-    from regomech import slurm
+    from regomech.execution import slurm
 
     python = os.path.abspath(python or sys.executable)
     prepare(plan, out_dir)
@@ -180,7 +180,7 @@ def _submit(
 def reconcile_slurm(plan: SweepPlan, out_dir: Path, task_states: dict[str, str], submission_dir: Path | None = None) -> None:
     """After the jobs ended: record tasks Slurm ended without the case recording it (time
     limit, out of memory, cancelled because its bed's fill failed)."""
-    from regomech.slurm import TERMINAL_STATES
+    from regomech.execution.slurm import TERMINAL_STATES
 
     out_dir = Path(out_dir)
     logs = submission_dir / "logs" if submission_dir else None
@@ -225,7 +225,7 @@ def run_slurm(
     on_event: EventCallback | None = None,
 ) -> SweepOutcome:
     """Submit the sweep to Slurm and, with ``wait``, poll until every task ended."""
-    from regomech import slurm
+    from regomech.execution import slurm
 
     if not slurm.slurm_available():
         raise ExecutorError("Slurm is not available here: sinfo is missing or shows no node that can take jobs")

@@ -14,7 +14,7 @@ from typing import Any
 from regomech.errors import ExecutorError
 from regomech.execution.layout import CASE_JSON, SWEEP_JSON, case_dir, read_record
 from regomech.execution.locks import LOCK_NAME, lock_is_held
-from regomech.fill import RESTART_NAME
+from regomech.experiments.fill import RESTART_NAME
 
 
 # ---------------------------------------------------------------- verification
@@ -67,7 +67,7 @@ class CaseStatus:
 def _slurm_states(job_ids: Sequence[str]) -> dict[str, str]:
     if not job_ids:
         return {}
-    from regomech import slurm
+    from regomech.execution import slurm
 
     if not slurm.slurm_available():
         return {}
@@ -79,7 +79,7 @@ def _slurm_states(job_ids: Sequence[str]) -> dict[str, str]:
 
 def _queued(rec: dict[str, Any] | None, states: dict[str, str]) -> str | None:
     """The Slurm state of a record's job when it is still queued or running there."""
-    from regomech.slurm import ACTIVE_STATES
+    from regomech.execution.slurm import ACTIVE_STATES
 
     job = (rec or {}).get("slurm_job")
     st = states.get(job) if job else None

@@ -1,4 +1,4 @@
-"""Make the synthetic measured datasets shipped in studies/measured/ (regomech.synthetic).
+"""Make the synthetic measured datasets shipped in studies/measured/ (regomech.testing.synthetic).
 
     .venv/bin/python studies/measured/make_datasets.py [--cache DIR] [--only NAME[,NAME]] [--jobs N]
 
@@ -30,9 +30,9 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent.parent
 sys.path.insert(0, str(REPO))
 
-from regomech.config import read_study_dict  # noqa: E402
-from regomech.loop import Evaluator  # noqa: E402
-from regomech.synthetic import synthesize  # noqa: E402
+from regomech.study.models import read_study_dict  # noqa: E402
+from regomech.calibration.loop import Evaluator  # noqa: E402
+from regomech.testing.synthetic import synthesize  # noqa: E402
 
 # The grain friction is free, within the range a tilt or shear test of the grains would give.
 FREE = {"contact.friction": [0.3, 0.7]}

@@ -8,12 +8,12 @@ import re
 from pathlib import Path
 from typing import Any
 
-from regomech.config import Study
-from regomech.decks import common_context
-from regomech.engine import Engine, ProgressCallback
+from regomech.study.models import Study
+from regomech.experiments.decks import common_context
+from regomech.engine.liggghts import Engine, ProgressCallback
 from regomech.errors import EngineError
-from regomech.fill import RESTART_NAME, link_bed_restart, load_bed
-from regomech.render import RenderedDeck, render_template
+from regomech.experiments.fill import RESTART_NAME, link_bed_restart, load_bed
+from regomech.engine.render import RenderedDeck, render_template
 from regomech.util import write_json_atomic
 
 HERE = Path(__file__).resolve().parent

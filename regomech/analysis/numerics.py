@@ -1,0 +1,401 @@
+"""The time step and the contact overlap, from the contact physics at each experiment's stress.
+
+Why: a Hertz contact stiffens as it is pressed (k_n = 2 E* sqrt(R* delta)), so a step that is a
+safe fraction of the Rayleigh time for a loose bed can be far too coarse for a soft-grain
+triaxial cell at 40 kPa (issue #11: q at 5 % strain 28 % low at 0.15 Rayleigh times). The
+Rayleigh time does not see the load; the Hertz collision time at the experiment's largest
+expected overlap does.
+
+Formulas (grains of radius r, density rho, Young's modulus E, Poisson ratio nu; two equal
+smallest grains in contact: R* = r/2, m* = m/2, E* = E / (2 (1 - nu^2))):
+
+- Rayleigh time  t_R = pi r sqrt(rho / G) / (0.1631 nu + 0.8766),  G = E / (2 (1 + nu));
+- mean contact force at a stress sigma (Love-Weber: sigma = (1/V) sum f l, l = 2 r):
+  F = 4 pi r^2 sigma / (phi Z), with phi Z = PHI_Z = 3.6 (solid fraction 0.6, 6 contacts);
+- Hertz overlap of that force: F = (4/3) E* sqrt(R*) delta^(3/2), so
+  delta / r = (3 pi sqrt(2) sigma / (phi Z E*))^(2/3)  (independent of r and rho); SJKR
+  cohesion k adds its pull k pi r delta (the lens area of two equal spheres) to F;
+- Hertz collision time at maximum overlap delta (Johnson 1985, t_c = 2.94 delta / v_impact):
+  t_H = 2.87 sqrt(m* / (E* sqrt(R* delta))).
+
+The automatic step is ``min(rayleigh_fraction t_R, collision_fraction t_H(delta_peak))``, with
+delta_peak the overlap at the experiment's *peak* stress (below). ``timestep.json`` of each
+experiment records both times, which one governs and the expected overlaps.
+
+Stress scales (``reference``: what the grains carry on average, for the mean-overlap check;
+``peak``: the largest principal stress expected, for the collision time):
+
+- fill: the overburden at the bed floor, rho_bulk g H (rho_bulk: the target, else 0.6 rho);
+- wheel dig, time scaling and testbed: the wheel's weight over its contact patch (width x an
+  arc of r acos(1 - 0.15), the patch at a sinkage of 0.15 r), or the bed's overburden if larger;
+- triaxial (sigma3 the largest of the cell): reference the mean stress in shear at the critical
+  state, p = sigma3 (K + 2) / 3 with K = tan^2(45 deg + phi/2) at phi = 30 deg (5/3 sigma3);
+  peak sigma1 = K sigma3 at phi = 40 deg (the peak deviator a dense granular soil reaches).
+
+The fractions were set from measured convergence (bench/convergence.py, README "Time step and
+contact stiffness"): at 40 kPa on E = 5 MPa grains, q at 5 % strain is converged at steps up to
+0.07 t_H and 19 % low at 0.097 t_H; 0.05 (default) keeps a factor 1.4 of margin. The overlap
+estimate is meant to be an upper bound of what the final dump measures, so that a study that
+passes validation does not fail after its run: in the cells' final dumps the mean overlap was
+13 % at 40 kPa (estimate 20 %), 6 % at 10 kPa (8 %), 10.9 % at 20 kPa after 15 % strain with
+rolling resistance (12.7 %).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+if TYPE_CHECKING:  # config imports this module lazily, at validation
+    from regomech.study.models import Study
+
+#: Solid fraction x coordination number of a loaded granular packing (0.6 x 6).
+PHI_Z = 3.6
+#: Sinkage / wheel radius at which the wheel's contact patch is estimated.
+NOMINAL_SINKAGE_RATIO = 0.15
+#: Friction angle of the peak deviator expected in a triaxial cell (dense granular soil).
+EXPECTED_PEAK_FRICTION_DEG = 40.0
+#: Friction angle of the critical state, whose mean stress sets the cell's mean overlap.
+EXPECTED_CRITICAL_FRICTION_DEG = 30.0
+#: Bulk solid fraction assumed for the overburden when the bed has no target density.
+BULK_SOLID_FRACTION = 0.6
+
+DEFAULT_COLLISION_FRACTION = 0.05
+#: Largest collision fraction accepted (explicit steps included): converged at 0.07, not at 0.097.
+MAX_COLLISION_FRACTION = 0.07
+
+Experiment = Literal["fill", "wheel", "time_scaling", "testbed", "triaxial"]
+
+
+def rayleigh_time_s(radius_m: float, density_kgm3: float, youngs_Pa: float, poisson: float) -> float:
+    """Rayleigh-wave time of a sphere: pi r sqrt(rho/G) / (0.1631 nu + 0.8766)."""
+    shear = youngs_Pa / (2.0 * (1.0 + poisson))
+    return math.pi * radius_m * math.sqrt(density_kgm3 / shear) / (0.1631 * poisson + 0.8766)
+
+
+def inertial_number(shear_rate_per_s: Any, grain_diameter_m: float, density_kgm3: float, pressure_Pa: Any) -> Any:
+    """The inertial number I = gamma_dot d sqrt(rho_p / p) (quasi-static below ~1e-3), one formula for
+    every experiment; works on floats and numpy arrays (p > 0)."""
+    return shear_rate_per_s * grain_diameter_m * (density_kgm3 / pressure_Pa) ** 0.5
+
+
+def effective_modulus_Pa(youngs_Pa: float, poisson: float) -> float:
+    """E* of two grains of the same material."""
+    return youngs_Pa / (2.0 * (1.0 - poisson**2))
+
+
+def overlap_ratio(stress_Pa: float, youngs_Pa: float, poisson: float, cohesion_Jm3: float = 0.0) -> float:
+    """Hertz overlap / grain radius of the mean contact force of a packing under ``stress_Pa``.
+
+    With SJKR cohesion k the contact also pulls with k times its lens area (pi r delta for two
+    equal spheres), so the overlap x = delta / r solves
+    (4/3) E* x^(3/2) / sqrt(2) = 4 pi sigma / (phi Z) + pi k x.
+    """
+    e_star = effective_modulus_Pa(youngs_Pa, poisson)
+    c1 = 4.0 / 3.0 * e_star / math.sqrt(2.0)
+    c2 = math.pi * max(cohesion_Jm3, 0.0)
+    c3 = 4.0 * math.pi * max(stress_Pa, 0.0) / PHI_Z
+    if c2 == 0.0:
+        return (c3 / c1) ** (2.0 / 3.0) if c3 > 0.0 else 0.0
+    lo, hi = 0.0, max((c2 / c1) ** 2, (c3 / c1) ** (2.0 / 3.0)) * 4.0 + 1e-12
+    for _ in range(200):  # f(x) = c1 x^1.5 - c2 x - c3 has one positive root, f(0) <= 0
+        mid = 0.5 * (lo + hi)
+        if c1 * mid**1.5 - c2 * mid - c3 > 0.0:
+            hi = mid
+        else:
+            lo = mid
+    return 0.5 * (lo + hi)
+
+
+def youngs_for_overlap_Pa(stress_Pa: float, ratio: float, poisson: float, cohesion_Jm3: float = 0.0) -> float:
+    """The Young's modulus at which the mean overlap under ``stress_Pa`` is ``ratio`` radii."""
+    force = 4.0 * math.pi * stress_Pa / PHI_Z + math.pi * cohesion_Jm3 * ratio
+    e_star = force * math.sqrt(2.0) * 3.0 / (4.0 * ratio**1.5)
+    return e_star * 2.0 * (1.0 - poisson**2)
+
+
+def hertz_collision_time_s(
+    radius_m: float, density_kgm3: float, youngs_Pa: float, poisson: float, overlap_m: float
+) -> float:
+    """Duration of a Hertz collision of two equal spheres whose largest overlap is ``overlap_m``."""
+    mass = density_kgm3 * 4.0 / 3.0 * math.pi * radius_m**3
+    m_star, r_star = 0.5 * mass, 0.5 * radius_m
+    e_star = effective_modulus_Pa(youngs_Pa, poisson)
+    if overlap_m <= 0.0:
+        return math.inf
+    return 2.87 * math.sqrt(m_star / (e_star * math.sqrt(r_star * overlap_m)))
+
+
+@dataclass(frozen=True)
+class StressScale:
+    """The stresses an experiment's grains carry: on average, and at the peak."""
+
+    reference_Pa: float
+    peak_Pa: float
+    basis: str
+
+
+def _overburden(study: Study) -> tuple[float, str]:
+    bed = study.bed
+    grains = study.layer_grains()
+    if bed.layers:
+        weight = 0.0
+        for layer, g in zip(bed.layers, grains):
+            weight += (layer.target_bulk_density_kgm3 or BULK_SOLID_FRACTION * g.density_kgm3) * layer.thickness_m
+    else:
+        target = bed.target_bulk_density_kgm3
+        if target is None and bed.target_porosity is not None:
+            target = (1.0 - bed.target_porosity) * study.grains.density_kgm3
+        weight = (target or BULK_SOLID_FRACTION * study.grains.density_kgm3) * bed.fill_height_m
+    sigma = weight * study.gravity_ms2
+    return sigma, f"overburden at the bed floor, rho_bulk g H = {sigma:.4g} Pa"
+
+
+def wheel_contact_pressure_Pa(load_N: float, radius_m: float, width_m: float) -> float:
+    """Weight over the contact patch of a rigid wheel at a sinkage of NOMINAL_SINKAGE_RATIO r."""
+    arc = radius_m * math.acos(1.0 - NOMINAL_SINKAGE_RATIO)
+    return load_N / (width_m * arc)
+
+
+def _wheel_load(study: Study, experiment: str) -> tuple[float, float, float]:
+    """(load N, radius m, width m) of the wheel of a dig or a testbed."""
+    if experiment == "testbed":
+        tb = study.testbed
+        geom = tb.geometry
+        load = float(tb.load_N(study.gravity_ms2))
+    else:
+        geom = study.wheel.geometry
+        load = study.wheel.effective_mass_kg * study.gravity_ms2
+    return load, 0.5 * geom.diameter_m, geom.width_m
+
+
+def stress_scale(study: Study, experiment: str) -> StressScale:
+    """The stress scale of one experiment of ``study`` (see the module docstring); a registered
+    experiment says whose scale it uses (``Experiment.stress_scale``)."""
+    from regomech.experiments import registry as experiments
+
+    if experiment in experiments.names():
+        experiment = experiments.get(experiment).stress_scale
+    over, over_basis = _overburden(study)
+    if experiment == "fill":
+        return StressScale(over, over, over_basis)
+    if experiment in ("wheel", "testbed"):
+        load, radius, width = _wheel_load(study, experiment)
+        p = wheel_contact_pressure_Pa(load, radius, width)
+        if p >= over:
+            basis = (
+                f"wheel contact pressure {load:.4g} N / ({width:.4g} m x {radius:.4g} m x "
+                f"acos(1 - {NOMINAL_SINKAGE_RATIO})) = {p:.4g} Pa"
+            )
+            return StressScale(p, p, basis)
+        return StressScale(over, over, over_basis + " (above the wheel's contact pressure)")
+    if experiment == "triaxial":
+        s3 = max(study.triaxial.confining_pressures_Pa)
+        kp = math.tan(math.radians(45.0 + 0.5 * EXPECTED_PEAK_FRICTION_DEG)) ** 2
+        kc = math.tan(math.radians(45.0 + 0.5 * EXPECTED_CRITICAL_FRICTION_DEG)) ** 2
+        p = s3 * (kc + 2.0) / 3.0
+        return StressScale(
+            p, kp * s3,
+            f"sigma3 = {s3:.4g} Pa: mean stress in shear {p:.4g} Pa (critical state at "
+            f"{EXPECTED_CRITICAL_FRICTION_DEG:g} deg), peak sigma1 {kp * s3:.4g} Pa (at {EXPECTED_PEAK_FRICTION_DEG:g} deg)",
+        )
+    raise ValueError(f"unknown experiment {experiment!r}")
+
+
+@dataclass(frozen=True)
+class TimestepDecision:
+    """The step of one experiment and why: what ``timestep.json`` records."""
+
+    experiment: str
+    dt_s: float
+    governs: Literal["rayleigh", "collision", "explicit"]
+    rayleigh_time_s: float
+    rayleigh_fraction: float
+    collision_time_s: float
+    collision_fraction: float
+    stable_limit_s: float
+    mean_overlap_ratio: float
+    peak_overlap_ratio: float
+    stress_reference_Pa: float
+    stress_peak_Pa: float
+    stress_basis: str
+    youngs_modulus_Pa: float
+    smallest_radius_m: float
+
+    def record(self) -> dict[str, Any]:
+        return {"formula": "dt = min(rayleigh_fraction t_R, collision_fraction t_H(peak overlap))",
+                "reference": "regomech.analysis.numerics", **asdict(self)}
+
+
+def decide_timestep(study: Study, experiment: str) -> TimestepDecision:
+    """The time step of ``experiment`` in ``study``: the smaller of the Rayleigh and the Hertz
+    collision bound (or the explicit step, which must not exceed either cap)."""
+    from regomech.study.models import MAX_RAYLEIGH_FRACTION
+
+    ts = study.timestep
+    contact = study.contact
+    e, nu = contact.youngs_modulus_Pa, contact.poisson_ratio
+    scale = stress_scale(study, experiment)
+    coh = max(c.cohesion_energy_density_Jm3 for c in study.layer_contacts())
+    peak_ratio = overlap_ratio(scale.peak_Pa, e, nu, coh)
+    t_r = math.inf
+    t_h = math.inf
+    r_small = math.inf
+    for g in study.layer_grains():
+        r = g.min_radius_m()
+        r_small = min(r_small, r)
+        t_r = min(t_r, rayleigh_time_s(r, g.density_kgm3, e, nu))
+        t_h = min(t_h, hertz_collision_time_s(r, g.density_kgm3, e, nu, peak_ratio * r))
+    limit = min(MAX_RAYLEIGH_FRACTION * t_r, MAX_COLLISION_FRACTION * t_h)
+    if ts.mode == "explicit":
+        assert ts.dt_s is not None
+        dt, governs = ts.dt_s, "explicit"
+    else:
+        by_r, by_h = ts.rayleigh_fraction * t_r, ts.collision_fraction * t_h
+        dt, governs = (by_r, "rayleigh") if by_r <= by_h else (by_h, "collision")
+    return TimestepDecision(
+        experiment=experiment, dt_s=dt, governs=governs,  # type: ignore[arg-type]
+        rayleigh_time_s=t_r, rayleigh_fraction=ts.rayleigh_fraction,
+        collision_time_s=t_h, collision_fraction=ts.collision_fraction, stable_limit_s=limit,
+        mean_overlap_ratio=overlap_ratio(scale.reference_Pa, e, nu, coh), peak_overlap_ratio=peak_ratio,
+        stress_reference_Pa=scale.reference_Pa, stress_peak_Pa=scale.peak_Pa, stress_basis=scale.basis,
+        youngs_modulus_Pa=e, smallest_radius_m=r_small,
+    )
+
+
+def study_experiments(study: Study) -> list[str]:
+    """The experiments whose stress scales bound this study's steps (the fill always runs)."""
+    return list(dict.fromkeys(["fill", *study.steps]))
+
+
+def check_numerics(study: Study) -> list[str]:
+    """Problems of the study's time step and overlap, as messages naming the fields (empty: fine).
+
+    Refuses an explicit step above either stable cap, and a mean overlap estimate above
+    ``overlap.max_ratio`` (naming the Young's modulus that would keep it and its step).
+    """
+    problems: list[str] = []
+    limit_ratio = study.overlap.max_ratio
+    for name in study_experiments(study):
+        d = decide_timestep(study, name)
+        if d.governs == "explicit" and d.dt_s > d.stable_limit_s:
+            problems.append(
+                f"timestep.dt_s = {d.dt_s:.4g} s is above the stable limit {d.stable_limit_s:.4g} s of the "
+                f"{name} (the smaller of 0.25 x the Rayleigh time {d.rayleigh_time_s:.4g} s and "
+                f"{MAX_COLLISION_FRACTION} x the Hertz collision time {d.collision_time_s:.4g} s at "
+                f"{d.stress_basis}); allowed range (0, {d.stable_limit_s:.4g}] s"
+            )
+        if d.mean_overlap_ratio > limit_ratio:
+            coh = max(c.cohesion_energy_density_Jm3 for c in study.layer_contacts())
+            e_need = youngs_for_overlap_Pa(d.stress_reference_Pa, limit_ratio, study.contact.poisson_ratio, coh)
+            stiffer = study.model_copy(update={"contact": study.contact.model_copy(update={"youngs_modulus_Pa": e_need})})
+            dt_need = decide_timestep(stiffer, name).dt_s
+            problems.append(
+                f"contact.youngs_modulus_Pa = {d.youngs_modulus_Pa:.4g} Pa gives an estimated mean contact "
+                f"overlap of {d.mean_overlap_ratio:.1%} of the grain radius in the {name} ({d.stress_basis}), "
+                f"above overlap.max_ratio = {limit_ratio:g}: use youngs_modulus_Pa >= {e_need:.3g} Pa (its "
+                f"time step would be {dt_need:.3g} s), or accept softer contacts explicitly by raising "
+                f"overlap.max_ratio (allowed up to 0.4)"
+            )
+    return problems
+
+
+class OverlapWarning(UserWarning):
+    """A mean contact overlap above ``overlap.warn_ratio``: allowed, but said."""
+
+
+def warn_overlaps(study: Study) -> None:
+    """Issue an OverlapWarning per experiment above ``overlap.warn_ratio`` (the CLI shows them)."""
+    import warnings
+
+    for text in overlap_warnings(study):
+        warnings.warn(text, OverlapWarning, stacklevel=3)
+
+
+def overlap_warnings(study: Study) -> list[str]:
+    """Experiments whose estimated mean overlap is above ``overlap.warn_ratio`` (allowed, said)."""
+    out = []
+    for name in study_experiments(study):
+        d = decide_timestep(study, name)
+        if d.mean_overlap_ratio > study.overlap.warn_ratio:
+            out.append(
+                f"{name}: estimated mean contact overlap {d.mean_overlap_ratio:.1%} of the grain radius "
+                f"(above overlap.warn_ratio = {study.overlap.warn_ratio:g}) at {d.stress_basis}; stiffer "
+                f"grains (contact.youngs_modulus_Pa) reduce it as E^(-2/3)"
+            )
+    return out
+
+
+def measured_overlaps(atoms: Any, max_types: int | None = None) -> dict[str, float]:
+    """Grain-grain overlap / radius of every contact in one dumped frame (mean, p99, max).
+
+    ``atoms`` is a frame with x_m, y_m, z_m, radius_m (and type_ for ``max_types``). The
+    overlap is r_i + r_j - |x_i - x_j| relative to 2 R* = 2 r_i r_j / (r_i + r_j).
+    """
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    df = atoms
+    if max_types is not None and "type" in df.columns:
+        df = df[df["type"] <= max_types]
+    xyz = df[["x_m", "y_m", "z_m"]].to_numpy(dtype=float)
+    r = df["radius_m"].to_numpy(dtype=float)
+    if len(r) < 2:
+        return {"mean_overlap_ratio": 0.0, "p99_overlap_ratio": 0.0, "max_overlap_ratio": 0.0, "contacts": 0}
+    pairs = cKDTree(xyz).query_pairs(2.0 * float(r.max()), output_type="ndarray")
+    if len(pairs) == 0:
+        return {"mean_overlap_ratio": 0.0, "p99_overlap_ratio": 0.0, "max_overlap_ratio": 0.0, "contacts": 0}
+    ri, rj = r[pairs[:, 0]], r[pairs[:, 1]]
+    dist = np.linalg.norm(xyz[pairs[:, 0]] - xyz[pairs[:, 1]], axis=1)
+    rel = (ri + rj - dist) / (2.0 * ri * rj / (ri + rj))
+    rel = rel[rel > 0.0]
+    if len(rel) == 0:
+        return {"mean_overlap_ratio": 0.0, "p99_overlap_ratio": 0.0, "max_overlap_ratio": 0.0, "contacts": 0}
+    return {
+        "mean_overlap_ratio": float(rel.mean()),
+        "p99_overlap_ratio": float(np.quantile(rel, 0.99)),
+        "max_overlap_ratio": float(rel.max()),
+        "contacts": int(len(rel)),
+    }
+
+
+def check_measured_overlap(measured: dict[str, float], study: Study, where: str) -> None:
+    """Fail loudly when a run's measured mean overlap exceeds ``overlap.max_ratio``."""
+    from regomech.errors import EngineError
+
+    limit = study.overlap.max_ratio
+    if measured["mean_overlap_ratio"] > limit:
+        raise EngineError(
+            f"{where}: measured mean contact overlap {measured['mean_overlap_ratio']:.1%} of the grain radius "
+            f"(99th percentile {measured['p99_overlap_ratio']:.1%}) is above overlap.max_ratio = {limit:g}: "
+            f"the grains are too soft for this load (raise contact.youngs_modulus_Pa)"
+        )
+
+
+def write_timestep_record(run_dir: Path, decision: TimestepDecision, measured: dict[str, Any] | None = None) -> Path:
+    """``timestep.json``: the step, both time scales, which governs, expected (and measured) overlaps."""
+    from regomech.util import write_json_atomic
+
+    rec = decision.record()
+    if measured is not None:
+        rec["measured_overlap"] = measured
+    return write_json_atomic(Path(run_dir) / "timestep.json", rec)
+
+
+def record_and_check_overlap(study: Study, experiment: str, atoms: Any, run_dir: Path, max_types: int | None) -> dict[str, Any]:
+    """After a run: measure the overlaps of its final frame, write ``timestep.json`` (decision
+    and measurement), and raise EngineError if the measured mean exceeds ``overlap.max_ratio``.
+
+    Multisphere clumps are not measured: their own spheres overlap by construction, and the
+    dump does not say which spheres share a clump.
+    """
+    decision = decide_timestep(study, experiment)
+    if study.grains.shape.kind != "sphere":
+        measured: dict[str, Any] = {"measured": False, "reason": "multisphere clumps overlap by construction"}
+        write_timestep_record(run_dir, decision, measured)
+        return measured
+    measured = {"measured": True, **measured_overlaps(atoms, max_types)}
+    write_timestep_record(run_dir, decision, measured)
+    check_measured_overlap(measured, study, f"{experiment} in {run_dir}")
+    return measured

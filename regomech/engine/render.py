@@ -1,0 +1,154 @@
+"""Deck rendering: Jinja2 templates with StrictUndefined and typed filters.
+
+Every value that reaches a deck passes a filter that checks and formats it:
+``num`` (finite float, full precision), ``int``, ``ident`` (LIGGGHTS IDs),
+``path`` (file names), ``word``/``words`` (keywords) and ``nums`` (lists). The
+environment's ``finalize`` refuses any ``{{ value }}`` that did not go through
+one of them, so no study value can be pasted in raw, and no string can inject
+a LIGGGHTS command (LIGGGHTS has ``shell``, ``$()`` and ``&`` continuation).
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jinja2
+
+from regomech.errors import RenderError
+
+def template_dir() -> Path:
+    """The deck templates: package data in an installed wheel (``regomech/liggghts_templates``),
+    the top-level ``liggghts_templates/`` in a source checkout or editable install."""
+    here = Path(__file__).resolve().parent  # regomech/engine
+    for candidate in (here.parent / "liggghts_templates", here.parent.parent / "liggghts_templates"):
+        if (candidate / "fill.in.j2").is_file():
+            return candidate
+    raise RenderError(f"deck templates not found beside {here} (a broken install?)")
+
+
+TEMPLATE_DIR = template_dir()
+
+_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")
+_PATH = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+/*-]{0,250}$")  # '*': per-step dump file names
+_WORD = re.compile(r"^[a-z][a-z0-9_/]{0,31}$")
+
+
+class DeckToken(str):
+    """A string that has been checked by a deck filter and may be written into a deck."""
+
+
+def _num(value: Any) -> DeckToken:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise RenderError(f"expected a number for a deck value, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise RenderError(f"non-finite number {value!r} cannot go into a deck")
+    return DeckToken(repr(v))
+
+
+def _int(value: Any) -> DeckToken:
+    if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        else:
+            raise RenderError(f"expected an integer for a deck value, got {value!r}")
+    return DeckToken(str(int(value)))
+
+
+def _ident(value: Any) -> DeckToken:
+    if not isinstance(value, str) or not _IDENT.fullmatch(value):
+        raise RenderError(f"{value!r} is not a safe LIGGGHTS identifier (allowed: [A-Za-z_][A-Za-z0-9_]*)")
+    return DeckToken(value)
+
+
+def _path(value: Any) -> DeckToken:
+    s = str(value)
+    if not _PATH.fullmatch(s) or ".." in s.split("/"):
+        raise RenderError(
+            f"{s!r} is not a safe deck file name (allowed: letters, digits, _ . + - /, "
+            "relative, no '..', no spaces or shell characters)"
+        )
+    return DeckToken(s)
+
+
+def _word(value: Any) -> DeckToken:
+    if not isinstance(value, str) or not _WORD.fullmatch(value):
+        raise RenderError(f"{value!r} is not a safe LIGGGHTS keyword")
+    return DeckToken(value)
+
+
+def _words(values: Any) -> DeckToken:
+    if isinstance(values, str):
+        raise RenderError(f"expected a list of keywords, got the string {values!r}")
+    return DeckToken(" ".join(_word(v) for v in values))
+
+
+def _nums(values: Any) -> DeckToken:
+    return DeckToken(" ".join(_num(v) for v in values))
+
+
+def _finalize(value: Any) -> Any:
+    if isinstance(value, DeckToken):
+        return value
+    if value is None or value == "":
+        return ""
+    raise RenderError(
+        f"value {value!r} reached a deck without a filter; use |num, |int, |ident, |path or |word"
+    )
+
+
+def make_environment(template_dir: Path = TEMPLATE_DIR, extra_dirs: Sequence[Path] = ()) -> jinja2.Environment:
+    """The strict environment; ``extra_dirs`` (searched first) hold a plugin experiment's own
+    templates, which may include the package's ``_*.j2`` pieces."""
+    env = jinja2.Environment(
+        loader=jinja2.FileSystemLoader([str(d) for d in (*extra_dirs, template_dir)]),
+        undefined=jinja2.StrictUndefined,
+        finalize=_finalize,
+        autoescape=False,
+        keep_trailing_newline=True,
+        trim_blocks=True,
+        lstrip_blocks=True,
+    )
+    env.filters.update(num=_num, int=_int, ident=_ident, path=_path, word=_word, words=_words, nums=_nums)
+    return env
+
+
+@dataclass(frozen=True)
+class RenderedDeck:
+    """A rendered deck: its file name and text (the files it reads are written by its experiment)."""
+
+    name: str
+    text: str
+
+    @property
+    def sha256(self) -> str:
+        return hashlib.sha256(self.text.encode()).hexdigest()
+
+    def write(self, directory: Path) -> Path:
+        directory.mkdir(parents=True, exist_ok=True)
+        target = directory / self.name
+        tmp = target.with_suffix(target.suffix + ".tmp")
+        tmp.write_text(self.text)
+        tmp.replace(target)
+        return target
+
+
+def render_template(
+    template: str, context: Mapping[str, Any], deck_name: str | None = None, extra_dirs: Sequence[Path] = ()
+) -> RenderedDeck:
+    """Render one step template; any missing value or unsafe string raises RenderError."""
+    env = make_environment(TEMPLATE_DIR, extra_dirs)
+    try:
+        text = env.get_template(template).render(**context)
+    except jinja2.UndefinedError as err:
+        raise RenderError(f"{template}: missing value: {err.message}") from None
+    except jinja2.TemplateNotFound as err:
+        raise RenderError(f"template not found: {err.name} (in {TEMPLATE_DIR})") from None
+    name = deck_name or template.removesuffix(".j2")
+    _path(name)
+    return RenderedDeck(name=name, text=text)

@@ -1,0 +1,679 @@
+"""Servo-controlled triaxial cell: grain parameters in, Mohr-Coulomb strength out.
+
+A DEM "geotechnical triaxial strength cell" in the sense of Knuth et al. (2012, J.
+Terramechanics 49): for each confining pressure sigma3 of ``study.triaxial`` a prism of
+the study's grains is poured into a box of six planar mesh walls, consolidated
+isotropically to sigma3, then sheared at a constant axial strain rate while the four
+lateral walls keep sigma3. The curves of all tests go to ``mohr_coulomb`` for c and phi.
+
+The specimen is poured in its own cell (the fill's bed is not used): one soil atom type
+from ``study.grains`` / ``study.contact`` (bed layers are ignored) and one wall type.
+
+Servo law
+---------
+Lateral walls (``mesh/surface/stress/servo``, ``ctrlPV force``, LIGGGHTS' PID branch): with
+``F_n`` the grains' force on a wall along its outward normal and ``A(t)`` the face area
+from the current wall positions, the error ``e = sigma3 A - F_n`` (N) drives the wall's
+outward velocity ``v_n = -vel_max (kp e + ki int e dt) / (sigma3 A)``, clipped to
+``|v_n| <= vel_max``, with anti-windup (the integral is reset to the saturated output
+when clipped). The target ``-sigma3 A`` is an equal-style variable re-evaluated every step
+so the walls hold a stress, not a force, while the sample deforms. A proportional-only
+servo would leave a steady error during shear (the walls must keep moving, which needs
+an error); the integral term removes it.
+
+Platens (``mesh/surface/stress`` + ``move/mesh linear/variable``; a servo mesh cannot be
+driven at a constant rate): during consolidation and rest each platen moves inward at
+``clip(g vel_max e_z, +-vel_max)`` with ``e_z = (sigma3 A_z - F_z) / (sigma3 A_z)``; a
+velocity proportional to the error is an integrating controller of the position, so it
+settles with no steady error on a sample at rest. During shear each platen moves inward
+at ``rate H0 / 2`` (``rate = axial_strain_rate_per_s``, ``H0`` the height at the start of
+shear), i.e. a constant engineering axial strain rate.
+
+Every wall speed must stay below ``skin / (2 dt)`` (LIGGGHTS' neighbour-list limit for
+moving meshes); :func:`check_servo` refuses a study that breaks it before anything runs.
+
+Walls are frictionless (sliding and rolling friction 0 against grains, whatever
+``contact.wall_friction`` says; that value is for the bed box and the wheel): wall
+tractions are then principal stresses, and platen friction would restrain the sample's
+ends and raise the measured peak strength (end restraint, barrelling).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from regomech.study.models import Study
+from regomech.experiments.decks import common_context, neighbor_skin_m
+from regomech.engine.liggghts import Engine, ProgressCallback
+from regomech.errors import ConfigError, EngineError, ParseError
+from regomech.experiments.fill import _grain_count, _templates_for_layer
+from regomech.io.avetime import read_fix_print
+from regomech.io.dump import read_dump
+from regomech.experiments.materials import MaterialTables, material_tables, processor_grid, seed_primes
+from regomech.experiments.meshes import write_rectangle_stl
+from regomech.analysis.numerics import inertial_number, record_and_check_overlap
+from regomech.analysis.mohr_coulomb import (
+    extract_states,
+    fit_states,
+    plot_mohr_circles,
+    plot_stress_strain,
+    strength_summary,
+)
+from regomech.engine.render import RenderedDeck, render_template
+from regomech.util import write_json_atomic, write_text_atomic
+
+__all__ = [
+    "CellPlan",
+    "check_servo",
+    "plan_cell",
+    "plan_triaxial",
+    "render",
+    "run",
+    "shear_curve",
+    "servo_record",
+]
+
+STEP_DIR = "triaxial"
+DECK_NAME = "triaxial.in"
+HISTORY_FILE = "history.txt"
+DUMP_FILE = "final.dump"
+# Wall friction of the cell (sliding and rolling): frictionless, see the module docstring.
+CELL_WALL_FRICTION = 0.0
+# Each wall rectangle spans this multiple of the initial sample face, so walls overlap at the
+# box edges at every strain (lateral walls move out by a few % at most, platens only move in).
+WALL_OVERSIZE = 1.6
+# Platen servo gain: fraction of vel_max per 100 % stress error (consolidation and rest).
+PLATEN_GAIN = 1.0
+# Rest at sigma3 after consolidation (friction restored), as a fraction of consolidation_s.
+REST_FRACTION = 0.25
+# Insertion region inset from the walls, in smallest-grain radii.
+INSERT_GAP_RADII = 0.05
+LATERAL_WALLS = (("xp", 0, 1.0), ("xm", 0, -1.0), ("yp", 1, 1.0), ("ym", 1, -1.0))
+PLATENS = (("zp", 2, 1.0), ("zm", 2, -1.0))
+HISTORY_COLUMNS = (
+    "step", "phase", "Xp", "Xm", "Yp", "Ym", "Zp", "Zm",
+    "Fxp", "Fxm", "Fyp", "Fym", "Fzp", "Fzm", "n", "ke",
+)
+CURVE_COLUMNS = (
+    "sigma3_Pa", "time_s", "axial_strain", "volumetric_strain", "sigma1_Pa", "sigma3_meas_Pa",
+    "deviator_stress_Pa", "mean_stress_Pa", "void_ratio", "inertial_number",
+    "lateral_stress_error", "sigma_xx_Pa", "sigma_yy_Pa", "height_m", "volume_m3",
+)
+
+SERVO_LAW = {
+    "lateral_walls": (
+        "LIGGGHTS mesh/surface/stress/servo, ctrlPV force, PID branch: e = sigma3*A(t) - F_n [N], "
+        "F_n = grain force on the wall along its outward normal, A(t) = current face area from the "
+        "wall positions; outward wall velocity v_n = -vel_max*(kp*e + ki*integral(e dt))/(sigma3*A), "
+        "clipped to |v_n| <= vel_max with anti-windup; target re-evaluated every step"
+    ),
+    "platens_consolidation": (
+        "move/mesh linear/variable: inward speed = clip(gain*vel_max*e_z, -vel_max, vel_max), "
+        "e_z = (sigma3*A_z - F_z)/(sigma3*A_z), forces one step old"
+    ),
+    "platens_shear": "constant inward speed rate*H0/2 per platen (constant engineering axial strain rate)",
+    "stress_measurement": (
+        "sigma_ii = mean of the two opposite walls' normal forces / current face area; "
+        "sigma3_meas = (sigma_xx + sigma_yy)/2, sigma1 = sigma_zz; recorded by fix print, which "
+        "never prints on a run's setup step (where mesh stress totals are doubled)"
+    ),
+}
+
+
+@dataclass(frozen=True)
+class CellPlan:
+    """One triaxial test, known before it runs: deck, wall files, step counts."""
+
+    index: int
+    sigma3_Pa: float
+    tag: str
+    deck: RenderedDeck
+    walls: dict[str, tuple[np.ndarray, np.ndarray]]  # file name -> (corners, normal hint)
+    width_m: float
+    height_m: float
+    dt_s: float
+    print_every: int
+    consolidation_steps: int
+    rest_steps: int
+    shear_steps: int
+    expected_grains: int
+
+    @property
+    def total_steps(self) -> int:
+        return self.consolidation_steps + self.rest_steps + self.shear_steps
+
+    @property
+    def shear_start_step(self) -> int:
+        return self.consolidation_steps + self.rest_steps
+
+
+
+# ---------------------------------------------------------------- study pieces
+def cell_study(study: Study) -> Study:
+    """The study as the cell sees it: layers dropped (one soil type), frictionless walls."""
+    return study.model_copy(
+        update={
+            "bed": study.bed.model_copy(update={"layers": ()}),
+            "contact": study.contact.model_copy(update={"wall_friction": CELL_WALL_FRICTION}),
+        }
+    )
+
+
+def _smooth_walls(mat: MaterialTables) -> MaterialTables:
+    """Zero sliding and rolling friction of every grain-wall pair (the cell's walls are smooth)."""
+    n, w = mat.n_types, mat.wall_type - 1
+    fric = list(mat.friction)
+    roll = list(mat.rolling_friction)
+    for i in range(n):
+        for j in range(n):
+            if i == w or j == w:
+                fric[i * n + j] = CELL_WALL_FRICTION
+                roll[i * n + j] = CELL_WALL_FRICTION
+    return dataclasses.replace(mat, friction=fric, rolling_friction=roll)
+
+
+def cell_materials(study: Study, friction: float | None = None) -> MaterialTables:
+    """Material table of the cell: type 1 soil, type 2 walls; ``friction`` overrides soil-soil."""
+    cs = cell_study(study)
+    return _smooth_walls(material_tables(cs, friction_override=None if friction is None else [friction]))
+
+
+def check_servo(study: Study) -> dict[str, float]:
+    """Refuse wall speeds the engine's neighbour lists cannot follow: every wall must move less
+    than half the skin per step (vel < skin / (2 dt)). Returns dt, skin and the limit."""
+    cs = cell_study(study)
+    dt = cs.dt_s("triaxial")
+    skin = neighbor_skin_m(cs)
+    limit = skin / (2.0 * dt)
+    tri = study.triaxial
+    vmax = tri.servo.vel_max_ms
+    if not vmax < limit:
+        raise ConfigError(
+            f"triaxial.servo.vel_max_ms = {vmax:.6g} m/s must be below skin/(2 dt) = {limit:.6g} m/s "
+            f"(skin {skin:.4g} m, dt {dt:.4g} s): walls moving faster outrun the neighbour lists; "
+            f"allowed range (0, {limit:.6g}) m/s"
+        )
+    height = tri.height_to_width * tri.sample_width_m
+    v_platen = 0.5 * tri.axial_strain_rate_per_s * height
+    if not v_platen < limit:
+        raise ConfigError(
+            f"triaxial.axial_strain_rate_per_s = {tri.axial_strain_rate_per_s:.6g} 1/s moves each platen at "
+            f"{v_platen:.6g} m/s, not below skin/(2 dt) = {limit:.6g} m/s; allowed range "
+            f"(0, {2 * limit / height:.6g}) 1/s"
+        )
+    if len(tri.confining_pressures_Pa) < 2:
+        raise ConfigError(
+            "triaxial.confining_pressures_Pa: a Mohr-Coulomb fit needs at least two confining "
+            f"pressures, got {list(tri.confining_pressures_Pa)}"
+        )
+    return {"dt_s": dt, "skin_m": skin, "vel_limit_ms": limit}
+
+
+def _ceil_to(n: float, k: int) -> int:
+    return max(k, int(math.ceil(n / k - 1e-9)) * k)
+
+
+def cell_tag(index: int, sigma3_Pa: float) -> str:
+    """Directory name of one test: ``s<k>_<sigma3 in Pa>`` (k from 1)."""
+    return f"s{index}_{int(round(sigma3_Pa))}"
+
+
+def _wall_rectangles(width: float, height: float) -> dict[str, dict[str, Any]]:
+    """Corners, normal hint (towards the sample) and centre of the six wall rectangles."""
+    half = np.array([0.5 * width, 0.5 * width, 0.5 * height])
+    ext = WALL_OVERSIZE * half
+    out: dict[str, dict[str, Any]] = {}
+    for name, axis, sign in LATERAL_WALLS + PLATENS:
+        a, b = [k for k in range(3) if k != axis]
+        corners = np.zeros((4, 3))
+        for c, (sa, sb) in enumerate(((-1, -1), (1, -1), (1, 1), (-1, 1))):
+            corners[c, axis] = sign * half[axis]
+            corners[c, a] = sa * ext[a]
+            corners[c, b] = sb * ext[b]
+        normal = np.zeros(3)
+        normal[axis] = sign
+        centre = np.zeros(3)
+        centre[axis] = sign * half[axis]
+        out[name] = {"corners": corners, "hint": -normal, "axis": normal, "centre": centre}
+    return out
+
+
+def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> CellPlan:
+    """Render the deck of test ``index`` (from 1) at ``sigma3_Pa``; raises ConfigError first."""
+    limits = check_servo(study)
+    tri = study.triaxial
+    cs = cell_study(study)
+    grains = cs.grains
+    dt = limits["dt_s"]
+    width = tri.sample_width_m
+    height = tri.height_to_width * width
+    if grains.shape.kind != "sphere":
+        raise ConfigError(
+            "grains.shape: the triaxial cell supports spheres only for now (with multisphere clumps "
+            "the deck's count() and mass() are per sphere, so grain counts and the solid volume are "
+            "not verified); use shape = { kind = \"sphere\" } with rolling resistance as a shape proxy"
+        )
+    rmin, rmax = grains.min_radius_m(), grains.max_radius_m()
+    if width < 4 * 2 * rmax:
+        raise ConfigError(
+            f"triaxial.sample_width_m = {width:.4g} m holds fewer than 4 of the largest grains "
+            f"(diameter {2 * rmax:.4g} m); use at least {8 * rmax:.4g} m"
+        )
+    rate = tri.axial_strain_rate_per_s
+    print_every = max(1, int(round(tri.output_every_strain / (rate * dt))))
+    shear_steps = _ceil_to(tri.max_axial_strain / (rate * dt), print_every)
+    consolidation_steps = max(2, _ceil_to(tri.consolidation_s / dt, print_every))
+    rest_steps = _ceil_to(REST_FRACTION * tri.consolidation_s / dt, print_every)
+
+    walls = _wall_rectangles(width, height)
+    ext_xy = WALL_OVERSIZE * 0.5 * width
+    ext_z = WALL_OVERSIZE * 0.5 * height
+    margin = 0.05 * max(width, height) + 2.0 * rmax
+    domain = [-ext_xy - margin, ext_xy + margin, -ext_xy - margin, ext_xy + margin, -ext_z - margin, ext_z + margin]
+    gap = INSERT_GAP_RADII * rmin
+    ins = [-0.5 * width + gap, 0.5 * width - gap] * 2 + [-0.5 * height + gap, 0.5 * height - gap]
+    v_cell = width * width * height
+    v_ins = (width - 2 * gap) ** 2 * (height - 2 * gap)
+    phi0 = tri.initial_solid_fraction
+    mass = phi0 * v_cell * grains.density_kgm3
+    # the same seeds at every sigma3: each test starts from the same grain cloud, so the
+    # tests differ by their confining pressure only (less scatter in the fit)
+    seeds = seed_primes(study.bed.seed, 3 + len(grains.bins()))
+
+    ctx = common_context(cs, ranks, "triaxial")
+    mat = cell_materials(study)
+    cons_mu = tri.consolidation_friction
+    ctx.update(
+        {
+            "mat": mat,
+            "proc_grid": processor_grid(ranks, domain[1] - domain[0], domain[3] - domain[2]),
+            "sigma3_Pa": float(sigma3_Pa),
+            "width_m": width,
+            "height_m": height,
+            "wall_oversize": WALL_OVERSIZE,
+            "kp": tri.servo.kp,
+            "ki": tri.servo.ki,
+            "vel_max_ms": tri.servo.vel_max_ms,
+            "vel_limit_ms": limits["vel_limit_ms"],
+            "platen_gain": PLATEN_GAIN,
+            "strain_rate_per_s": rate,
+            "domain": domain,
+            "gravity": tri.gravity,
+            "shape": {"kind": grains.shape.kind},
+            "lateral_walls": [
+                {"id": n, "file": f"{n}.stl", "centre": walls[n]["centre"].tolist(), "axis": walls[n]["axis"].tolist()}
+                for n, _, _ in LATERAL_WALLS
+            ],
+            "platens": [{"id": n, "file": f"{n}.stl", "centre": walls[n]["centre"].tolist()} for n, _, _ in PLATENS],
+            "grain_layer": {
+                "type": 1,
+                "density_kgm3": grains.density_kgm3,
+                "templates": _templates_for_layer(grains, 1, seeds[2:], "soil"),
+                "dist_id": "pdd_soil",
+                "dist_seed": seeds[0],
+            },
+            "ins_seed": seeds[1],
+            "ins": ins,
+            "initial_solid_fraction": phi0,
+            "ins_volume_fraction": phi0 * v_cell / v_ins,
+            "consolidation_friction": cons_mu,
+            "consolidation_mat": None if cons_mu is None else cell_materials(study, cons_mu),
+            "print_every": print_every,
+            "consolidation_steps": consolidation_steps,
+            "rest_steps": rest_steps,
+            "shear_steps": shear_steps,
+            "history_file": HISTORY_FILE,
+            "dump_file": DUMP_FILE,
+        }
+    )
+    deck = render_template("triaxial.in.j2", ctx, deck_name=DECK_NAME)
+    return CellPlan(
+        index=index,
+        sigma3_Pa=float(sigma3_Pa),
+        tag=cell_tag(index, sigma3_Pa),
+        deck=deck,
+        walls={f"{n}.stl": (w["corners"], w["hint"]) for n, w in walls.items()},
+        width_m=width,
+        height_m=height,
+        dt_s=dt,
+        print_every=print_every,
+        consolidation_steps=consolidation_steps,
+        rest_steps=rest_steps,
+        shear_steps=shear_steps,
+        expected_grains=int(round(_grain_count(grains, mass))),
+    )
+
+
+def plan_triaxial(study: Study, ranks: int = 1) -> list[CellPlan]:
+    """One plan per confining pressure, in increasing order."""
+    return [plan_cell(study, k + 1, s3, ranks) for k, s3 in enumerate(study.triaxial.confining_pressures_Pa)]
+
+
+def _write_cell(plan: CellPlan, run_dir: Path) -> list[Path]:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    written = [plan.deck.write(run_dir)]
+    for name, (corners, hint) in plan.walls.items():
+        written.append(write_rectangle_stl(run_dir / name, corners, hint))
+    return written
+
+
+def servo_record(study: Study, plans: list[CellPlan]) -> dict[str, Any]:
+    """What ``servo.json`` logs: the control law, its gains and the limits they were checked against."""
+    tri = study.triaxial
+    limits = check_servo(study)
+    dt = limits["dt_s"]
+    return {
+        "law": SERVO_LAW,
+        "lateral": {
+            "kp": tri.servo.kp,
+            "ki_per_s": tri.servo.ki,
+            "kd": 0.0,
+            "vel_max_ms": tri.servo.vel_max_ms,
+            "target": "-sigma3 * A(t), A from current wall positions",
+        },
+        "platens": {
+            "gain": PLATEN_GAIN,
+            "vel_max_ms": tri.servo.vel_max_ms,
+            "shear_speed_nominal_ms": 0.5 * tri.axial_strain_rate_per_s * tri.height_to_width * tri.sample_width_m,
+        },
+        "axial_strain_rate_per_s": tri.axial_strain_rate_per_s,
+        "dt_s": dt,
+        "skin_m": limits["skin_m"],
+        "vel_limit_ms": limits["vel_limit_ms"],
+        "wall_friction": CELL_WALL_FRICTION,
+        "wall_rolling_friction": CELL_WALL_FRICTION,
+        "consolidation_friction": tri.consolidation_friction,
+        "phases_s": {
+            "consolidation": plans[0].consolidation_steps * dt if plans else None,
+            "rest": plans[0].rest_steps * dt if plans else None,
+            "shear": plans[0].shear_steps * dt if plans else None,
+        },
+        "print_every_steps": plans[0].print_every if plans else None,
+        "tests": [{"tag": p.tag, "sigma3_Pa": p.sigma3_Pa} for p in plans],
+    }
+
+
+# ---------------------------------------------------------------- registry API
+def render(study: Study, out_dir: Path, ranks: int, bed_dir: Path | None = None) -> list[Path]:
+    """Write the deck and wall STLs of every confining pressure into ``out_dir/triaxial/<tag>/``.
+
+    ``bed_dir`` is unused: the cell pours its own specimen.
+    """
+    base = Path(out_dir) / STEP_DIR
+    plans = plan_triaxial(study, ranks)
+    written: list[Path] = []
+    for plan in plans:
+        written.extend(_write_cell(plan, base / plan.tag))
+    written.append(write_json_atomic(base / "servo.json", servo_record(study, plans)))
+    return written
+
+
+_INSERTED_RE = re.compile(r"^INSERTED n (\d+) mass (\S+)")
+_CONSOLIDATED_RE = re.compile(
+    r"^CONSOLIDATED step (\d+) H0 (\S+) V0 (\S+) sxx (\S+) syy (\S+) szz (\S+) n (\d+) mass (\S+)"
+)
+_DONE_RE = re.compile(r"^SHEAR_DONE step (\d+) n (\d+)")
+
+
+def _parse_screen(screen: Path) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for line in screen.read_text(errors="replace").splitlines():
+        if m := _INSERTED_RE.match(line):
+            out["inserted"] = int(m.group(1))
+            out["mass_kg"] = float(m.group(2))
+        elif m := _CONSOLIDATED_RE.match(line):
+            out["consolidated"] = {
+                "step": int(m.group(1)), "height_m": float(m.group(2)), "volume_m3": float(m.group(3)),
+                "sigma_xx_Pa": float(m.group(4)), "sigma_yy_Pa": float(m.group(5)),
+                "sigma_zz_Pa": float(m.group(6)), "n": int(m.group(7)),
+            }
+        elif m := _DONE_RE.match(line):
+            out["final_n"] = int(m.group(2))
+    for key in ("inserted", "consolidated", "final_n"):
+        if key not in out:
+            raise ParseError(f"{screen}: the deck's {key.upper()} line is missing (run incomplete?)")
+    return out
+
+
+def read_history(plan: CellPlan, run_dir: Path) -> pd.DataFrame:
+    """The deck's wall history, one row per print.
+
+    Mesh stress totals are doubled on the setup step of every ``run``. The history comes
+    from ``fix print``, which prints at the end of a step and never on a setup step
+    (checked on LIGGGHTS 3.8: no row at a run's first step is repeated or doubled), so the
+    row at a run boundary is the previous run's last step and is valid; only the thermo
+    log (not used here) carries the doubled setup rows. A repeated step would be such a
+    setup row and is dropped.
+    """
+    hist = read_fix_print(run_dir / HISTORY_FILE)
+    if list(hist.columns) != list(HISTORY_COLUMNS):
+        raise ParseError(f"{run_dir / HISTORY_FILE}: columns {list(hist.columns)}, expected {list(HISTORY_COLUMNS)}")
+    return hist.drop_duplicates("step", keep="first").reset_index(drop=True)
+
+
+def shear_curve(
+    hist: pd.DataFrame, plan: CellPlan, study: Study, solid_volume_m3: float
+) -> pd.DataFrame:
+    """Curves of one test from its wall history (shear rows), in the ``mohr_coulomb`` convention.
+
+    Strains are engineering strains from the consolidated state at the start of shear
+    (compression and contraction positive); stresses are wall forces over current face
+    areas, opposite walls averaged; ``time_s`` is time since the start of the test.
+    """
+    s3 = plan.sigma3_Pa
+    tri = study.triaxial
+    h = hist[hist["step"] >= plan.shear_start_step].reset_index(drop=True)
+    if len(h) < 3 or int(h["step"].iloc[0]) != plan.shear_start_step:
+        raise ParseError(
+            f"history of test sigma3={s3:g} Pa has no row at the start of shear (step {plan.shear_start_step})"
+        )
+    lx = (h["Xp"] - h["Xm"]).to_numpy()
+    ly = (h["Yp"] - h["Ym"]).to_numpy()
+    lz = (h["Zp"] - h["Zm"]).to_numpy()
+    ax, ay, az = ly * lz, lx * lz, lx * ly
+    sxx = 0.5 * (h["Fxp"] + h["Fxm"]).to_numpy() / ax
+    syy = 0.5 * (h["Fyp"] + h["Fym"]).to_numpy() / ay
+    szz = 0.5 * (h["Fzp"] + h["Fzm"]).to_numpy() / az
+    vol = lx * ly * lz
+    s3m = 0.5 * (sxx + syy)
+    p = (szz + 2.0 * s3m) / 3.0
+    d_mean = 2.0 * study.grains.mean_radius_m()
+    rho = study.grains.density_kgm3
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inertial = np.where(p > 0, inertial_number(tri.axial_strain_rate_per_s, d_mean, rho, np.where(p > 0, p, 1.0)), np.nan)
+    return pd.DataFrame(
+        {
+            "sigma3_Pa": s3,
+            "time_s": h["step"].to_numpy() * plan.dt_s,
+            "axial_strain": 1.0 - lz / lz[0],
+            "volumetric_strain": 1.0 - vol / vol[0],
+            "sigma1_Pa": szz,
+            "sigma3_meas_Pa": s3m,
+            "deviator_stress_Pa": szz - s3m,
+            "mean_stress_Pa": p,
+            "void_ratio": vol / solid_volume_m3 - 1.0,
+            "inertial_number": inertial,
+            "lateral_stress_error": s3m / s3 - 1.0,
+            "sigma_xx_Pa": sxx,
+            "sigma_yy_Pa": syy,
+            "height_m": lz,
+            "volume_m3": vol,
+        },
+        columns=list(CURVE_COLUMNS),
+    )
+
+
+def _cell_report(
+    plan: CellPlan, study: Study, hist: pd.DataFrame, curve: pd.DataFrame, screen: dict[str, Any],
+    solid_volume: float, wall_s: float, run_dir: Path,
+) -> dict[str, Any]:
+    s3 = plan.sigma3_Pa
+    band = study.triaxial.lateral_stress_band
+    cons = screen["consolidated"]
+    v0 = float(curve["volume_m3"].iloc[0])
+    err = curve["lateral_stress_error"].to_numpy()[1:]  # the first row is the rest state
+    mean_err = float(np.mean(err))
+    n_lost = int(screen["inserted"] - screen["final_n"])
+    n_min = int(hist["n"].min())
+    return {
+        "tag": plan.tag,
+        "sigma3_Pa": s3,
+        "run_dir": str(run_dir),
+        "n_grains": int(screen["final_n"]),
+        "inserted_grains": int(screen["inserted"]),
+        "expected_grains": plan.expected_grains,
+        "lost_grains": max(n_lost, int(screen["inserted"]) - n_min),
+        "inserted_solid_fraction": solid_volume / (plan.width_m**2 * plan.height_m),
+        "consolidated": {
+            "solid_fraction": solid_volume / v0,
+            "void_ratio": v0 / solid_volume - 1.0,
+            "height_m": float(curve["height_m"].iloc[0]),
+            "volume_m3": v0,
+            "sigma_xx_Pa": cons["sigma_xx_Pa"],
+            "sigma_yy_Pa": cons["sigma_yy_Pa"],
+            "sigma_zz_Pa": cons["sigma_zz_Pa"],
+        },
+        "shear": {
+            "strain_rate_per_s": study.triaxial.axial_strain_rate_per_s,
+            "platen_speed_ms": 0.5 * study.triaxial.axial_strain_rate_per_s * float(curve["height_m"].iloc[0]),
+            "inertial_number_mean": float(inertial_number(
+                study.triaxial.axial_strain_rate_per_s, 2.0 * study.grains.mean_radius_m(),
+                study.grains.density_kgm3, float(curve["mean_stress_Pa"].iloc[1:].mean()),
+            )),
+            "inertial_number_max": float(np.nanmax(curve["inertial_number"].to_numpy()[1:])),
+            "inertial_number_definition": "I = rate * d_mean * sqrt(rho_p / p), p = mean stress (mean over shear for _mean)",
+            "lateral_stress_error_mean": mean_err,
+            "lateral_stress_error_mean_abs": float(np.mean(np.abs(err))),
+            "lateral_stress_error_max_abs": float(np.max(np.abs(err))),
+            "lateral_stress_error_std": float(np.std(err)),
+            "lateral_stress_band": band,
+            "within_band": bool(abs(mean_err) <= band),
+            "final_axial_strain": float(curve["axial_strain"].iloc[-1]),
+        },
+        "dt_s": plan.dt_s,
+        "steps": {
+            "consolidation": plan.consolidation_steps,
+            "rest": plan.rest_steps,
+            "shear": plan.shear_steps,
+            "print_every": plan.print_every,
+        },
+        "wall_s": wall_s,
+    }
+
+
+def _run_cell(
+    plan: CellPlan, study: Study, run_dir: Path, engine: Engine,
+    progress: ProgressCallback | None, offset: int, grand_total: int,
+) -> tuple[pd.DataFrame, dict[str, Any]]:
+    deck = _write_cell(plan, run_dir)[0]
+
+    def report(done: int, total: int) -> None:
+        if progress is not None:
+            progress(offset + min(done, plan.total_steps), grand_total)
+
+    result = engine.run(
+        deck,
+        total_steps=plan.total_steps,
+        progress=report if progress is not None else None,
+        inputs={"study": study.model_dump(mode="json"), "step": "triaxial", "sigma3_Pa": plan.sigma3_Pa},
+    )
+    screen = _parse_screen(result.screen)
+    solid_volume = screen["mass_kg"] / study.grains.density_kgm3
+    hist = read_history(plan, run_dir)
+    hist.assign(time_s=hist["step"] * plan.dt_s).to_csv(run_dir / "history.csv", index=False, float_format="%.15g")
+    curve = shear_curve(hist, plan, study, solid_volume)
+    rep = _cell_report(plan, study, hist, curve, screen, solid_volume, result.wall_s, run_dir)
+    final = read_dump(run_dir / DUMP_FILE)
+    rep["overlap"] = record_and_check_overlap(
+        cell_study(study), "triaxial", final[final["step"] == final["step"].max()], run_dir, max_types=1
+    )
+    write_json_atomic(run_dir / "cell.json", rep)
+    return curve, rep
+
+
+def run(
+    study: Study,
+    out_dir: Path,
+    engine: Engine,
+    progress: ProgressCallback | None = None,
+    bed_dir: Path | None = None,
+) -> dict[str, Any]:
+    """Run every confining pressure (sequentially), then write curves, strength and plots.
+
+    Raises EngineError naming sigma3 when grains are lost or the mean lateral stress during
+    shear leaves ``sigma3 (1 +- lateral_stress_band)``; ``curves.csv`` is written first.
+    """
+    t0 = time.monotonic()
+    base = Path(out_dir) / STEP_DIR
+    if engine.ranks > 1:
+        # a ~1k-grain cell gains little from MPI, and on 2 ranks the reference study's cell lost
+        # grains through a servo wall (multi-rank servo walls are unverified): run it on 1 rank
+        engine = dataclasses.replace(engine, ranks=1)
+    plans = plan_triaxial(study, engine.ranks)
+    base.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(base / "servo.json", servo_record(study, plans))
+    grand_total = sum(p.total_steps for p in plans)
+    curves: list[pd.DataFrame] = []
+    reports: list[dict[str, Any]] = []
+    offset = 0
+    for plan in plans:
+        curve, rep = _run_cell(plan, study, base / plan.tag, engine, progress, offset, grand_total)
+        offset += plan.total_steps
+        curves.append(curve)
+        reports.append(rep)
+    all_curves = pd.concat(curves, ignore_index=True)
+    write_text_atomic(base / "curves.csv", all_curves.to_csv(index=False, float_format="%.15g"))
+    plot_stress_strain(all_curves, base / "stress_strain.png")
+
+    problems = []
+    for rep in reports:
+        if rep["lost_grains"] != 0:
+            problems.append(f"sigma3 = {rep['sigma3_Pa']:g} Pa: {rep['lost_grains']} of {rep['inserted_grains']} grains lost")
+        sh = rep["shear"]
+        if not sh["within_band"]:
+            problems.append(
+                f"sigma3 = {rep['sigma3_Pa']:g} Pa: mean lateral stress during shear is "
+                f"{(1 + sh['lateral_stress_error_mean']) * rep['sigma3_Pa']:.6g} Pa "
+                f"({sh['lateral_stress_error_mean']:+.2%}), outside the band sigma3 x (1 +- "
+                f"{sh['lateral_stress_band']:g}) (triaxial.lateral_stress_band); tune triaxial.servo"
+            )
+    if problems:
+        raise EngineError(
+            "triaxial tests failed their checks (curves in " + str(base / "curves.csv") + "):\n  " + "\n  ".join(problems),
+            run_dir=str(base),
+        )
+
+    cohesion = study.triaxial.cohesion
+    summary = strength_summary(all_curves, cohesion=cohesion)
+    states = extract_states(all_curves)
+    plot_mohr_circles(states, fit_states(states, "peak", cohesion), base / "mohr_coulomb.png")
+    out: dict[str, Any] = {
+        "friction_angle_peak_deg": summary["peak"]["friction_angle_deg"],
+        "cohesion_peak_Pa": summary["peak"]["cohesion_Pa"],
+        "friction_angle_critical_deg": summary["critical"]["friction_angle_deg"],
+        "cohesion_critical_Pa": summary["critical"]["cohesion_Pa"],
+        "n_grains_mean": float(np.mean([r["n_grains"] for r in reports])),
+        "wall_s": time.monotonic() - t0,
+        **summary,
+        "tests": reports,
+        "cell": {
+            "sample_width_m": study.triaxial.sample_width_m,
+            "sample_height_m": study.triaxial.sample_width_m * study.triaxial.height_to_width,
+            "wall_friction": CELL_WALL_FRICTION,
+            "gravity": study.triaxial.gravity,
+            "d_mean_m": 2.0 * study.grains.mean_radius_m(),
+        },
+        "servo": "servo.json",
+        "curves": "curves.csv",
+    }
+    write_json_atomic(base / "strength.json", out)
+    return json.loads((base / "strength.json").read_text())
