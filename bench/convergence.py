@@ -1,6 +1,6 @@
 """Is each experiment's automatic time step converged? Quantities of interest against the step.
 
-The automatic step (regomech.analysis.numerics: the smaller of 0.15 Rayleigh times and 0.05 Hertz
+The automatic step (regomech.study.timestep: the smaller of 0.15 Rayleigh times and 0.05 Hertz
 collision times at the experiment's peak overlap) is run at factors x {1.4, 1, 0.5, 0.25} (the
 1.4x probe is above the default, to show the margin; explicit steps are set on a validated study
 with ``model_copy``, so probes above the caps still run). Differences are against the smallest step.

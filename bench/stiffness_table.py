@@ -1,4 +1,4 @@
-"""Young's modulus against contact overlap and time step (no engine: regomech.analysis.numerics' formulas).
+"""Young's modulus against contact overlap and time step (no engine: regomech.study.timestep' formulas).
 
 For the quickstart's grains (r = 4-5 mm, 2900 kg/m3, nu 0.3) at the stresses the shipped studies
 meet: the bed floor (0.1 m of soil, 1.7 kPa), under the MER wheel (9.4 kPa), and the triaxial
@@ -13,11 +13,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from regomech.analysis import numerics  # noqa: E402
+from regomech.analysis import contact  # noqa: E402
 from regomech.study.models import study_from_dict  # noqa: E402
 
 MODULI = [5e6, 2e7, 5e7, 2e8, 1e9]
-# the cell's mean stress in shear is 5/3 sigma3 (regomech.analysis.numerics.stress_scale)
+# the cell's mean stress in shear is 5/3 sigma3 (regomech.study.timestep.stress_scale)
 STRESSES = {"bed floor 1.7 kPa": 1.7e3, "MER wheel 9.4 kPa": 9.35e3, "cell sigma3 10 kPa": 1e4 * 5 / 3,
             "cell sigma3 40 kPa": 4e4 * 5 / 3}
 
@@ -42,7 +42,7 @@ def main() -> int:
         st = study(e)
         dt_w, dt_c = st.dt_s("wheel"), st.dt_s("triaxial")
         base_w, base_c = base_w or dt_w, base_c or dt_c
-        cells = [f"{numerics.overlap_ratio(s, e, 0.3):.1%}" for s in STRESSES.values()]
+        cells = [f"{contact.overlap_ratio(s, e, 0.3):.1%}" for s in STRESSES.values()]
         print(f"| {e:.0e} | " + " | ".join(cells) + f" | {dt_w:.2e} | {dt_c:.2e} | {base_w / dt_w:.1f}x, {base_c / dt_c:.1f}x |")
     return 0
 

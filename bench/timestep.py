@@ -2,7 +2,7 @@
 refused above 0.25) stable, and as large as it can safely be?
 
 Since issue #11 the automatic step is also bounded by 0.05 Hertz collision times at the
-experiment's peak overlap (regomech.analysis.numerics), which for the quickstart wheel is 0.125 Rayleigh
+experiment's peak overlap (regomech.study.timestep), which for the quickstart wheel is 0.125 Rayleigh
 times: here the collision fraction is set to its cap (0.07, about 0.17 Rayleigh times for this
 wheel), so the fractions above that coincide. bench/convergence.py probes the automatic step
 itself, per experiment; this script is kept for the Rayleigh-fraction history (session 1).

@@ -1,14 +1,16 @@
-"""Small shared helpers: atomic writes, hashing, output directories."""
+"""Small shared helpers: atomic writes, hashing, output directories, nested-dict access (one of each)."""
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
 import tempfile
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any
 
-from regomech.errors import OutputError
+from regomech.errors import ConfigError, OutputError
 
 #: Below this much free space an output directory counts as full (a restart of a small bed
 #: is about 0.1 MB; LIGGGHTS does not report failed writes itself).
@@ -112,3 +114,58 @@ def ensure_output_dir(path: Path, min_free_bytes: int = MIN_FREE_BYTES) -> Path:
         )
     return path
 
+
+
+# ---------------------------------------------------------------- nested dicts (study tables)
+def deep_merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``base`` updated by ``over``, table by table; neither input is changed (leaves are copied)."""
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def get_dotted(data: Mapping[str, Any], name: str, default: Any = None) -> Any:
+    """``data[a][b][c]`` for ``name = "a.b.c"`` (list indices allowed), or ``default`` if absent."""
+    node: Any = data
+    for part in name.split("."):
+        if isinstance(node, Mapping) and part in node:
+            node = node[part]
+        elif isinstance(node, list) and part.isdigit() and int(part) < len(node):
+            node = node[int(part)]
+        else:
+            return default
+    return node
+
+
+def set_dotted(data: dict[str, Any], name: str, value: Any) -> None:
+    """Set ``data[a][b][c] = value`` for ``name = "a.b.c"``, making missing tables (list indices
+    allowed; an index past the end is a :class:`ConfigError`)."""
+    parts = name.split(".")
+    node: Any = data
+    for i, part in enumerate(parts[:-1]):
+        nxt = parts[i + 1]
+        if isinstance(node, list):
+            idx = int(part)
+            if not 0 <= idx < len(node):
+                raise ConfigError(f"{'.'.join(parts[: i + 1])}: index {idx} out of range (the list has {len(node)})")
+            node = node[idx]
+            continue
+        child = node.get(part)
+        if child is None:
+            child = [] if nxt.isdigit() else {}
+            node[part] = child
+        node = child
+    last = parts[-1]
+    if isinstance(node, list):
+        idx = int(last)
+        if not 0 <= idx < len(node):
+            raise ConfigError(f"{name}: index {idx} out of range (the list has {len(node)})")
+        node[idx] = value
+    elif isinstance(node, dict):
+        node[last] = value
+    else:
+        raise ConfigError(f"{name}: {'.'.join(parts[:-1])} is not a table")

@@ -23,7 +23,9 @@ import pytest
 
 from regomech.calibration import effects as fx
 from regomech.study.models import read_study_dict, study_from_dict
-from regomech.calibration.loop import Comparison, Evaluator, run_loop
+from regomech.calibration.compare import Comparison
+from regomech.calibration.evaluator import Evaluator
+from regomech.calibration.loop import run_loop
 from regomech.calibration.measured import load_measured
 
 REPO = Path(__file__).resolve().parent.parent

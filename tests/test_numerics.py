@@ -1,4 +1,4 @@
-"""Time step and contact overlap from the contact physics (regomech.analysis.numerics, issue #11).
+"""Time step and contact overlap from the contact physics (regomech.study.timestep, issue #11).
 
 Pure checks of the formulas (analytic limits, scalings, refusals), then the real engine: a
 soft-grain triaxial at 40 kPa with the automatic step agrees with the same run at half the step,
@@ -15,7 +15,9 @@ from typing import Any
 import pandas as pd
 import pytest
 
-from regomech.analysis import numerics
+from regomech.analysis import contact
+
+from regomech.study import timestep
 
 from regomech.experiments import triaxial
 from regomech.study.models import Study, Timestep, load_study, read_study_dict, study_from_dict
@@ -39,46 +41,46 @@ def rig(**sections: dict[str, Any]) -> Study:
 # ------------------------------------------------------------------ formulas
 def test_overlap_estimate_is_the_hertz_overlap_of_the_mean_force() -> None:
     e, nu, r, s = 5e6, 0.3, 0.004, 20e3
-    ratio = numerics.overlap_ratio(s, e, nu)
+    ratio = contact.overlap_ratio(s, e, nu)
     # invert: the Hertz force at that overlap equals the Love-Weber mean contact force
-    e_star = numerics.effective_modulus_Pa(e, nu)
+    e_star = contact.effective_modulus_Pa(e, nu)
     force_hertz = 4.0 / 3.0 * e_star * math.sqrt(r / 2) * (ratio * r) ** 1.5
-    force_mean = 4 * math.pi * r**2 * s / numerics.PHI_Z
+    force_mean = 4 * math.pi * r**2 * s / contact.PHI_Z
     assert force_hertz == pytest.approx(force_mean, rel=1e-12)
     # delta/r scales as (sigma/E)^(2/3): stiffer grains by 8 -> overlap / 4
-    assert numerics.overlap_ratio(s, 8 * e, nu) == pytest.approx(ratio / 4, rel=1e-12)
-    assert numerics.youngs_for_overlap_Pa(s, ratio, nu) == pytest.approx(e, rel=1e-12)
-    assert numerics.overlap_ratio(0.0, e, nu) == 0.0
+    assert contact.overlap_ratio(s, 8 * e, nu) == pytest.approx(ratio / 4, rel=1e-12)
+    assert contact.youngs_for_overlap_Pa(s, ratio, nu) == pytest.approx(e, rel=1e-12)
+    assert contact.overlap_ratio(0.0, e, nu) == 0.0
 
 
 def test_collision_time_falls_as_contacts_stiffen() -> None:
     args = (0.003, 2600.0, 5e6, 0.3)
-    t1 = numerics.hertz_collision_time_s(*args, 1e-5)
-    t16 = numerics.hertz_collision_time_s(*args, 16e-5)
+    t1 = contact.hertz_collision_time_s(*args, 1e-5)
+    t16 = contact.hertz_collision_time_s(*args, 16e-5)
     assert t16 == pytest.approx(t1 / 2, rel=1e-12)  # t_H ~ delta^(-1/4)
-    assert numerics.hertz_collision_time_s(*args, 0.0) == math.inf
+    assert contact.hertz_collision_time_s(*args, 0.0) == math.inf
     # 4x the modulus at the same overlap halves it; so does a lighter grain by 4
-    assert numerics.hertz_collision_time_s(0.003, 2600.0, 2e7, 0.3, 1e-5) == pytest.approx(t1 / 2, rel=1e-12)
+    assert contact.hertz_collision_time_s(0.003, 2600.0, 2e7, 0.3, 1e-5) == pytest.approx(t1 / 2, rel=1e-12)
 
 
 def test_reason_is_collision_under_load_and_rayleigh_when_light() -> None:
-    stiff = numerics.decide_timestep(rig(), "triaxial")
+    stiff = timestep.decide_timestep(rig(), "triaxial")
     assert stiff.governs == "collision"
     assert stiff.dt_s == pytest.approx(0.05 * stiff.collision_time_s)
     assert stiff.dt_s < 0.15 * stiff.rayleigh_time_s
     # the independent rig's default step was 0.15 t_R = 5.6e-5 s (q 28 % low at 40 kPa); now
     # about half of it, below the 4e-5 s measured to converge
     assert stiff.dt_s < 4e-5
-    light = numerics.decide_timestep(rig(triaxial={"confining_pressures_Pa": [50.0, 100.0]}), "fill")
+    light = timestep.decide_timestep(rig(triaxial={"confining_pressures_Pa": [50.0, 100.0]}), "fill")
     assert light.governs == "rayleigh"
     assert light.dt_s == pytest.approx(0.15 * light.rayleigh_time_s)
 
 
 def test_stress_scales_per_experiment() -> None:
     st = load_study(STUDIES / "quickstart.toml")
-    fill = numerics.stress_scale(st, "fill")
-    wheel = numerics.stress_scale(st, "wheel")
-    tri = numerics.stress_scale(st, "triaxial")
+    fill = timestep.stress_scale(st, "fill")
+    wheel = timestep.stress_scale(st, "wheel")
+    tri = timestep.stress_scale(st, "triaxial")
     assert fill.reference_Pa == pytest.approx(0.6 * 2900 * 9.81 * 0.05)
     w = st.wheel.effective_mass_kg * 9.81
     assert wheel.reference_Pa == pytest.approx(w / (0.05 * 0.05 * math.acos(0.85)))
@@ -97,12 +99,12 @@ def test_too_soft_for_the_load_is_refused_naming_youngs_modulus() -> None:
     # the stiffness it names does fix it, at the step it names
     e_need = float(msg.split("use youngs_modulus_Pa >= ")[1].split(" Pa")[0])
     ok = rig(overlap={"max_ratio": 0.05}, contact={"youngs_modulus_Pa": 1.01 * e_need})
-    assert numerics.decide_timestep(ok, "triaxial").mean_overlap_ratio <= 0.05
+    assert timestep.decide_timestep(ok, "triaxial").mean_overlap_ratio <= 0.05
 
 
 def test_explicit_step_above_the_collision_cap_is_refused() -> None:
     auto = rig().dt_s("triaxial")
-    cap = numerics.decide_timestep(rig(), "triaxial").stable_limit_s
+    cap = timestep.decide_timestep(rig(), "triaxial").stable_limit_s
     assert cap == pytest.approx(0.07 / 0.05 * auto)
     with pytest.raises(ConfigError, match=r"timestep\.dt_s = .* above the stable limit .* of the triaxial"):
         rig(timestep={"mode": "explicit", "dt_s": 1.05 * cap})
@@ -114,21 +116,21 @@ def test_explicit_step_above_the_collision_cap_is_refused() -> None:
 
 
 def test_warnings_above_one_percent() -> None:
-    warn = numerics.overlap_warnings(rig())
+    warn = timestep.overlap_warnings(rig())
     assert any(w.startswith("triaxial:") and "20.1%" in w for w in warn)
     stiff = rig(contact={"youngs_modulus_Pa": 5e9}, triaxial={"confining_pressures_Pa": [1000.0, 2000.0]})
-    assert numerics.overlap_warnings(stiff) == []
+    assert timestep.overlap_warnings(stiff) == []
 
 
 def test_measured_overlap_of_a_known_pair() -> None:
     atoms = pd.DataFrame({"x_m": [0.0, 0.0095, 0.05], "y_m": [0.0] * 3, "z_m": [0.0] * 3,
                           "radius_m": [0.005, 0.005, 0.004], "type": [1, 1, 2]})
-    m = numerics.measured_overlaps(atoms)
+    m = contact.measured_overlaps(atoms)
     assert m["contacts"] == 1 and m["mean_overlap_ratio"] == pytest.approx(0.0005 / 0.005)
     st = rig()
-    numerics.check_measured_overlap(m, st, "here")  # 10 % < 25 %
+    timestep.check_measured_overlap(m, st, "here")  # 10 % < 25 %
     with pytest.raises(EngineError, match=r"measured mean contact overlap 10\.0%.*overlap\.max_ratio = 0\.05"):
-        numerics.check_measured_overlap(m, st.model_copy(update={"overlap": st.overlap.model_copy(update={"max_ratio": 0.05})}), "here")
+        timestep.check_measured_overlap(m, st.model_copy(update={"overlap": st.overlap.model_copy(update={"max_ratio": 0.05})}), "here")
 
 
 # ------------------------------------------------------------------ real engine

@@ -44,7 +44,7 @@ BASE: dict[str, Any] = {
         "wall_friction": 0.5, "rolling_model": "epsd2", "rolling_friction": 0.1,
     },
     "bed": {"seed": 2024},
-    # soft 5 MPa grains at 20 kPa: about 13 % mean overlap (regomech.analysis.numerics), accepted explicitly
+    # soft 5 MPa grains at 20 kPa: about 13 % mean overlap (regomech.study.timestep), accepted explicitly
     "overlap": {"max_ratio": 0.15},
     "triaxial": {
         "confining_pressures_Pa": list(SIGMA3),
@@ -87,7 +87,7 @@ def high_friction_run(engine: Engine, tmp_path_factory: pytest.TempPathFactory) 
 
 @pytest.fixture(scope="module")
 def cohesive_run(engine: Engine, tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
-    # SJKR pulls contacts in: about 28 % mean overlap at 20 kPa (regomech.analysis.numerics), accepted explicitly
+    # SJKR pulls contacts in: about 28 % mean overlap at 20 kPa (regomech.study.timestep), accepted explicitly
     study = make_study(contact={"cohesion_energy_density_Jm3": COHESION_JM3}, overlap={"max_ratio": 0.35})
     return _run(study, engine, tmp_path_factory.mktemp("triax_coh"))
 
@@ -224,7 +224,7 @@ def test_platen_speed_above_skin_limit_refused(tmp_path: Path) -> None:
 
 
 def test_render_writes_decks_and_walls_without_running(tmp_path: Path) -> None:
-    # SJKR pulls contacts in: about 28 % mean overlap at 20 kPa (regomech.analysis.numerics), accepted explicitly
+    # SJKR pulls contacts in: about 28 % mean overlap at 20 kPa (regomech.study.timestep), accepted explicitly
     study = make_study(contact={"cohesion_energy_density_Jm3": COHESION_JM3}, overlap={"max_ratio": 0.35})
     paths = triaxial.render(study, tmp_path, 2, tmp_path / "fill")
     cell = tmp_path / "triaxial"

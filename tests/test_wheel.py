@@ -27,7 +27,7 @@ BASE: dict[str, Any] = {
     "steps": ["fill", "wheel"],
     "grains": {"size": {"kind": "discrete", "radii_m": [0.004, 0.005], "mass_fractions": [0.5, 0.5]}},
     "bed": {"length_m": 0.24, "width_m": 0.08, "fill_height_m": 0.04, "box_height_m": 0.17, "seed": 21},
-    # soft 5 MPa grains under a 1 kg, 4 cm wide wheel: about 6 % mean overlap (regomech.analysis.numerics)
+    # soft 5 MPa grains under a 1 kg, 4 cm wide wheel: about 6 % mean overlap (regomech.study.timestep)
     "overlap": {"max_ratio": 0.15},
     "wheel": {
         "effective_mass_kg": 1.0,

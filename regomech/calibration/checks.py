@@ -46,7 +46,7 @@ def field_bounds(key: str) -> list[tuple[str, float]]:
 def check_free_bounds(measured: Measured, model: Mapping[str, Any]) -> None:
     """Each ``[free]`` bound within its field's allowed range, and the model study valid at both
     ends (cross-field checks such as the cohesion limit); ConfigError naming ``free.<field>``."""
-    from regomech.study.sweep import set_dotted
+    from regomech.util import set_dotted
 
     where = measured.sidecar_path
     for key, (lo, hi) in measured.free.items():

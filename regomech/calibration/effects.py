@@ -54,6 +54,7 @@ from typing import Any
 import pandas as pd
 
 from regomech.errors import ConfigError
+from regomech.util import get_dotted, set_dotted
 
 __all__ = ["Param", "Effect", "CATALOGUE", "get_effect", "effects_for", "kind_of"]
 
@@ -68,23 +69,6 @@ def kind_of(study_dict: Mapping[str, Any]) -> str:
     if "triaxial" in steps:
         return "triaxial"
     raise ConfigError(f"study steps {steps} run neither a wheel dig nor a triaxial test")
-
-
-def _get(d: Mapping[str, Any], dotted: str, default: Any = None) -> Any:
-    node: Any = d
-    for part in dotted.split("."):
-        if not isinstance(node, Mapping) or part not in node:
-            return default
-        node = node[part]
-    return node
-
-
-def _set(d: StudyDict, dotted: str, value: Any) -> None:
-    parts = dotted.split(".")
-    node = d
-    for part in parts[:-1]:
-        node = node.setdefault(part, {})
-    node[parts[-1]] = value
 
 
 @dataclass(frozen=True)
@@ -158,7 +142,7 @@ class Effect:
         if kind not in self.kinds:
             return False, f"does not apply to a {kind} test (applies to: {', '.join(self.kinds)})"
         for dotted in self.declared_by:
-            if _get(conditions, dotted) is not None:
+            if get_dotted(conditions, dotted) is not None:
                 return False, f"the measurement declares {dotted} (a known condition, not a candidate)"
         return True, ""
 
@@ -174,7 +158,7 @@ class Effect:
                 raise ConfigError(f"effect {self.name}: no measured {param.scale_channel} to scale its bounds")
             lo, hi = lo * s, hi * s
         if param.scale_field is not None:
-            f = _get(study_dict or {}, param.scale_field)
+            f = get_dotted(study_dict or {}, param.scale_field)
             if f is None:
                 raise ConfigError(f"effect {self.name}: the study has no {param.scale_field} to scale its bounds")
             lo, hi = lo * float(f), hi * float(f)
@@ -199,25 +183,25 @@ class Effect:
 
 # ---------------------------------------------------------------- the catalogue
 def _apply_cohesion(d: StudyDict, v: Mapping[str, float]) -> StudyDict:
-    _set(d, "contact.cohesion_energy_density_Jm3", float(v["energy_density_Jm3"]))
+    set_dotted(d, "contact.cohesion_energy_density_Jm3", float(v["energy_density_Jm3"]))
     return d
 
 
 def _apply_rolling(d: StudyDict, v: Mapping[str, float]) -> StudyDict:
     mu_r = float(v["rolling_friction"])
-    model = _get(d, "contact.rolling_model", "epsd2")
+    model = get_dotted(d, "contact.rolling_model", "epsd2")
     if mu_r > 0 and model == "off":
-        _set(d, "contact.rolling_model", "epsd2")
-    _set(d, "contact.rolling_friction", mu_r)
+        set_dotted(d, "contact.rolling_model", "epsd2")
+    set_dotted(d, "contact.rolling_friction", mu_r)
     return d
 
 
 def _apply_elongated(d: StudyDict, v: Mapping[str, float]) -> StudyDict:
     a = float(v["aspect_ratio"])
     if a <= 1.0 + 1e-9:
-        _set(d, "grains.shape", {"kind": "sphere"})
+        set_dotted(d, "grains.shape", {"kind": "sphere"})
     else:
-        _set(d, "grains.shape", {"kind": "multisphere", "n_spheres": 2, "aspect_ratio": max(1.05, min(a, 2.0))})
+        set_dotted(d, "grains.shape", {"kind": "multisphere", "n_spheres": 2, "aspect_ratio": max(1.05, min(a, 2.0))})
     return d
 
 
@@ -226,8 +210,8 @@ def _pour_field(d: Mapping[str, Any]) -> str:
 
 
 def _pour_off(d: Mapping[str, Any]) -> float:
-    v = _get(d, _pour_field(d))
-    return float(v) if v is not None else float(_get(d, "contact.friction", 0.5))
+    v = get_dotted(d, _pour_field(d))
+    return float(v) if v is not None else float(get_dotted(d, "contact.friction", 0.5))
 
 
 def _apply_compaction(d: StudyDict, v: Mapping[str, float]) -> StudyDict:
@@ -245,12 +229,12 @@ def _apply_compaction(d: StudyDict, v: Mapping[str, float]) -> StudyDict:
         else:
             bed["fill_friction"] = mu
     else:
-        _set(d, "triaxial.consolidation_friction", mu)
+        set_dotted(d, "triaxial.consolidation_friction", mu)
     return d
 
 
 def _depth_off(d: Mapping[str, Any]) -> float:
-    return float(_get(d, "bed.fill_height_m", 0.1))
+    return float(get_dotted(d, "bed.fill_height_m", 0.1))
 
 
 def _apply_dense_layer(d: StudyDict, v: Mapping[str, float]) -> StudyDict:

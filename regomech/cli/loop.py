@@ -18,7 +18,8 @@ from regomech.calibration.effects import CATALOGUE
 
 
 def cmd_loop(args: argparse.Namespace) -> int:
-    from regomech.calibration.loop import Evaluator, loop_from_files
+    from regomech.calibration.evaluator import Evaluator
+    from regomech.calibration.loop import loop_from_files
 
     def log(msg: str) -> None:
         if not args.quiet:
@@ -55,7 +56,7 @@ def cmd_loop(args: argparse.Namespace) -> int:
 
 def _check_inputs(args: argparse.Namespace) -> None:
     from regomech.study.models import read_study_dict
-    from regomech.calibration.loop import model_study_dict
+    from regomech.calibration.model import model_study_dict
     from regomech.calibration.checks import check_loop_inputs
     from regomech.calibration.measured import load_measured
 

@@ -27,7 +27,7 @@ from regomech.engine.liggghts import Engine, ProgressCallback, RunResult
 from regomech.errors import ConfigError, EngineError
 from regomech.io.dump import read_dump
 from regomech.study.identity import fill_inputs, fill_key  # noqa: F401  (re-exported: regomech.experiments.fill.fill_key)
-from regomech.analysis.numerics import record_and_check_overlap
+from regomech.study.timestep import record_and_check_overlap
 from regomech.experiments.materials import grain_mass_kg, material_tables, seed_primes
 from regomech.engine.render import RenderedDeck, render_template
 from regomech.util import write_json_atomic

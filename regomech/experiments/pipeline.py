@@ -13,7 +13,7 @@ from regomech.study.models import Study
 from regomech.engine.liggghts import Engine, ProgressCallback
 from regomech.errors import EngineError
 from regomech.experiments.geometry_checks import check_study_geometry
-from regomech.analysis.numerics import warn_overlaps
+from regomech.study.timestep import warn_overlaps
 from regomech.experiments.fill import fill_key, load_bed, plan_fill, run_fill, write_fill_inputs
 from regomech.util import write_json_atomic
 

@@ -42,7 +42,7 @@ class Experiment:
     table_file: str | None = None  # the tidy table the loop and users read, relative to the run directory
     templates: tuple[str, ...] = ()
     description: str = ""
-    #: whose stress scale bounds this experiment's time step and overlap (regomech.analysis.numerics):
+    #: whose stress scale bounds this experiment's time step and overlap (regomech.study.timestep):
     #: "fill" (overburden), "wheel" or "testbed" (wheel contact pressure), "triaxial" (sigma3)
     stress_scale: str = "fill"
 

@@ -60,7 +60,8 @@ from regomech.io.avetime import read_fix_print
 from regomech.io.dump import read_dump
 from regomech.experiments.materials import MaterialTables, material_tables, processor_grid, seed_primes
 from regomech.experiments.meshes import write_rectangle_stl
-from regomech.analysis.numerics import inertial_number, record_and_check_overlap
+from regomech.analysis.contact import inertial_number
+from regomech.study.timestep import record_and_check_overlap
 from regomech.analysis.mohr_coulomb import (
     extract_states,
     fit_states,

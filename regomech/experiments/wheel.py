@@ -39,8 +39,8 @@ from regomech.experiments.fill import RESTART_NAME, link_bed_restart, load_bed
 from regomech.io import read_dump, read_fix_print
 from regomech.io.bindump import COLUMNS_SUFFIX
 from regomech.experiments.meshes import build_wheel_stl, check_mesh, load_user_stl, mesh_cache_dir
-from regomech.analysis.numerics import inertial_number as shear_inertial_number
-from regomech.analysis.numerics import record_and_check_overlap
+from regomech.analysis.contact import inertial_number as shear_inertial_number
+from regomech.study.timestep import record_and_check_overlap
 from regomech.engine.render import RenderedDeck, render_template
 from regomech.util import save_figure_atomic, write_json_atomic, write_text_atomic
 

@@ -23,9 +23,11 @@ from pydantic import (
 )
 
 from regomech.errors import ConfigError
+from regomech.util import deep_merge
 from regomech.study.strict import Int, Num
 from regomech.study.wheel_geometry import WheelGeometry
-from regomech.analysis.numerics import rayleigh_time_s
+from regomech.analysis.contact import rayleigh_time_s
+from regomech.study.timestep import DEFAULT_RAYLEIGH_FRACTION, MAX_RAYLEIGH_FRACTION, check_numerics, decide_timestep, study_experiments
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -34,12 +36,6 @@ else:  # pragma: no cover
 
 GRAVITY_PRESETS_MS2: dict[str, float] = {"earth": 9.81, "mars": 3.71, "moon": 1.62}
 
-# A step above this fraction of the smallest grain's Rayleigh time is refused: bench/timestep.py
-# measured that at 0.3 a bed never settles (+1.4 % density, +35 % static wheel sinkage) and at
-# 0.25 the dig torque is still +12 %, while 0.05-0.20 agree within the scatter. The default
-# automatic fraction 0.15 sits in the converged range.
-MAX_RAYLEIGH_FRACTION = 0.25
-DEFAULT_RAYLEIGH_FRACTION = 0.15
 
 
 class _Model(BaseModel):
@@ -416,7 +412,7 @@ class Bed(_Model):
 class Timestep(_Model):
     """Automatic or explicit. Automatic: per experiment, the smaller of a fraction of the smallest
     grain's Rayleigh time and a fraction of the Hertz collision time at the experiment's largest
-    expected overlap (regomech.analysis.numerics). An explicit step must not exceed either cap."""
+    expected overlap (regomech.study.timestep). An explicit step must not exceed either cap."""
 
     mode: Literal["auto", "explicit"] = "auto"
     rayleigh_fraction: Num = Field(DEFAULT_RAYLEIGH_FRACTION, gt=0.0, le=MAX_RAYLEIGH_FRACTION)
@@ -438,7 +434,7 @@ class Timestep(_Model):
 
 class OverlapLimits(_Model):
     """Mean contact overlap / grain radius, estimated before a run at each experiment's stress
-    and measured after it from the final dump (regomech.analysis.numerics): warned above ``warn_ratio``,
+    and measured after it from the final dump (regomech.study.timestep): warned above ``warn_ratio``,
     refused above ``max_ratio``. Soft grains (a common DEM speed-up) overlap more under load;
     raising ``max_ratio`` accepts that explicitly."""
 
@@ -749,7 +745,6 @@ class Study(_Model):
             raise ValueError("steps must include 'fill' (every other step uses the filled bed)")
         if list(self.steps) != sorted(set(self.steps), key=order.index):
             raise ValueError("steps must be unique and in the order " + ", ".join(order))
-        from regomech.analysis.numerics import check_numerics
 
         problems = check_numerics(self)
         if problems:
@@ -791,9 +786,8 @@ class Study(_Model):
         )
 
     def dt_s(self, experiment: str | None = None) -> float:
-        """The time step of ``experiment`` (regomech.analysis.numerics.decide_timestep); without one, the
+        """The time step of ``experiment`` (regomech.study.timestep.decide_timestep); without one, the
         smallest step of any experiment of this study (a safe common step)."""
-        from regomech.analysis.numerics import decide_timestep, study_experiments
 
         names = [experiment] if experiment is not None else study_experiments(self)
         return min(decide_timestep(self, n).dt_s for n in names)
@@ -893,13 +887,6 @@ def study_from_dict(data: dict[str, Any], source: str = "<study>") -> Study:
         raise ConfigError(format_validation_error(err, source)) from None
 
 
-def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 #: Tables whose ``stl_file`` names a user mesh: resolved against the study file's folder.
 _STL_TABLES = ("wheel", "testbed")
 
@@ -937,7 +924,7 @@ def read_study_dict(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict[str,
     base_path = (p.parent / base).resolve()
     if base_path in _seen or base_path == p.resolve():
         raise ConfigError(f"{p}: extends forms a cycle through {base_path}")
-    return _deep_merge(read_study_dict(base_path, (*_seen, p.resolve())), data)
+    return deep_merge(read_study_dict(base_path, (*_seen, p.resolve())), data)
 
 
 def load_study(path: str | Path) -> Study:

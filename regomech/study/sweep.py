@@ -35,6 +35,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from regomech.study.models import Study, load_study, study_from_dict
+from regomech.util import set_dotted
 from regomech.errors import ConfigError
 from regomech.study.identity import CASE_ID_HEX, CASE_ID_PREFIX, case_id, fill_key  # noqa: F401  (re-exported)
 
@@ -291,35 +292,6 @@ def expand(spec: SweepSpec) -> list[dict[str, Any]]:
     if spec.mode == "grid":
         return [dict(zip(names, values)) for values in itertools.product(*(spec.parameters[n] for n in names))]
     return latin_hypercube(spec)
-
-
-def set_dotted(data: dict[str, Any], name: str, value: Any) -> None:
-    """Set ``data[a][b][c] = value`` for ``name = "a.b.c"`` (list indices allowed)."""
-    parts = name.split(".")
-    node: Any = data
-    for i, part in enumerate(parts[:-1]):
-        nxt = parts[i + 1]
-        if isinstance(node, list):
-            idx = int(part)
-            if not 0 <= idx < len(node):
-                raise ConfigError(f"{'.'.join(parts[: i + 1])}: index {idx} out of range (the list has {len(node)})")
-            node = node[idx]
-            continue
-        child = node.get(part)
-        if child is None:
-            child = [] if nxt.isdigit() else {}
-            node[part] = child
-        node = child
-    last = parts[-1]
-    if isinstance(node, list):
-        idx = int(last)
-        if not 0 <= idx < len(node):
-            raise ConfigError(f"{name}: index {idx} out of range (the list has {len(node)})")
-        node[idx] = value
-    elif isinstance(node, dict):
-        node[last] = value
-    else:
-        raise ConfigError(f"{name}: {'.'.join(parts[:-1])} is not a table")
 
 
 def _fmt_params(params: dict[str, Any]) -> str:

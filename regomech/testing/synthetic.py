@@ -28,20 +28,15 @@ import pandas as pd
 
 from regomech.calibration.effects import CATALOGUE, get_effect
 from regomech.errors import EngineError
-from regomech.calibration.loop import Evaluator, _deep_merge, complete_model_dict
+from regomech.calibration.evaluator import Evaluator
+from regomech.calibration.model import complete_model_dict
 from regomech.calibration.measured import write_sidecar
-from regomech.util import write_json_atomic, write_text_atomic
+from regomech.util import deep_merge, set_dotted, write_json_atomic, write_text_atomic
 
 __all__ = ["synthesize", "QUANTUM"]
 
 # sensor resolution (quantisation) per channel, SI
 QUANTUM = {"torque_Nm": 1e-4, "sinkage_m": 1e-5, "force_z_N": 1e-3, "deviator_stress_Pa": 1.0, "volumetric_strain": 1e-5}
-
-
-def _set_dotted(d: dict[str, Any], name: str, value: Any) -> None:
-    from regomech.study.sweep import set_dotted
-
-    set_dotted(d, name, value)
 
 
 def synthesize(
@@ -79,7 +74,7 @@ def synthesize(
     rng = np.random.default_rng(seed)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    d = _deep_merge(dict(base), conditions)
+    d = deep_merge(dict(base), conditions)
     compare = dict(compare or {})
     if kind == "wheel":
         dt = 1.0 / rate_hz
@@ -100,7 +95,7 @@ def synthesize(
         complete_model_dict(d, "triaxial", x_end=x_end, bin_width=float(compare.get("bin_strain", 0.01)),
                             groups=groups, declared=conditions)
     for k, v in truth.items():
-        _set_dotted(d, k, float(v))
+        set_dotted(d, k, float(v))
     dem_params = dict(truth)
     for e_name in CATALOGUE:
         if e_name in effects and get_effect(e_name).needs_dem:

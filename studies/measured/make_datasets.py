@@ -31,7 +31,7 @@ REPO = HERE.parent.parent
 sys.path.insert(0, str(REPO))
 
 from regomech.study.models import read_study_dict  # noqa: E402
-from regomech.calibration.loop import Evaluator  # noqa: E402
+from regomech.calibration.evaluator import Evaluator  # noqa: E402
 from regomech.testing.synthetic import synthesize  # noqa: E402
 
 # The grain friction is free, within the range a tilt or shear test of the grains would give.

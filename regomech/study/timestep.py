@@ -47,11 +47,27 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-if TYPE_CHECKING:  # config imports this module lazily, at validation
+from regomech.analysis.contact import (
+    hertz_collision_time_s,
+    measured_overlaps,
+    overlap_ratio,
+    rayleigh_time_s,
+    youngs_for_overlap_Pa,
+)
+from regomech.errors import EngineError
+from regomech.experiments import registry as experiments
+from regomech.util import write_json_atomic
+
+if TYPE_CHECKING:  # the study models import this module; it only reads a Study
     from regomech.study.models import Study
 
-#: Solid fraction x coordination number of a loaded granular packing (0.6 x 6).
-PHI_Z = 3.6
+# A step above this fraction of the smallest grain's Rayleigh time is refused: bench/timestep.py
+# measured that at 0.3 a bed never settles (+1.4 % density, +35 % static wheel sinkage) and at
+# 0.25 the dig torque is still +12 %, while 0.05-0.20 agree within the scatter. The default
+# automatic fraction 0.15 sits in the converged range.
+MAX_RAYLEIGH_FRACTION = 0.25
+DEFAULT_RAYLEIGH_FRACTION = 0.15
+
 #: Sinkage / wheel radius at which the wheel's contact patch is estimated.
 NOMINAL_SINKAGE_RATIO = 0.15
 #: Friction angle of the peak deviator expected in a triaxial cell (dense granular soil).
@@ -66,65 +82,6 @@ DEFAULT_COLLISION_FRACTION = 0.05
 MAX_COLLISION_FRACTION = 0.07
 
 Experiment = Literal["fill", "wheel", "time_scaling", "testbed", "triaxial"]
-
-
-def rayleigh_time_s(radius_m: float, density_kgm3: float, youngs_Pa: float, poisson: float) -> float:
-    """Rayleigh-wave time of a sphere: pi r sqrt(rho/G) / (0.1631 nu + 0.8766)."""
-    shear = youngs_Pa / (2.0 * (1.0 + poisson))
-    return math.pi * radius_m * math.sqrt(density_kgm3 / shear) / (0.1631 * poisson + 0.8766)
-
-
-def inertial_number(shear_rate_per_s: Any, grain_diameter_m: float, density_kgm3: float, pressure_Pa: Any) -> Any:
-    """The inertial number I = gamma_dot d sqrt(rho_p / p) (quasi-static below ~1e-3), one formula for
-    every experiment; works on floats and numpy arrays (p > 0)."""
-    return shear_rate_per_s * grain_diameter_m * (density_kgm3 / pressure_Pa) ** 0.5
-
-
-def effective_modulus_Pa(youngs_Pa: float, poisson: float) -> float:
-    """E* of two grains of the same material."""
-    return youngs_Pa / (2.0 * (1.0 - poisson**2))
-
-
-def overlap_ratio(stress_Pa: float, youngs_Pa: float, poisson: float, cohesion_Jm3: float = 0.0) -> float:
-    """Hertz overlap / grain radius of the mean contact force of a packing under ``stress_Pa``.
-
-    With SJKR cohesion k the contact also pulls with k times its lens area (pi r delta for two
-    equal spheres), so the overlap x = delta / r solves
-    (4/3) E* x^(3/2) / sqrt(2) = 4 pi sigma / (phi Z) + pi k x.
-    """
-    e_star = effective_modulus_Pa(youngs_Pa, poisson)
-    c1 = 4.0 / 3.0 * e_star / math.sqrt(2.0)
-    c2 = math.pi * max(cohesion_Jm3, 0.0)
-    c3 = 4.0 * math.pi * max(stress_Pa, 0.0) / PHI_Z
-    if c2 == 0.0:
-        return (c3 / c1) ** (2.0 / 3.0) if c3 > 0.0 else 0.0
-    lo, hi = 0.0, max((c2 / c1) ** 2, (c3 / c1) ** (2.0 / 3.0)) * 4.0 + 1e-12
-    for _ in range(200):  # f(x) = c1 x^1.5 - c2 x - c3 has one positive root, f(0) <= 0
-        mid = 0.5 * (lo + hi)
-        if c1 * mid**1.5 - c2 * mid - c3 > 0.0:
-            hi = mid
-        else:
-            lo = mid
-    return 0.5 * (lo + hi)
-
-
-def youngs_for_overlap_Pa(stress_Pa: float, ratio: float, poisson: float, cohesion_Jm3: float = 0.0) -> float:
-    """The Young's modulus at which the mean overlap under ``stress_Pa`` is ``ratio`` radii."""
-    force = 4.0 * math.pi * stress_Pa / PHI_Z + math.pi * cohesion_Jm3 * ratio
-    e_star = force * math.sqrt(2.0) * 3.0 / (4.0 * ratio**1.5)
-    return e_star * 2.0 * (1.0 - poisson**2)
-
-
-def hertz_collision_time_s(
-    radius_m: float, density_kgm3: float, youngs_Pa: float, poisson: float, overlap_m: float
-) -> float:
-    """Duration of a Hertz collision of two equal spheres whose largest overlap is ``overlap_m``."""
-    mass = density_kgm3 * 4.0 / 3.0 * math.pi * radius_m**3
-    m_star, r_star = 0.5 * mass, 0.5 * radius_m
-    e_star = effective_modulus_Pa(youngs_Pa, poisson)
-    if overlap_m <= 0.0:
-        return math.inf
-    return 2.87 * math.sqrt(m_star / (e_star * math.sqrt(r_star * overlap_m)))
 
 
 @dataclass(frozen=True)
@@ -173,7 +130,6 @@ def _wheel_load(study: Study, experiment: str) -> tuple[float, float, float]:
 def stress_scale(study: Study, experiment: str) -> StressScale:
     """The stress scale of one experiment of ``study`` (see the module docstring); a registered
     experiment says whose scale it uses (``Experiment.stress_scale``)."""
-    from regomech.experiments import registry as experiments
 
     if experiment in experiments.names():
         experiment = experiments.get(experiment).stress_scale
@@ -225,13 +181,12 @@ class TimestepDecision:
 
     def record(self) -> dict[str, Any]:
         return {"formula": "dt = min(rayleigh_fraction t_R, collision_fraction t_H(peak overlap))",
-                "reference": "regomech.analysis.numerics", **asdict(self)}
+                "reference": "regomech.study.timestep", **asdict(self)}
 
 
 def decide_timestep(study: Study, experiment: str) -> TimestepDecision:
     """The time step of ``experiment`` in ``study``: the smaller of the Rayleigh and the Hertz
     collision bound (or the explicit step, which must not exceed either cap)."""
-    from regomech.study.models import MAX_RAYLEIGH_FRACTION
 
     ts = study.timestep
     contact = study.contact
@@ -327,43 +282,8 @@ def overlap_warnings(study: Study) -> list[str]:
     return out
 
 
-def measured_overlaps(atoms: Any, max_types: int | None = None) -> dict[str, float]:
-    """Grain-grain overlap / radius of every contact in one dumped frame (mean, p99, max).
-
-    ``atoms`` is a frame with x_m, y_m, z_m, radius_m (and type_ for ``max_types``). The
-    overlap is r_i + r_j - |x_i - x_j| relative to 2 R* = 2 r_i r_j / (r_i + r_j).
-    """
-    import numpy as np
-    from scipy.spatial import cKDTree
-
-    df = atoms
-    if max_types is not None and "type" in df.columns:
-        df = df[df["type"] <= max_types]
-    xyz = df[["x_m", "y_m", "z_m"]].to_numpy(dtype=float)
-    r = df["radius_m"].to_numpy(dtype=float)
-    if len(r) < 2:
-        return {"mean_overlap_ratio": 0.0, "p99_overlap_ratio": 0.0, "max_overlap_ratio": 0.0, "contacts": 0}
-    pairs = cKDTree(xyz).query_pairs(2.0 * float(r.max()), output_type="ndarray")
-    if len(pairs) == 0:
-        return {"mean_overlap_ratio": 0.0, "p99_overlap_ratio": 0.0, "max_overlap_ratio": 0.0, "contacts": 0}
-    ri, rj = r[pairs[:, 0]], r[pairs[:, 1]]
-    dist = np.linalg.norm(xyz[pairs[:, 0]] - xyz[pairs[:, 1]], axis=1)
-    rel = (ri + rj - dist) / (2.0 * ri * rj / (ri + rj))
-    rel = rel[rel > 0.0]
-    if len(rel) == 0:
-        return {"mean_overlap_ratio": 0.0, "p99_overlap_ratio": 0.0, "max_overlap_ratio": 0.0, "contacts": 0}
-    return {
-        "mean_overlap_ratio": float(rel.mean()),
-        "p99_overlap_ratio": float(np.quantile(rel, 0.99)),
-        "max_overlap_ratio": float(rel.max()),
-        "contacts": int(len(rel)),
-    }
-
-
 def check_measured_overlap(measured: dict[str, float], study: Study, where: str) -> None:
     """Fail loudly when a run's measured mean overlap exceeds ``overlap.max_ratio``."""
-    from regomech.errors import EngineError
-
     limit = study.overlap.max_ratio
     if measured["mean_overlap_ratio"] > limit:
         raise EngineError(
@@ -375,8 +295,6 @@ def check_measured_overlap(measured: dict[str, float], study: Study, where: str)
 
 def write_timestep_record(run_dir: Path, decision: TimestepDecision, measured: dict[str, Any] | None = None) -> Path:
     """``timestep.json``: the step, both time scales, which governs, expected (and measured) overlaps."""
-    from regomech.util import write_json_atomic
-
     rec = decision.record()
     if measured is not None:
         rec["measured_overlap"] = measured

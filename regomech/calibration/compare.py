@@ -1,0 +1,208 @@
+"""Aligning model output with a measurement, and comparing them: binned errors, noise and likelihood."""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from regomech.study.models import Study
+from regomech.calibration.effects import Effect
+from regomech.errors import ConfigError, EngineError
+from regomech.calibration.measured import Measured
+from regomech.util import get_dotted
+from regomech.calibration.evaluator import RunOutput
+
+
+# ---------------------------------------------------------------- aligning model output
+def model_frame(run: RunOutput, measured: Measured) -> pd.DataFrame:
+    """The model's output of ``run`` on the measurement's axes: columns ``group``, ``x`` and the
+    channels (wheel: time on the data's clock, dig phase only; triaxial: strain, per sigma3)."""
+    if run.raw is None:
+        raise EngineError(f"run {run.case_id} has no output")
+    raw = run.raw
+    if measured.kind == "wheel":
+        dt = float(run.summary.get("dt_s") or Study.model_validate(run.study).dt_s())
+        settle_s = float(get_dotted(run.study, "wheel.settle_s", 0.0))
+        t_spin = int(round(settle_s / dt)) * dt
+        ts = raw.sort_values("time_s")
+        sink = ts["sinkage_m"].to_numpy(dtype=float)
+        if measured.sinkage_zero == "spin_start":
+            sink = sink - float(np.interp(t_spin, ts["time_s"].to_numpy(), sink))
+        out = pd.DataFrame({
+            "group": 0.0,
+            "x": ts["time_s"].to_numpy(dtype=float) - t_spin + measured.spin_start_s,
+            "torque_Nm": ts["torque_Nm"].to_numpy(dtype=float),
+            "sinkage_m": sink,
+            "force_z_N": ts["force_z_N"].to_numpy(dtype=float),
+        })
+        phase = ts["phase"].astype(str).to_numpy()
+        return out[phase == "dig"].reset_index(drop=True)
+    groups = np.array(measured.groups)
+    rows = []
+    for s3, g in raw.groupby("sigma3_Pa"):
+        j = int(np.argmin(np.abs(groups - s3)))
+        if abs(groups[j] - s3) > 0.02 * groups[j]:
+            continue
+        g = g.sort_values("axial_strain")
+        part = pd.DataFrame({"group": groups[j], "x": g["axial_strain"].to_numpy(dtype=float)})
+        for c in ("deviator_stress_Pa", "volumetric_strain"):
+            if c in g.columns:
+                part[c] = g[c].to_numpy(dtype=float)
+        rows.append(part)
+    if not rows:
+        raise EngineError(f"run {run.case_id}: no triaxial test matches the measured confining pressures {list(groups)}")
+    return pd.concat(rows, ignore_index=True)
+
+
+# ---------------------------------------------------------------- comparison
+@dataclass
+class _Series:
+    channel: str
+    group: float
+    sel: np.ndarray  # measured rows in the window (indices into the frame)
+    bin_of: np.ndarray  # bin of each selected row
+    counts: np.ndarray
+    centres: np.ndarray
+    meas: np.ndarray  # measured bin means
+    sigma: np.ndarray  # measurement noise of each bin mean
+    scale: float  # normalisation of this series' RMSE
+    offset: int  # position in the bin vector
+
+
+class Comparison:
+    """Bins of a measurement, and the errors of any model output against them (see module doc)."""
+
+    def __init__(self, measured: Measured) -> None:
+        self.m = measured
+        df = measured.frame
+        xcol = measured.x_column
+        self.series: list[_Series] = []
+        offset = 0
+        for group in measured.groups:
+            if measured.kind == "triaxial":
+                rows = np.flatnonzero(df["sigma3_Pa"].to_numpy() == group)
+                width = measured.compare.bin_strain
+                x = df[xcol].to_numpy()[rows]
+                x0 = float(x.min())
+                x1 = float(x.max())
+            else:
+                t = df[xcol].to_numpy()
+                t1 = float(t[-1]) if measured.compare.t_max_s is None else min(float(t[-1]), measured.compare.t_max_s)
+                rows = np.flatnonzero((t >= measured.spin_start_s) & (t <= t1))
+                width = measured.compare.bin_s
+                x = t[rows]
+                x0, x1 = measured.spin_start_s, t1
+            n_full = int(math.floor((x1 - x0) / width + 1e-9))
+            extra = (x1 - x0) - n_full * width
+            n_bins = max(1, n_full + (1 if extra >= 0.5 * width else 0))
+            b = np.floor((x - x0) / width + 1e-12).astype(int)
+            b = np.where(b == n_full, min(n_full, n_bins - 1), b)
+            keep = (b >= 0) & (b < n_bins)
+            rows, x, b = rows[keep], x[keep], b[keep]
+            counts = np.bincount(b, minlength=n_bins)
+            good = np.flatnonzero(counts >= 2)
+            remap = -np.ones(n_bins, dtype=int)
+            remap[good] = np.arange(len(good))
+            keep = remap[b] >= 0
+            rows, x, b = rows[keep], x[keep], remap[b[keep]]
+            counts = np.bincount(b, minlength=len(good))
+            centres = np.bincount(b, weights=x, minlength=len(good)) / counts
+            for c in measured.channels:
+                v = df[c].to_numpy()[rows]
+                meas = np.bincount(b, weights=v, minlength=len(good)) / counts
+                sig = measured.noise[c] / np.sqrt(counts)
+                lo, hi = np.percentile(v, [1, 99]) if len(v) else (0.0, 0.0)
+                span = float(hi - lo)
+                if not span > 0:
+                    span = float(np.max(np.abs(v))) if len(v) and np.max(np.abs(v)) > 0 else 1.0
+                self.series.append(_Series(c, float(group), rows, b, counts, centres, meas, sig, span, offset))
+                offset += len(good)
+        self.size = offset
+        if self.size < 3:
+            raise ConfigError(f"{measured.data_path}: fewer than 3 comparison bins; use smaller compare bins or more data")
+        self.meas = np.concatenate([s.meas for s in self.series])
+        self.sigma2 = np.concatenate([s.sigma**2 for s in self.series])
+        self.model_var = np.zeros(self.size)
+        self.model_noise: dict[str, Any] = {"method": "none (no replicate run)", "per_channel": {}}
+
+    # -- model vectors
+    def bins_of(self, frame: pd.DataFrame) -> np.ndarray:
+        """Model bin means (the model interpolated onto the measured samples, then binned)."""
+        xcol = self.m.x_column
+        x_all = self.m.frame[xcol].to_numpy()
+        y = np.empty(self.size)
+        for s in self.series:
+            part = frame[frame["group"] == s.group] if "group" in frame.columns else frame
+            if len(part) < 2 or s.channel not in part.columns:
+                raise EngineError(f"model output has no {s.channel} for group {s.group:g}")
+            mx = part["x"].to_numpy(dtype=float)
+            order = np.argsort(mx, kind="stable")
+            vals = np.interp(x_all[s.sel], mx[order], part[s.channel].to_numpy(dtype=float)[order])
+            y[s.offset:s.offset + len(s.meas)] = np.bincount(s.bin_of, weights=vals, minlength=len(s.meas)) / s.counts
+        return y
+
+    def to_frame(self, y: np.ndarray) -> pd.DataFrame:
+        """Bin vector -> wide frame (group, bin, x, channels) for output effects."""
+        groups: dict[float, dict[str, Any]] = {}
+        for s in self.series:
+            g = groups.setdefault(s.group, {"group": s.group, "x": s.centres, "bin": np.arange(len(s.centres))})
+            g[s.channel] = y[s.offset:s.offset + len(s.meas)]
+        return pd.concat([pd.DataFrame(g) for g in groups.values()], ignore_index=True)
+
+    def from_frame(self, frame: pd.DataFrame) -> np.ndarray:
+        y = np.empty(self.size)
+        for s in self.series:
+            part = frame[frame["group"] == s.group].sort_values("bin")
+            y[s.offset:s.offset + len(s.meas)] = part[s.channel].to_numpy(dtype=float)
+        return y
+
+    def apply_outputs(self, y: np.ndarray, outputs: Sequence[tuple[Effect, dict[str, float]]]) -> np.ndarray:
+        if not outputs:
+            return y
+        frame = self.to_frame(y)
+        for effect, values in outputs:
+            frame = effect.output(frame, values)
+        return self.from_frame(frame)
+
+    # -- errors
+    def chi2(self, y: np.ndarray) -> float:
+        r = y - self.meas
+        return float(np.sum(r * r / (self.sigma2 + self.model_var)))
+
+    def errors(self, y: np.ndarray) -> dict[str, Any]:
+        r = y - self.meas
+        series = []
+        per_channel: dict[str, list[float]] = {}
+        ss = 0.0
+        for s in self.series:
+            rs = r[s.offset:s.offset + len(s.meas)]
+            if self.m.compare.normalisation == "noise":
+                e = float(np.sqrt(np.mean((rs / s.sigma) ** 2)))
+            else:
+                e = float(np.sqrt(np.mean(rs**2)) / s.scale)
+            ss += float(np.mean((rs / s.scale) ** 2))
+            per_channel.setdefault(s.channel, []).append(e)
+            series.append({"channel": s.channel, "group": s.group, "nrmse": e, "bins": int(len(rs)),
+                           "rmse": float(np.sqrt(np.mean(rs**2))), "scale": s.scale})
+        channels = {c: float(np.mean(v)) for c, v in per_channel.items()}
+        return {"total": float(np.mean(list(channels.values()))), "channels": channels, "series": series, "ss": ss}
+
+    def set_model_noise(self, y_ref: np.ndarray, y_rep: np.ndarray) -> None:
+        """Model noise from a replicate (bed seed + 1): mean square bin difference per series."""
+        d = y_rep - y_ref
+        info: dict[str, Any] = {}
+        for s in self.series:
+            ds = d[s.offset:s.offset + len(s.meas)]
+            v = float(np.mean(ds**2))
+            self.model_var[s.offset:s.offset + len(s.meas)] = v
+            info.setdefault(s.channel, []).append(math.sqrt(v))
+        self.model_noise = {
+            "method": "replicate: RMS difference of the bins of two DEM runs differing only in bed.seed",
+            "per_channel": {c: float(np.mean(v)) for c, v in info.items()},
+        }
+
+

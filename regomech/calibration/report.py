@@ -1,0 +1,284 @@
+"""The loop's summary JSON, plots and Markdown report."""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pandas as pd
+
+from regomech.calibration.effects import get_effect
+from regomech.calibration.measured import Measured
+from regomech.util import save_figure_atomic
+from regomech.calibration.criteria import DELTA_BIC_MAX, MIN_ERROR_DROP, SCREEN_FACTOR, fmt_value
+from regomech.calibration.compare import model_frame
+
+if TYPE_CHECKING:  # the loop calls the report; the report only reads its state
+    from regomech.calibration.loop import LoopRun, LoopState
+
+
+# ---------------------------------------------------------------- summary and report
+def state_json(lp: LoopRun, st: LoopState) -> dict[str, Any]:
+    return {
+        "effects": list(st.effects),
+        "params": st.params,
+        "error": st.score.total,
+        "channels": st.score.errors["channels"],
+        "series": st.score.errors["series"],
+        "chi2": st.score.chi2,
+        "bic": st.score.bic,
+        "aic": st.score.aic,
+        "k": st.score.k,
+        "run": st.anchor.case_id,
+        "bed": st.anchor.bed,
+    }
+
+
+def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | None, m: Measured, study_source: str,
+             used: Mapping[str, int]) -> dict[str, Any]:
+    baseline: LoopState = res["baseline"]
+    final: LoopState = res["final"]
+    unc = res["uncertainties"]
+    added = []
+    for name in final.effects:
+        e = get_effect(name)
+        params = {}
+        for p in e.params:
+            key = e.key(p.name)
+            u = unc.get(key, {})
+            params[p.name] = {"value": final.params.get(key), "sigma": u.get("sigma"), "unit": p.unit,
+                              "bounds": u.get("bounds")}
+        rnd = next(r for r in res["rounds"] if r["added"] == name)
+        cand = next(c for c in rnd["candidates"] if c["name"] == name)
+        added.append({"name": name, "kind": "apparatus" if not e.soil else "soil", "round": rnd["round"],
+                      "parameters": params, "delta_bic": cand["delta_bic"], "error_drop": cand["error_drop"],
+                      "explained_fraction": cand["explained_fraction"], "description": e.description})
+    free = {s.key: {"value": final.params.get(s.key), "sigma": unc.get(s.key, {}).get("sigma"), "bounds": [s.lo, s.hi],
+                    "baseline_value": baseline.params.get(s.key)} for s in lp.free}
+    candidates = [c for r in res["rounds"] for c in r["candidates"]]
+    pred = None
+    if prediction is not None:
+        pred = {k: v for k, v in prediction.items() if not k.startswith("_")}
+    return {
+        "measured": m.summary(),
+        "study": study_source,
+        "kind": m.kind,
+        "baseline_error": baseline.score.total,
+        "final_error": final.score.total,
+        "error_ratio": final.score.total / baseline.score.total if baseline.score.total > 0 else None,
+        "channels_before": baseline.score.errors["channels"],
+        "channels_after": final.score.errors["channels"],
+        "baseline": state_json(lp, baseline),
+        "final": state_json(lp, final),
+        "free_parameters": free,
+        "effects_added": added,
+        "candidates": candidates,
+        "rounds": res["rounds"],
+        "not_applicable": lp.not_applicable,
+        "uncertainties": unc,
+        "model_noise": lp.comp.model_noise,
+        "noise": {"sigma": m.noise, "source": m.noise_source},
+        "comparison": {"bins": lp.comp.size, "normalisation": m.compare.normalisation,
+                       "bin_s" if m.kind == "wheel" else "bin_strain": m.compare.bin_s if m.kind == "wheel" else m.compare.bin_strain,
+                       "channels": list(m.channels)},
+        "thresholds": {"delta_bic_max": DELTA_BIC_MAX, "min_error_drop": MIN_ERROR_DROP, "screen_factor": SCREEN_FACTOR,
+                       "criterion": f"added when delta BIC < {DELTA_BIC_MAX:g} and the total error drops by >= {MIN_ERROR_DROP:.0%}; "
+                                    "BIC = chi2 + k ln n with sigma^2 = noise^2/n_bin + model noise^2"},
+        "prediction": pred,
+        "dem_runs": used["dem_runs"],
+        "dem_runs_cached": used["cached"],
+        "dem_runs_failed": used["failed"],
+        "dem_evaluations": len({r.case_id for r in lp.runs}) + (1 if prediction and prediction.get("run") else 0),
+        "runs": [{"case_id": r.case_id, "role": r.role, "params": r.params, "ok": r.ok,
+                  **({"reason": r.reason.splitlines()[0]} if not r.ok and r.reason else {}),
+                  **({"bulk_density_kgm3": r.bed.get("bulk_density_kgm3")} if r.bed else {})} for r in lp.runs],
+        "cache": str(lp.ev.cache_dir),
+        "backend": lp.ev.backend,
+        "jobs": lp.ev.jobs,
+        "wall_s": res["wall_s"],
+    }
+
+
+def _figure(w: float, h: float) -> Any:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w, h), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+_LABEL = {"torque_Nm": "torque (N m)", "sinkage_m": "sinkage (m)", "force_z_N": "vertical force (N)",
+          "deviator_stress_Pa": "deviator stress (Pa)", "volumetric_strain": "volumetric strain (-)"}
+
+
+def _model_curve(lp: LoopRun, st: LoopState) -> pd.DataFrame:
+    frame = model_frame(st.anchor, lp.m)
+    for e, vals in st.score.outputs.items():
+        frame = get_effect(e).output(frame, vals)
+    return frame
+
+
+def write_plots(lp: LoopRun, baseline: LoopState, final: LoopState, rounds: list[dict[str, Any]],
+                prediction: dict[str, Any] | None, out: Path) -> dict[str, str]:
+    m = lp.m
+    comp = lp.comp
+    files: dict[str, str] = {}
+    chans = list(m.channels)
+    groups = m.groups
+    xlabel = "time (s)" if m.kind == "wheel" else "axial strain (-)"
+    before, after = _model_curve(lp, baseline), _model_curve(lp, final)
+    # measured vs model
+    fig = _figure(7.5, 2.6 * len(chans))
+    axes = np.atleast_1d(fig.subplots(len(chans), 1, sharex=True))
+    for ax, c in zip(axes, chans):
+        for gi, g in enumerate(groups):
+            sel = m.frame["sigma3_Pa"] == g if m.kind == "triaxial" else np.ones(len(m.frame), bool)
+            x = m.frame.loc[sel, m.x_column]
+            col = f"C{gi}"
+            lab = f" (sigma3 {g:g} Pa)" if m.kind == "triaxial" else ""
+            ax.plot(x, m.frame.loc[sel, c], ".", ms=2, color="0.7" if m.kind == "wheel" else col, alpha=0.5,
+                    label="measured" + lab if gi == 0 or m.kind == "triaxial" else None)
+            s = next(s for s in comp.series if s.channel == c and s.group == g)
+            ax.plot(s.centres, s.meas, "o", ms=3.5, color="k" if m.kind == "wheel" else col,
+                    label="measured, bin means" if gi == 0 else None)
+            for frame, ls, name, cc in ((before, "--", "baseline", "C3"), (after, "-", "final", "C0")):
+                part = frame[frame["group"] == g]
+                ax.plot(part["x"], part[c], ls, lw=1.0, color=cc if m.kind == "wheel" else col,
+                        label=f"model, {name}" if gi == 0 else None)
+        ax.set_ylabel(_LABEL.get(c, c))
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=2)
+    axes[-1].set_xlabel(xlabel)
+    added = ", ".join(final.effects) or "no effect added"
+    axes[0].set_title(f"{m.name}: measured and model, before (baseline) and after ({added})", fontsize=9)
+    save_figure_atomic(fig, out / "fit_before_after.png", dpi=110)
+    files["fit"] = "fit_before_after.png"
+    # residuals
+    fig = _figure(7.5, 2.4 * len(chans))
+    axes = np.atleast_1d(fig.subplots(len(chans), 1, sharex=True))
+    for ax, c in zip(axes, chans):
+        for s in [s for s in comp.series if s.channel == c]:
+            rb = baseline.score.y[s.offset:s.offset + len(s.meas)] - s.meas
+            ra = final.score.y[s.offset:s.offset + len(s.meas)] - s.meas
+            lab = f" sigma3 {s.group:g}" if m.kind == "triaxial" else ""
+            ax.plot(s.centres, rb, "s--", ms=3, lw=0.8, color="C3", label="baseline" + lab)
+            ax.plot(s.centres, ra, "o-", ms=3, lw=0.8, color="C0", label="final" + lab)
+            band = np.sqrt(s.sigma**2 + comp.model_var[s.offset:s.offset + len(s.meas)])
+            ax.fill_between(s.centres, -band, band, color="0.85", lw=0)
+        ax.axhline(0, color="k", lw=0.6)
+        ax.set_ylabel("residual " + _LABEL.get(c, c))
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=2)
+    axes[0].set_title("residuals (model - measured, bin means); grey: 1 sigma (noise + model noise)", fontsize=9)
+    axes[-1].set_xlabel(xlabel)
+    save_figure_atomic(fig, out / "residuals_before_after.png", dpi=110)
+    files["residuals"] = "residuals_before_after.png"
+    # candidates
+    rows = [(r["round"], c) for r in rounds for c in r["candidates"]]
+    fig = _figure(7.5, 0.9 + 0.32 * max(1, len(rows)))
+    ax = fig.subplots()
+    labels, vals, colours = [], [], []
+    for rnd, c in rows:
+        labels.append(f"r{rnd} {c['name']}")
+        vals.append(c.get("error") if c.get("error") is not None else (c.get("predicted_error") or 0.0))
+        colours.append("C2" if c.get("significant") else ("0.6" if c.get("error") is not None else "0.85"))
+    y = np.arange(len(labels))
+    ax.barh(y, vals, color=colours)
+    ax.set_yticks(y, labels, fontsize=7)
+    ax.invert_yaxis()
+    ax.axvline(baseline.score.total, color="C3", ls="--", lw=1, label=f"baseline {baseline.score.total:.3g}")
+    ax.axvline((1 - MIN_ERROR_DROP) * baseline.score.total, color="C3", ls=":", lw=1, label=f"-{MIN_ERROR_DROP:.0%}")
+    ax.axvline(final.score.total, color="C0", lw=1, label=f"final {final.score.total:.3g}")
+    ax.set_xlabel("total error (mean NRMSE over channels) with the candidate")
+    ax.legend(fontsize=7)
+    ax.set_title("candidate effects (green: significant; light: screened out / failed)", fontsize=9)
+    save_figure_atomic(fig, out / "candidates.png", dpi=110)
+    files["candidates"] = "candidates.png"
+    if prediction and prediction.get("_plot"):
+        ocomp, oy, orun = prediction["_plot"]
+        om = ocomp.m
+        fig = _figure(7.5, 2.4 * len(om.channels))
+        axes = np.atleast_1d(fig.subplots(len(om.channels), 1, sharex=True))
+        frame = model_frame(orun, om)
+        for ax, c in zip(axes, om.channels):
+            for gi, g in enumerate(om.groups):
+                col = f"C{gi}"
+                s = next(s for s in ocomp.series if s.channel == c and s.group == g)
+                ax.plot(s.centres, s.meas, "o", ms=3, color=col, label="measured" if gi == 0 else None)
+                part = frame[frame["group"] == g]
+                ax.plot(part["x"], part[c], "-", lw=1, color=col, label="predicted" if gi == 0 else None)
+            ax.set_ylabel(_LABEL.get(c, c))
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=7)
+        axes[0].set_title(f"prediction of {om.name} from the calibrated soil (no refit)", fontsize=9)
+        axes[-1].set_xlabel("time (s)" if om.kind == "wheel" else "axial strain (-)")
+        save_figure_atomic(fig, out / "prediction.png", dpi=110)
+        files["prediction"] = "prediction.png"
+    return files
+
+
+def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
+    m = s["measured"]
+    L: list[str] = []
+    L.append(f"# Loop report: {m['name']} ({s['kind']})\n")
+    L.append(f"Measurement `{m['sidecar']}` ({m['rows']} rows, channels {', '.join(m['channels'])}); study `{s['study']}`.\n")
+    L.append(f"**Error (mean NRMSE over channels): {s['baseline_error']:.4g} before -> {s['final_error']:.4g} after** "
+             f"(ratio {s['error_ratio']:.2f}); effects added: "
+             f"{', '.join(e['name'] for e in s['effects_added']) or 'none'}; {s['dem_evaluations']} DEM evaluations: "
+             f"{s['dem_runs']} run(s) by the engine, {s['dem_runs_cached']} from the cache, {s['dem_runs_failed']} failed; "
+             f"{s['wall_s']:.0f} s.\n")
+    L.append("| channel | before | after |\n|---|---|---|")
+    for c, v in s["channels_before"].items():
+        L.append(f"| {c} | {v:.4g} | {s['channels_after'][c]:.4g} |")
+    L.append("")
+    L.append("## Calibrated parameters\n")
+    L.append("| parameter | value | 1 sigma | bounds | baseline |\n|---|---|---|---|---|")
+    for k, v in s["free_parameters"].items():
+        L.append(f"| {k} | {fmt_value(v['value'])} | {fmt_value(v['sigma'])} | {v['bounds']} | {fmt_value(v['baseline_value'])} |")
+    for e in s["effects_added"]:
+        for p, v in e["parameters"].items():
+            L.append(f"| {e['name']}:{p} ({v['unit']}) | {fmt_value(v['value'])} | {fmt_value(v['sigma'])} | {v['bounds']} | off |")
+    L.append("\nUncertainties: chi2 curvature on the surrogate (Delta chi2 = 1); None = not identified (flat). They are "
+             "statistical: the surrogate is smooth where DEM runs scatter, so a weakly identified parameter (a flat "
+             "error) can be further off than its sigma says.\n")
+    L.append("## Candidates\n")
+    L.append("| round | effect | error | drop | delta BIC | explained | DEM runs | status |\n|---|---|---|---|---|---|---|---|")
+    for r in s["rounds"]:
+        for c in r["candidates"]:
+            if c.get("error") is not None:
+                L.append(f"| {r['round']} | {c['name']} | {c['error']:.4g} | {c['error_drop']:+.0%} | {c['delta_bic']:+.1f} | "
+                         f"{c['explained_fraction']:.0%} | {c['dem_runs']} | {c['status']} |")
+            else:
+                pe = c.get("predicted_error")
+                L.append(f"| {r['round']} | {c['name']} | {'(pred. ' + format(pe, '.4g') + ')' if pe is not None else '-'} | | "
+                         f"{format(c['predicted_delta_bic'], '+.1f') if c.get('predicted_delta_bic') is not None else ''} | | "
+                         f"{c.get('dem_runs', 0)} | {c['status']}: {c.get('reason', '')} |")
+    for na in s["not_applicable"]:
+        L.append(f"| - | {na['name']} | | | | | 0 | not a candidate: {na['reason']} |")
+    th = s["thresholds"]
+    L.append(f"\nCriterion: {th['criterion']}. Model noise: {s['model_noise']['method']} "
+             f"({', '.join(f'{c} {v:.3g}' for c, v in s['model_noise'].get('per_channel', {}).items())}). "
+             "Measurement noise: "
+             + ", ".join(f"{c} {v:.3g} ({s['noise']['source'][c].split(' (')[0]})" for c, v in s["noise"]["sigma"].items())
+             + ".\n")
+    p = s.get("prediction")
+    if p:
+        L.append(f"## Prediction of the {p['kind']} test from the calibrated soil\n")
+        if not p.get("ok"):
+            L.append(f"Not available: {p.get('reason', '')}\n")
+        else:
+            L.append("| quantity | predicted | measured |\n|---|---|---|")
+            meas = p.get("measured") or {}
+            for k, v in (p.get("predicted") or {}).items():
+                L.append(f"| {k} | {fmt_value(v)} | {fmt_value(meas.get(k, ''))} |")
+            if p.get("error"):
+                L.append(f"\nError of the prediction against `{p['measured_file']}`: total {p['error']['total']:.4g} ("
+                         + ", ".join(f"{c} {v:.3g}" for c, v in p["error"]["channels"].items()) + ").\n")
+    L.append("## Plots\n")
+    for key, title in (("fit", "Measured and model, before and after"), ("residuals", "Residuals before and after"),
+                       ("candidates", "Candidate ranking"), ("prediction", "Prediction of the other test")):
+        if key in plots:
+            L.append(f"### {title}\n\n![{title}]({plots[key]})\n")
+    return "\n".join(L) + "\n"
