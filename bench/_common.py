@@ -25,7 +25,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from regomech.study.models import Study, read_study_dict, study_from_dict  # noqa: E402
+from regomech.study.models import Study  # noqa: E402
+from regomech.study.load import read_study_dict, study_from_dict  # noqa: E402
 from regomech.engine.liggghts import Engine  # noqa: E402
 from regomech.errors import EngineError  # noqa: E402
 from regomech.io import read_log  # noqa: E402

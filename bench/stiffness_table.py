@@ -14,7 +14,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from regomech.analysis import contact  # noqa: E402
-from regomech.study.models import study_from_dict  # noqa: E402
+from regomech.study.load import study_from_dict  # noqa: E402
 
 MODULI = [5e6, 2e7, 5e7, 2e8, 1e9]
 # the cell's mean stress in shear is 5/3 sigma3 (regomech.study.timestep.stress_scale)

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as C  # noqa: E402
 
 from regomech.experiments import testbed  # noqa: E402
-from regomech.study.models import read_study_dict  # noqa: E402
+from regomech.study.load import read_study_dict  # noqa: E402
 
 
 def case_study(radius_m: float, travel_m: float, name: str) -> Any:

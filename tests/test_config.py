@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from regomech.study.models import MAX_RAYLEIGH_FRACTION, load_study, study_from_dict
+from regomech.study.models import MAX_RAYLEIGH_FRACTION
+from regomech.study.load import load_study, study_from_dict
 from regomech.errors import ConfigError
 
 from conftest import STUDIES

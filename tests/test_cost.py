@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from regomech.study.models import load_study
+from regomech.study.load import load_study
 from regomech.experiments.cost import DEFAULT_CAPS, check_cost, cost_caps, estimate_cost
 from regomech.errors import ConfigError
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from regomech.study.models import load_study, study_from_dict
+from regomech.study.load import load_study, study_from_dict
 from regomech.engine.liggghts import Engine
 from regomech.errors import ConfigError, EngineError
 from regomech.experiments.fill import REJECTED_BED_JSON, bed_physics_problems, plan_fill, run_fill

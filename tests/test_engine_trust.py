@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from regomech.study.models import EngineConfig, study_from_dict
+from regomech.study.models import EngineConfig
+from regomech.study.load import study_from_dict
 from regomech.engine.liggghts import Engine, check_mpirun_args, engine_settings
 from regomech.errors import ConfigError, EngineError
 

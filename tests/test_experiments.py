@@ -18,7 +18,7 @@ from regomech.execution import layout, runner, status
 
 from regomech.experiments import registry as experiments
 from regomech.cli.main import main
-from regomech.study.models import read_study_dict, study_from_dict
+from regomech.study.load import read_study_dict, study_from_dict
 from regomech.engine.liggghts import Engine
 from regomech.errors import ConfigError
 from regomech.execution.results import load_study as load_results
@@ -77,7 +77,7 @@ def test_registered_experiment_renders_through_the_runner(probe: experiments.Exp
 
 
 def test_validating_a_study_imports_no_heavy_library() -> None:
-    code = ("import sys; from regomech.study.models import load_study; load_study(sys.argv[1]); "
+    code = ("import sys; from regomech.study.load import load_study; load_study(sys.argv[1]); "
             "heavy = [m for m in ('meshio', 'gmsh', 'pyvista', 'matplotlib', 'scipy') if m in sys.modules]; "
             "print(heavy); raise SystemExit(1 if heavy else 0)")
     r = subprocess.run([sys.executable, "-c", code, str(STUDIES / "quickstart.toml")], capture_output=True, text=True)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from regomech.study.models import study_from_dict
+from regomech.study.load import study_from_dict
 from regomech.engine.liggghts import Engine
 from regomech.experiments.fill import run_fill
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from regomech.cli.main import main
-from regomech.study.models import load_study
+from regomech.study.load import load_study
 from regomech.experiments.geometry_checks import check_study_geometry
 
 from conftest import STUDIES

@@ -22,7 +22,7 @@ import pandas as pd
 import pytest
 
 from regomech.calibration import effects as fx
-from regomech.study.models import read_study_dict, study_from_dict
+from regomech.study.load import read_study_dict, study_from_dict
 from regomech.calibration.compare import Comparison
 from regomech.calibration.evaluator import Evaluator
 from regomech.calibration.loop import run_loop

@@ -20,7 +20,8 @@ from regomech.analysis import contact
 from regomech.study import timestep
 
 from regomech.experiments import triaxial
-from regomech.study.models import Study, Timestep, load_study, read_study_dict, study_from_dict
+from regomech.study.models import Study, Timestep
+from regomech.study.load import load_study, read_study_dict, study_from_dict
 from regomech.engine.liggghts import Engine
 from regomech.errors import ConfigError, EngineError
 

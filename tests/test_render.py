@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from regomech.study.models import load_study
+from regomech.study.load import load_study
 from regomech.errors import RenderError
 from regomech.experiments.fill import plan_fill
 from regomech.engine.render import make_environment, render_template
@@ -49,7 +49,7 @@ def test_missing_value_fails_loudly(tmp_path: Path) -> None:
 
 
 def test_layer_name_cannot_inject() -> None:
-    from regomech.study.models import study_from_dict
+    from regomech.study.load import study_from_dict
     from regomech.errors import ConfigError
 
     with pytest.raises(ConfigError, match="bed.layers.0.name"):

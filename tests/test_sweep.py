@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from regomech.cli.main import main
-from regomech.study.models import study_from_dict
+from regomech.study.load import study_from_dict
 from regomech.errors import ConfigError
 from regomech.experiments.fill import fill_key
 from regomech.study.sweep import case_id, load_sweep, plan_sweep

@@ -18,7 +18,7 @@ import pandas as pd
 import pytest
 
 from regomech.experiments import testbed as tb_step
-from regomech.study.models import study_from_dict
+from regomech.study.load import study_from_dict
 from regomech.engine.liggghts import Engine
 from regomech.errors import ConfigError
 from regomech.experiments.fill import run_fill

@@ -17,7 +17,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from regomech.study.models import Study, study_from_dict
+from regomech.study.models import Study
+from regomech.study.load import study_from_dict
 from regomech.engine.liggghts import Engine
 from regomech.errors import ConfigError
 from regomech.experiments import triaxial

@@ -13,7 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from regomech.study.models import Study, _field_info, study_from_dict
+from regomech.study.models import Study
+from regomech.study.load import _field_info, study_from_dict
 from regomech.errors import ConfigError
 from regomech.calibration.measured import Measured
 

@@ -12,7 +12,8 @@ from typing import Any
 import pandas as pd
 
 from regomech.experiments import registry as experiments
-from regomech.study.models import Study, study_from_dict
+from regomech.study.models import Study
+from regomech.study.load import study_from_dict
 from regomech.errors import ConfigError
 
 

@@ -64,7 +64,7 @@ from typing import Any, cast
 
 import numpy as np
 
-from regomech.study.models import read_study_dict, study_from_dict
+from regomech.study.load import read_study_dict, study_from_dict
 from regomech.calibration.effects import CATALOGUE, Effect, effects_for, get_effect
 from regomech.errors import ConfigError, EngineError, RegomechError
 from regomech.calibration.measured import Measured, load_measured

@@ -418,7 +418,8 @@ def _deep_merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 
 
 def _check_conditions(path: Path, conditions: dict[str, Any]) -> None:
-    from regomech.study.models import Study, study_from_dict
+    from regomech.study.models import Study
+    from regomech.study.load import study_from_dict
 
     bad = [k for k in conditions if k in FORBIDDEN_CONDITIONS]
     if bad:

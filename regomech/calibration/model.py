@@ -7,7 +7,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 
-from regomech.study.models import study_from_dict
+from regomech.study.load import study_from_dict
 from regomech.calibration.measured import Measured
 from regomech.util import deep_merge, get_dotted
 

@@ -55,7 +55,7 @@ def cmd_loop(args: argparse.Namespace) -> int:
 
 
 def _check_inputs(args: argparse.Namespace) -> None:
-    from regomech.study.models import read_study_dict
+    from regomech.study.load import read_study_dict
     from regomech.calibration.model import model_study_dict
     from regomech.calibration.checks import check_loop_inputs
     from regomech.calibration.measured import load_measured
@@ -66,7 +66,7 @@ def _check_inputs(args: argparse.Namespace) -> None:
 
 def _dry_run(args: argparse.Namespace, candidates: list[str] | None) -> int:
     """Validate everything and print the first batch of DEM runs with their cost; run nothing."""
-    from regomech.study.models import read_study_dict
+    from regomech.study.load import read_study_dict
     from regomech.calibration.loop import plan_loop
     from regomech.calibration.measured import load_measured
 

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from regomech import __version__
-from regomech.study.models import load_study
+from regomech.study.load import load_study
 from regomech.engine.liggghts import Engine, ProgressCallback
 from regomech.errors import ConfigError, EngineError, RegomechError
 from regomech.util import ensure_output_dir

@@ -18,7 +18,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from regomech.study.models import Study, study_from_dict
+from regomech.study.models import Study
+from regomech.study.load import study_from_dict
 from regomech.engine.liggghts import Engine, failure_excerpt
 from regomech.errors import ConfigError, EngineError, ExecutorError, RegomechError
 from regomech.execution.layout import (

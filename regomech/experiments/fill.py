@@ -21,7 +21,8 @@ import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
-from regomech.study.models import ClumpShape, Grains, Study, clump_sphere_offsets
+from regomech.study.soil import ClumpShape, Grains, clump_sphere_offsets
+from regomech.study.models import Study
 from regomech.experiments.decks import bed_box, common_context
 from regomech.engine.liggghts import Engine, ProgressCallback, RunResult
 from regomech.errors import ConfigError, EngineError

@@ -10,7 +10,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from regomech.study.models import Contact, Study
+from regomech.study.soil import Contact
+from regomech.study.models import Study
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from regomech.study.models import Study, load_study, study_from_dict
+from regomech.study.models import Study
+from regomech.study.load import load_study, study_from_dict
 from regomech.util import set_dotted
 from regomech.errors import ConfigError
 from regomech.study.identity import CASE_ID_HEX, CASE_ID_PREFIX, case_id, fill_key  # noqa: F401  (re-exported)

@@ -30,7 +30,7 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent.parent
 sys.path.insert(0, str(REPO))
 
-from regomech.study.models import read_study_dict  # noqa: E402
+from regomech.study.load import read_study_dict  # noqa: E402
 from regomech.calibration.evaluator import Evaluator  # noqa: E402
 from regomech.testing.synthetic import synthesize  # noqa: E402
 

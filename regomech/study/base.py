@@ -1,0 +1,23 @@
+"""The base of every study table: unknown keys are errors, and a validated table is frozen."""
+from __future__ import annotations
+
+import sys
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+)
+
+
+if sys.version_info >= (3, 11):
+    pass
+else:  # pragma: no cover
+    pass
+
+
+class FrozenModel(BaseModel):
+    """Base: unknown keys are errors, models are immutable once validated."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+

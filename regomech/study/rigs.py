@@ -1,0 +1,257 @@
+"""The test rigs of a study: the wheel on its arm, time scaling, the single-wheel testbed and the triaxial cell."""
+from __future__ import annotations
+
+import math
+import sys
+from typing import TYPE_CHECKING, Annotated, Literal
+
+from pydantic import (
+    Field,
+    field_validator,
+    model_validator,
+)
+
+from regomech.study.strict import Int, Num
+from regomech.study.wheel_geometry import WheelGeometry
+
+if sys.version_info >= (3, 11):
+    pass
+else:  # pragma: no cover
+    pass
+from regomech.study.base import FrozenModel
+
+if TYPE_CHECKING:  # the Study holds these tables; a check reads a Study
+    from regomech.study.models import Study
+
+
+# ---------------------------------------------------------------- wheel
+class WheelConfig(FrozenModel):
+    """A wheel on a pivoting arm digging into the filled bed (Knuth et al. 2012 rig).
+
+    The arm pivots freely in the x-z plane about a pivot at the wheel-centre height, the
+    effective mass hangs at the wheel, and the wheel spins about its axle (y). Sinkage is an
+    outcome of the moment balance about the pivot, never prescribed.
+    """
+
+    geometry: WheelGeometry = WheelGeometry()
+    stl_file: str | None = Field(
+        None, pattern=r"^[A-Za-z0-9_./+-]+\.stl$", description="a user STL instead of the generated wheel"
+    )
+    arm_length_m: Num = Field(0.947, gt=0.05, le=10.0, description="pivot to wheel centre (Knuth et al. 2012)")
+    effective_mass_kg: Num = Field(11.0, gt=0.01, le=2000.0, description="mass carried at the wheel (Knuth et al. 2012)")
+    spin_rate_rads: Num = Field(0.3, ge=0.0, le=50.0, description="wheel angular speed (Knuth et al. 2012: 0.3 rad/s)")
+    spin_direction: Literal[1, -1] = Field(
+        1, description="+1 spins so the bottom of the wheel moves toward the pivot (-x): the soil's reaction pushes the wheel away"
+    )
+    arm_model: Literal["dynamic", "quasi_static"] = "dynamic"
+    arm_damping_Nsm: Num = Field(0.0, ge=0.0, le=1e5, description="viscous damping on the arm (dynamic model)")
+    quasi_static_gain_radsNm: Num = Field(
+        1e-3, gt=0.0, le=10.0, description="arm rate per unit net moment (quasi-static model); converges in a "
+        "time ~1/(gain L^2 k_soil) and chatters when too high (a 10 kg/8 cm wheel test: 1.5e-2 converged in 0.3 s, 5e-2 chattered)"
+    )
+    max_arm_rate_rads: Num = Field(0.1, gt=0.0, le=10.0, description="clamp on the arm angular speed")
+    start_gap_m: Num = Field(0.002, ge=0.0, le=0.5, description="gap between the lowest grouser and the bed surface at the start")
+    settle_s: Num = Field(0.3, ge=0.0, le=100.0, description="static-arm time before the spin starts (wheel comes to rest on the soil)")
+    dig_s: Num = Field(3.0, gt=0.0, le=10000.0, description="spinning time")
+    carriage_speed_ms: Num = Field(
+        0.0, ge=-10.0, le=10.0, description="pivot translation speed along x (0 = digging in place, slip 1)"
+    )
+    output_every_s: Num = Field(0.005, gt=0.0, le=10.0, description="time between time-series rows")
+    steady_window_fraction: Num = Field(
+        0.5, gt=0.0, le=1.0, description="steady-state statistics over this last fraction of the dig"
+    )
+    render: bool = Field(True, description="write render.png (pyvista, off-screen)")
+
+
+class TimeScalingConfig(FrozenModel):
+    """The same dig at 1x and k x the spin rate (and the arm's carriage speed), each for the
+    same number of revolutions, to show whether a DEM speed-up changes torque and sinkage."""
+
+    factors: tuple[Annotated[Num, Field(gt=0.0, le=1000.0)], ...] = Field((1.0, 4.0), min_length=2, max_length=8)
+    torque_tolerance: Num = Field(0.15, gt=0.0, le=1.0, description="relative change deemed safe")
+    sinkage_tolerance: Num = Field(0.25, gt=0.0, le=1.0)
+
+    @field_validator("factors")
+    @classmethod
+    def _has_one(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if 1.0 not in v:
+            raise ValueError("factors must include 1 (the reference rate)")
+        if len(set(v)) != len(v):
+            raise ValueError("factors must be distinct")
+        return tuple(sorted(v))
+
+
+# ---------------------------------------------------------------- single-wheel testbed
+DEFAULT_TESTBED_LOAD_N = 25.0
+
+
+def _testbed_wheel() -> WheelGeometry:
+    """The reference testbed wheel: a small grousered wheel (58 mm rim radius, 50 mm wide)."""
+    return WheelGeometry(
+        diameter_m=0.116, width_m=0.05, grouser_count=12, grouser_height_m=0.006,
+        grouser_thickness_m=0.003, mesh_size_m=0.01,
+    )
+
+
+class TestbedConfig(FrozenModel):
+    """A single-wheel testbed: the wheel on a free vertical slide (no arm) carries a constant
+    load, a carriage drives it along +x at ``carriage_speed_ms`` while it spins about its
+    (yawed) axle at the rate that gives the requested ``slip``.
+
+    Slip i = 1 - v_x / (omega r), with v_x = v cos(beta) the carriage speed along the wheel's
+    heading and r the radius named by ``slip_radius``; i < 0 is a braked wheel. The vertical
+    degree of freedom follows Newton's law (soil force + load), so sinkage is an outcome.
+    Protocol: settle under the load with carriage and spin off until the slide carries the
+    load within ``load_tolerance`` at rest, then spin and drive. Validation refuses a travel
+    that does not fit before the far wall (check_testbed_fits, called by Study validation).
+    """
+
+    __test__ = False  # not a pytest test class despite its name
+
+    geometry: WheelGeometry = Field(default_factory=_testbed_wheel)
+    stl_file: str | None = Field(
+        None, pattern=r"^[A-Za-z0-9_./+-]+\.stl$", description="a user STL (axle along y, centred) instead of the generated wheel"
+    )
+    normal_load_N: Num | None = Field(
+        None, gt=0.0, le=1e5, description="vertical load carried by the slide; its mass is normal_load_N / g "
+        "(default 25 N when neither this nor effective_mass_kg is given)"
+    )
+    effective_mass_kg: Num | None = Field(
+        None, gt=0.0, le=1e4, description="instead of normal_load_N: the slide's mass (load = m g)"
+    )
+    slip: Num = Field(0.2, ge=-1.0, le=0.95, description="commanded slip i = 1 - v_x/(omega r); negative = braked")
+    slip_angle_deg: Num = Field(
+        0.0, ge=-60.0, le=60.0, description="yaw beta of the wheel about +z; the carriage keeps moving along +x"
+    )
+    slip_radius: Literal["rim", "grouser_tip"] = Field(
+        "grouser_tip", description="radius r in the slip definition: the grouser tips (default: at i = 0 the "
+        "lowest grouser tip does not slide over the ground; on the rim radius i = 0 already sweeps the tips "
+        "backward by h/r) or the rim; the slip on both radii is recorded"
+    )
+    carriage_speed_ms: Num = Field(0.05, gt=0.0, le=5.0, description="carriage speed along +x")
+    travel_m: Num = Field(0.2, gt=0.0, le=50.0, description="carriage travel while driving")
+    start_gap_m: Num = Field(0.002, ge=0.0, le=0.5, description="gap between the lowest grouser and the bed surface at the start")
+    wall_margin_diameters: Num = Field(
+        3.0, ge=0.0, le=100.0, description="clearance from the end walls at start and end of travel, in largest grain diameters"
+    )
+    load_tolerance: Num = Field(
+        0.05, gt=0.0, le=0.5, description="settled when the vertical soil force over a settle chunk is within this fraction of the load"
+    )
+    rest_speed_ms: Num = Field(0.002, gt=0.0, le=1.0, description="settled when the slide speed is below this")
+    settle_chunk_s: Num = Field(0.02, gt=0.0, le=10.0, description="settle check interval (forces averaged over it)")
+    settle_min_s: Num = Field(0.1, ge=0.0, le=100.0, description="settle at least this long")
+    settle_max_s: Num = Field(1.0, gt=0.0, le=1000.0, description="give up settling after this long (the run then fails loudly)")
+    settle_damping_Nsm: Num | None = Field(
+        None, ge=0.0, le=1e6, description="viscous damping on the slide while settling (default: critical for a soil "
+        "stiffness of load / mean grain diameter, 2 m sqrt(g/d))"
+    )
+    drive_damping_Nsm: Num = Field(0.0, ge=0.0, le=1e6, description="viscous damping on the slide while driving")
+    output_every_s: Num = Field(0.005, gt=0.0, le=10.0, description="time between time-series rows")
+    n_blocks: Int = Field(10, ge=4, le=200, description="blocks of the drive for the steady-state drift test")
+    min_steady_blocks: Int = Field(4, ge=3, le=100, description="shortest steady window, in blocks")
+    drift_t: Num = Field(
+        2.0, gt=0.0, le=10.0, description="a channel drifts when |slope of its block means| > drift_t x its standard error"
+    )
+    render: bool = Field(True, description="write render.png (pyvista, off-screen)")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "TestbedConfig":
+        if self.normal_load_N is not None and self.effective_mass_kg is not None:
+            raise ValueError("give testbed.normal_load_N or testbed.effective_mass_kg, not both")
+        if self.min_steady_blocks > self.n_blocks:
+            raise ValueError("testbed.min_steady_blocks must not exceed testbed.n_blocks")
+        if self.settle_min_s > self.settle_max_s:
+            raise ValueError("testbed.settle_min_s must not exceed testbed.settle_max_s")
+        return self
+
+    def load_N(self, g: float) -> float:
+        """The vertical load W the slide carries (N)."""
+        if self.effective_mass_kg is not None:
+            return self.effective_mass_kg * g
+        return self.normal_load_N if self.normal_load_N is not None else DEFAULT_TESTBED_LOAD_N
+
+    def mass_kg(self, g: float) -> float:
+        """The slide's mass: the inertia of the vertical degree of freedom."""
+        return self.effective_mass_kg if self.effective_mass_kg is not None else self.load_N(g) / g
+
+    def footprint_half_extents_m(self, outer_radius_m: float, width_m: float) -> tuple[float, float]:
+        """Half extents (x, y) of the yawed wheel's bounding box."""
+        b = math.radians(self.slip_angle_deg)
+        ex = outer_radius_m * abs(math.cos(b)) + 0.5 * width_m * abs(math.sin(b))
+        ey = outer_radius_m * abs(math.sin(b)) + 0.5 * width_m * abs(math.cos(b))
+        return ex, ey
+
+    @property
+    def drive_s(self) -> float:
+        """Driving time: the travel at the carriage speed."""
+        return self.travel_m / self.carriage_speed_ms
+
+
+def check_testbed_fits(study: "Study") -> None:
+    """Refuse a testbed whose travel (plus wall margins) does not fit along the bed, or whose
+    yawed wheel does not fit across it; the message names the fields. A user STL is checked
+    later, when its size is known (regomech.experiments.testbed.plan_testbed)."""
+    tb = study.testbed
+    if tb.stl_file is not None:
+        return
+    rmax = max(g.max_radius_m() for g in study.layer_grains())
+    margin = tb.wall_margin_diameters * 2.0 * rmax
+    ex, ey = tb.footprint_half_extents_m(tb.geometry.outer_radius_m, tb.geometry.width_m)
+    need_len = 2.0 * (ex + margin) + tb.travel_m
+    if need_len > study.bed.length_m * (1.0 + 1e-12):
+        raise ValueError(
+            f"testbed.travel_m = {tb.travel_m:.4g} m does not fit in bed.length_m = {study.bed.length_m:.4g} m: "
+            f"start and end clearances (yawed wheel half-length {ex:.4g} m + testbed.wall_margin_diameters = "
+            f"{tb.wall_margin_diameters:g} grain diameters = {margin:.4g} m, at each end) need "
+            f"bed.length_m >= {need_len:.4g} m, or testbed.travel_m <= {study.bed.length_m - 2.0 * (ex + margin):.4g} m"
+        )
+    need_w = 2.0 * (ey + margin)
+    if need_w > study.bed.width_m * (1.0 + 1e-12):
+        raise ValueError(
+            f"bed.width_m = {study.bed.width_m:.4g} m is too narrow for the testbed wheel at "
+            f"testbed.slip_angle_deg = {tb.slip_angle_deg:g} (half-width {ey:.4g} m + margin {margin:.4g} m "
+            f"each side): it must be >= {need_w:.4g} m"
+        )
+
+
+# ---------------------------------------------------------------- triaxial
+class ServoGains(FrozenModel):
+    """PI gains of the lateral stress servo (LIGGGHTS mesh/surface/stress/servo, ctrlPV force)."""
+
+    kp: Num = Field(1.0, gt=0.0, le=100.0)
+    ki: Num = Field(200.0, ge=0.0, le=1e4, description="integral gain: 20 left a ~1.3 % bias in shear, 200 holds sigma3 within 0.3 %")
+    vel_max_ms: Num = Field(0.1, gt=0.0, le=10.0)
+
+
+class TriaxialConfig(FrozenModel):
+    """A true-triaxial style cell with six planar walls: lateral walls servo sigma3 x face area,
+    the platens consolidate to sigma3 and then shear at a constant axial strain rate."""
+
+    confining_pressures_Pa: tuple[Annotated[Num, Field(ge=50.0, le=1e8)], ...] = Field(
+        (5e3, 10e3, 20e3, 40e3), min_length=1, max_length=20
+    )
+    sample_width_m: Num = Field(0.06, gt=0.001, le=2.0)
+    height_to_width: Num = Field(1.0, ge=0.5, le=3.0)
+    initial_solid_fraction: Num = Field(0.35, gt=0.05, le=0.5, description="loose cloud the sample is poured into")
+    consolidation_friction: Num | None = Field(
+        None, ge=0.0, le=2.0, description="friction during consolidation (lower = denser sample); default: contact.friction"
+    )
+    axial_strain_rate_per_s: Num = Field(0.5, gt=0.0, le=100.0)
+    max_axial_strain: Num = Field(0.15, gt=0.005, le=0.6)
+    consolidation_s: Num = Field(0.3, gt=0.0, le=100.0)
+    servo: ServoGains = ServoGains()
+    lateral_stress_band: Num = Field(
+        0.05, gt=0.0, le=0.5, description="fail if the mean lateral stress during shear leaves sigma3 x (1 +- band)"
+    )
+    gravity: bool = Field(False, description="apply the study's gravity to the sample (off: the cell tests the soil, not its weight)")
+    cohesion: Literal["free", "zero"] = "free"
+    output_every_strain: Num = Field(0.001, gt=0.0, le=0.05)
+
+    @field_validator("confining_pressures_Pa")
+    @classmethod
+    def _distinct(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if len(set(v)) != len(v):
+            raise ValueError("confining pressures must be distinct")
+        return tuple(sorted(v))
+
+
