@@ -10,7 +10,8 @@ import pytest
 
 from regomech.study.models import EngineConfig
 from regomech.study.load import study_from_dict
-from regomech.engine.liggghts import Engine, check_mpirun_args, engine_settings
+from regomech.engine.liggghts import Engine
+from regomech.engine.settings import check_mpirun_args, engine_settings
 from regomech.errors import ConfigError, EngineError
 
 from conftest import STUDIES

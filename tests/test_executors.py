@@ -13,7 +13,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from regomech.engine import liggghts
+from regomech.engine import processes
 
 from regomech.execution import runner, slurm_submit, status
 from regomech.cli.main import main
@@ -55,7 +55,7 @@ def _engine_pids_in(directory: Path) -> list[int]:
             cwd = Path(os.readlink(entry / "cwd"))
         except OSError:
             continue
-        if comm in liggghts.ENGINE_PROCESS_NAMES and (cwd == directory or directory in cwd.parents):
+        if comm in processes.ENGINE_PROCESS_NAMES and (cwd == directory or directory in cwd.parents):
             found.append(int(entry.name))
     return found
 

@@ -146,7 +146,7 @@ def _fake(tmp_path: Path, end: str) -> Path:
 
 
 def _gone(pids: list[int], timeout_s: float = 15.0) -> bool:
-    from regomech.engine.liggghts import process_alive as _alive
+    from regomech.engine.processes import process_alive as _alive
 
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
@@ -160,7 +160,7 @@ def test_setsid_grandchild_of_an_engine_is_stopped(tmp_path: Path) -> None:
     """An engine that detaches a grandchild and exits: the grandchild does not survive the run."""
     from regomech.engine.liggghts import Engine
     from regomech.errors import EngineError
-    from regomech.engine.liggghts import engine_processes_in
+    from regomech.engine.processes import engine_processes_in
 
     run_dir = tmp_path / "run"
     run_dir.mkdir()
@@ -174,7 +174,7 @@ def test_setsid_grandchild_of_an_engine_is_stopped(tmp_path: Path) -> None:
 
 
 def test_runner_sigkill_stops_fake_engine_and_grandchild(tmp_path: Path) -> None:
-    from regomech.engine.liggghts import engine_processes_in
+    from regomech.engine.processes import engine_processes_in
 
     run_dir = tmp_path / "run"
     run_dir.mkdir()
@@ -196,7 +196,7 @@ def test_runner_sigkill_stops_fake_engine_and_grandchild(tmp_path: Path) -> None
 @pytest.mark.engine
 def test_resume_stops_a_leftover_engine_first(engine, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     """A process still marked as an engine of --out (left by some earlier runner) is ended first."""
-    from regomech.engine.liggghts import ENV_ENGINE_DIR
+    from regomech.engine.settings import ENV_ENGINE_DIR
 
     study = _fill_study(tmp_path)
     out = tmp_path / "out"

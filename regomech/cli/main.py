@@ -115,7 +115,7 @@ def cmd_info(args: argparse.Namespace) -> int:
     info["executable"] = engine.resolved_executable()
     info["liggghts_version"] = engine.version()
     info["ranks"] = engine.ranks
-    from regomech.engine.liggghts import engine_settings, user_config_path
+    from regomech.engine.settings import engine_settings, user_config_path
 
     info["engine_config"] = str(user_config_path())
     info["settings_from"] = dict(engine_settings().sources)

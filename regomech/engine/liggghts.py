@@ -27,12 +27,20 @@ from typing import Any
 
 from regomech import __version__
 from regomech.study.models import EngineConfig
-from regomech.errors import ConfigError, EngineError
+from regomech.errors import EngineError
+from regomech.engine.settings import (
+    DISK_FULL_BYTES,
+    ENV_ENGINE_DIR,
+    ENV_EXECUTABLE,
+    check_mpirun_args,
+    check_ranks,
+    engine_settings,
+    user_config_path,
+)
 
-ENV_EXECUTABLE = "REGOMECH_LIGGGHTS"
-#: Set in every engine's environment to its run directory: how leftover engines are found.
-ENV_ENGINE_DIR = "REGOMECH_ENGINE_DIR"
+
 _SUPERVISOR = Path(__file__).with_name("supervise.py")
+_VERSION_CACHE: dict[str, str] = {}  # executable key -> version, for this process
 ProgressCallback = Callable[[int, int], None]
 
 _VERSION_RE = re.compile(r"LIGGGHTS \(Version ([^,)]+)")
@@ -42,133 +50,6 @@ _BAD_LINE_RE = re.compile(
     r"Signal: |exited on signal|MPI_ABORT|Out of range atoms)",
     re.IGNORECASE,
 )
-
-
-ENV_MPIRUN = "REGOMECH_MPIRUN"
-ENV_MPIRUN_ARGS = "REGOMECH_MPIRUN_ARGS"
-#: Names of the trusted engine settings: never taken from a study.
-TRUSTED_KEYS = ("executable", "mpirun", "mpirun_args")
-MAX_RANKS = 4096
-#: Free space below which a run directory's disk counts as full after a run.
-DISK_FULL_BYTES = 64 << 10
-#: mpirun options that may be given (``REGOMECH_MPIRUN_ARGS`` / user config): placement and
-#: reporting only. Options that run programs, set the environment or read files are refused.
-MPIRUN_FLAGS = frozenset(
-    {"--report-bindings", "--display-map", "--display-allocation", "--use-hwthread-cpus", "--tag-output",
-     "--timestamp-output", "-q", "--quiet", "-v", "--verbose"}
-)
-MPIRUN_VALUED = frozenset(
-    {"--bind-to", "--map-by", "--rank-by", "--cpus-per-proc", "--cpus-per-rank", "--npernode", "--npersocket",
-     "--mca", "-mca"}
-)
-#: MCA parameters ``--mca NAME VALUE`` may set (names or name prefixes ending in ``_``).
-MCA_ALLOWED = ("btl", "btl_", "pml", "pml_", "mtl", "mtl_", "osc", "osc_", "coll", "coll_", "hwloc_base_",
-               "rmaps_base_", "mpi_yield_when_idle", "orte_base_help_aggregate", "opal_warn_on_missing_libcuda",
-               "oob_tcp_if_include", "oob_tcp_if_exclude", "shmem_", "pmix_base_")
-_MPI_VALUE_RE = re.compile(r"[A-Za-z0-9_.,:^/-]+")
-
-
-def check_mpirun_args(args: Sequence[str], where: str) -> tuple[str, ...]:
-    """``args`` if every option is on the allow-list, else ConfigError naming ``where``."""
-    out = tuple(args)
-    i = 0
-    while i < len(out):
-        opt = out[i]
-        name, eq, inline = opt.partition("=")
-        if name in MPIRUN_FLAGS and not eq:
-            i += 1
-            continue
-        if name not in MPIRUN_VALUED:
-            raise ConfigError(
-                f"{where}: mpirun option {opt!r} is not allowed (allowed: {', '.join(sorted(MPIRUN_FLAGS | MPIRUN_VALUED))}"
-                f"; --mca only for {', '.join(MCA_ALLOWED)})"
-            )
-        n_values = 2 if name in ("--mca", "-mca") else 1
-        values = [inline] if eq else list(out[i + 1:i + 1 + n_values])
-        if eq and n_values == 2:
-            raise ConfigError(f"{where}: give --mca as separate words: --mca NAME VALUE (got {opt!r})")
-        if len(values) != n_values or any(not _MPI_VALUE_RE.fullmatch(v) for v in values):
-            raise ConfigError(f"{where}: mpirun option {name} needs {n_values} plain value(s) (got {values!r})")
-        if n_values == 2 and not any(
-            values[0] == a or (a.endswith("_") and values[0].startswith(a)) for a in MCA_ALLOWED
-        ):
-            raise ConfigError(
-                f"{where}: MCA parameter {values[0]!r} is not allowed (allowed: {', '.join(MCA_ALLOWED)})"
-            )
-        i += 1 + (0 if eq else n_values)
-    return out
-
-
-def check_ranks(ranks: int, where: str = "ranks") -> int:
-    """``ranks`` if it is an int in 1-4096, else ConfigError naming ``where``."""
-    if isinstance(ranks, bool) or not isinstance(ranks, int) or not 1 <= ranks <= MAX_RANKS:
-        raise ConfigError(f"{where} = {ranks!r} is out of range: 1-{MAX_RANKS} MPI ranks")
-    return ranks
-
-
-def user_config_path(environ: Mapping[str, str] | None = None) -> Path:
-    """The user's engine configuration: ``$XDG_CONFIG_HOME/regomech/engine.toml`` (``~/.config``)."""
-    env = os.environ if environ is None else environ
-    base = env.get("XDG_CONFIG_HOME") or os.path.join(env.get("HOME") or os.path.expanduser("~"), ".config")
-    return Path(base) / "regomech" / "engine.toml"
-
-
-@dataclass(frozen=True)
-class EngineSettings:
-    """The trusted part of the engine: which programs run. From the environment or the user's
-    configuration file, never from a study. ``sources`` says where each value came from."""
-
-    executable: str = "liggghts"
-    mpirun: str = "mpirun"
-    mpirun_args: tuple[str, ...] = ()
-    sources: Mapping[str, str] = field(default_factory=dict)
-
-
-def _plain_program(value: Any, where: str) -> str:
-    if not isinstance(value, str) or not value or any(c in value for c in "\0\n\r") or value != value.strip():
-        raise ConfigError(f"{where}: expected one program (a name on PATH or an absolute path), got {value!r}")
-    return value
-
-
-def engine_settings(environ: Mapping[str, str] | None = None) -> EngineSettings:
-    """The engine programs: ``REGOMECH_LIGGGHTS`` / ``REGOMECH_MPIRUN`` / ``REGOMECH_MPIRUN_ARGS``,
-    else the user's ``engine.toml`` (keys ``executable``, ``mpirun``, ``mpirun_args``), else the
-    defaults (``liggghts``, ``mpirun``, no arguments). ConfigError names the bad source."""
-    import shlex
-    import tomllib
-
-    env = os.environ if environ is None else environ
-    values: dict[str, Any] = {}
-    sources: dict[str, str] = {k: "default" for k in TRUSTED_KEYS}
-    path = user_config_path(env)
-    if path.is_file():
-        try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
-            raise ConfigError(f"{path}: cannot read the engine configuration ({err})") from None
-        unknown = sorted(set(data) - set(TRUSTED_KEYS) - {"limits"})
-        if unknown:
-            raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)} (allowed: {', '.join(TRUSTED_KEYS)}, [limits])")
-        for key in TRUSTED_KEYS:
-            if key in data:
-                values[key] = data[key]
-                sources[key] = str(path)
-    for key, var in (("executable", ENV_EXECUTABLE), ("mpirun", ENV_MPIRUN), ("mpirun_args", ENV_MPIRUN_ARGS)):
-        if env.get(var):
-            try:
-                values[key] = shlex.split(env[var]) if key == "mpirun_args" else env[var]
-            except ValueError as err:
-                raise ConfigError(f"{var}: cannot split {env[var]!r} into words ({err})") from None
-            sources[key] = var
-    exe = _plain_program(values.get("executable", "liggghts"), sources["executable"])
-    mpirun = _plain_program(values.get("mpirun", "mpirun"), sources["mpirun"])
-    args = values.get("mpirun_args", ())
-    if not isinstance(args, (list, tuple)) or not all(isinstance(a, str) for a in args):
-        raise ConfigError(f"{sources['mpirun_args']}: mpirun_args must be a list of strings, got {args!r}")
-    return EngineSettings(exe, mpirun, check_mpirun_args(args, sources["mpirun_args"]), sources)
-
-
-_VERSION_CACHE: dict[str, str] = {}
 
 
 def _version_cache_file() -> Path:
@@ -565,107 +446,3 @@ def _write_provenance(path: Path, record: dict[str, Any]) -> None:
         raise EngineError(f"cannot write {path}: {err.strerror}", run_dir=str(path.parent)) from None
 
 
-# ---------------------------------------------------------------- leftover engines
-#: Process names (``/proc/PID/comm``) of engine processes a killed runner may leave behind.
-ENGINE_PROCESS_NAMES = frozenset(
-    {"liggghts", "lmp", "lmp_auto", "lmp_serial", "lmp_mpi", "mpirun", "mpiexec", "orterun",
-     "orted", "prterun", "prted", "hydra_pmi_proxy", "stdbuf"}
-)
-
-
-def _ancestors() -> set[int]:
-    """This process and its ancestors (never stopped as leftovers)."""
-    pids = {os.getpid()}
-    pid = os.getpid()
-    while pid > 1:
-        try:
-            stat = Path(f"/proc/{pid}/stat").read_text()
-            pid = int(stat.rsplit(")", 1)[1].split()[1])
-        except (OSError, ValueError, IndexError):
-            break
-        pids.add(pid)
-    return pids
-
-
-def process_alive(pid: int) -> bool:
-    """Whether ``pid`` exists and is not a zombie (Linux ``/proc``)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")
-
-
-def _engine_dir_of(entry: Path) -> Path | None:
-    """The run directory an engine process was started for (its ``REGOMECH_ENGINE_DIR``)."""
-    try:
-        environ = (entry / "environ").read_bytes()
-    except OSError:
-        return None
-    key = ENV_ENGINE_DIR.encode() + b"="
-    for item in environ.split(b"\0"):
-        if item.startswith(key):
-            return Path(os.fsdecode(item[len(key):]))
-    return None
-
-
-def engine_processes_in(directory: Path, extra_names: Sequence[str] = ()) -> list[int]:
-    """This user's engine processes working in ``directory`` (Linux ``/proc``; else none).
-
-    A process counts when its environment marks it as started for a run directory inside
-    ``directory`` (every process :meth:`Engine.run` starts, and all they start, ``setsid``
-    or not, carry ``REGOMECH_ENGINE_DIR``), or when it is named like LIGGGHTS or an MPI
-    launcher and its working directory is inside ``directory``. This process and its
-    ancestors are never included.
-    """
-    proc = Path("/proc")
-    if not proc.is_dir():  # pragma: no cover
-        return []
-    directory = Path(directory).resolve()
-    names = set(ENGINE_PROCESS_NAMES) | {Path(n).name[:15] for n in extra_names}
-    skip = _ancestors()
-    uid = os.getuid()
-    found: list[int] = []
-
-    def inside(path: Path | None) -> bool:
-        return path is not None and (path == directory or directory in path.parents)
-
-    for entry in proc.iterdir():
-        if not entry.name.isdigit() or int(entry.name) in skip:
-            continue
-        try:
-            if entry.stat().st_uid != uid or not process_alive(int(entry.name)):
-                continue
-            if inside(_engine_dir_of(entry)):
-                found.append(int(entry.name))
-                continue
-            comm = (entry / "comm").read_text().strip()
-            cwd = Path(os.readlink(entry / "cwd"))
-        except OSError:
-            continue
-        if comm in names and inside(cwd):
-            found.append(int(entry.name))
-    return found
-
-
-def stop_engines_in(directory: Path, extra_names: Sequence[str] = (), timeout_s: float = 10.0) -> list[int]:
-    """Stop engine processes still working in ``directory``; return their pids.
-
-    Engines run under a supervisor that stops them when their runner dies, but engines of an
-    older runner, or of one whose supervisor was killed too, may be left behind, still writing
-    into the run directory. Before such a directory is run again the processes
-    :func:`engine_processes_in` finds are sent SIGTERM, then SIGKILL. Linux only.
-    """
-    found = engine_processes_in(directory, extra_names)
-    for sig in (signal.SIGTERM, signal.SIGKILL):
-        for pid in found:
-            try:
-                os.kill(pid, sig)
-            except (ProcessLookupError, PermissionError):
-                pass
-        t_end = time.monotonic() + (timeout_s if sig == signal.SIGTERM else 5.0)
-        while time.monotonic() < t_end and any(process_alive(p) for p in found):
-            time.sleep(0.05)
-        if not any(process_alive(p) for p in found):
-            break
-    return found

@@ -14,8 +14,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from regomech.engine.liggghts import _ancestors as _engine_ancestors
-from regomech.engine.liggghts import process_alive, stop_engines_in
+from regomech.engine.processes import _ancestors as _engine_ancestors
+from regomech.engine.processes import process_alive, stop_engines_in
 from regomech.errors import ExecutorError
 from regomech.execution.layout import now_iso, read_record
 from regomech.util import write_json_atomic

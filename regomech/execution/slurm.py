@@ -16,8 +16,6 @@ only answers "Slurm accounting storage is disabled" and such jobs are reported `
 """
 from __future__ import annotations
 
-import math
-import os
 import re
 import shlex
 import shutil
@@ -28,6 +26,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from regomech.errors import ExecutorError
+from regomech.execution.slurm_options import SlurmOptions, SlurmOptionsError
+from regomech.execution.slurm_script import array_spec, render_array_script, write_task_list
+
+_JOB_ID_RE = re.compile(r"^\d+(?:_\d+)?$")
+_ARRAY_RE = re.compile(r"^\d+(?:-\d+(?::\d+)?)?(?:,\d+(?:-\d+(?::\d+)?)?)*(?:%\d+)?$")
+_DEPENDENCY_TYPES = frozenset({"after", "afterok", "afternotok", "afterany", "aftercorr"})
+_UP_NODE_STATES = frozenset({"idle", "mixed", "allocated", "completing"})
+
 
 __all__ = [
     "ACTIVE_STATES",
@@ -45,10 +51,6 @@ __all__ = [
     "wait",
     "write_task_list",
 ]
-
-
-class SlurmOptionsError(ExecutorError, ValueError):
-    """An sbatch option, a command list or a job id is malformed; nothing was submitted."""
 
 
 #: States after which a job (or array task) will not run again by itself.
@@ -89,268 +91,6 @@ ACTIVE_STATES: frozenset[str] = frozenset(
 UNKNOWN = "UNKNOWN"
 
 _CMD_TIMEOUT_S = 60.0
-# Slurm --time formats: M, M:S, H:M:S, D-H, D-H:M, D-H:M:S.
-_TIME_RE = re.compile(
-    r"^(?:(?P<m>\d+)"
-    r"|(?P<m2>\d+):(?P<s2>\d{1,2})"
-    r"|(?P<h3>\d+):(?P<m3>\d{1,2}):(?P<s3>\d{1,2})"
-    r"|(?P<d4>\d+)-(?P<h4>\d{1,2})"
-    r"|(?P<d5>\d+)-(?P<h5>\d{1,2}):(?P<m5>\d{1,2})"
-    r"|(?P<d6>\d+)-(?P<h6>\d{1,2}):(?P<m6>\d{1,2}):(?P<s6>\d{1,2}))$"
-)
-_MEM_RE = re.compile(r"^(?P<n>\d+)(?P<unit>[KMGT]?)$")
-_MEM_FACTOR_MIB = {"K": 1.0 / 1024.0, "": 1.0, "M": 1.0, "G": 1024.0, "T": 1024.0 * 1024.0}
-_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]{0,127}$")
-_JOB_ID_RE = re.compile(r"^\d+(?:_\d+)?$")
-_ARRAY_RE = re.compile(r"^\d+(?:-\d+(?::\d+)?)?(?:,\d+(?:-\d+(?::\d+)?)?)*(?:%\d+)?$")
-_DEPENDENCY_TYPES = frozenset({"after", "afterok", "afternotok", "afterany", "aftercorr"})
-_UP_NODE_STATES = frozenset({"idle", "mixed", "allocated", "completing"})
-
-
-# --------------------------------------------------------------------------------------------
-# options
-# --------------------------------------------------------------------------------------------
-
-
-def _check_time_limit(value: str) -> None:
-    m = _TIME_RE.match(value) if isinstance(value, str) else None
-    if m is None:
-        raise SlurmOptionsError(
-            f"time_limit {value!r} is not a Slurm time: use HH:MM:SS (e.g. '01:00:00'), "
-            "D-HH:MM:SS, D-HH, MM:SS or minutes"
-        )
-    g = {k: int(v) for k, v in m.groupdict().items() if v is not None}
-    for key, top in (("s2", 60), ("m3", 60), ("s3", 60), ("h4", 24), ("h5", 24), ("m5", 60),
-                     ("h6", 24), ("m6", 60), ("s6", 60)):
-        if key in g and g[key] >= top:
-            raise SlurmOptionsError(f"time_limit {value!r}: field {g[key]} out of range")
-    if sum(g.values()) == 0:
-        raise SlurmOptionsError(f"time_limit {value!r} is zero (Slurm reads 0 as 'no limit')")
-
-
-def _mem_mib(value: str) -> float:
-    m = _MEM_RE.match(value) if isinstance(value, str) else None
-    if m is None or int(m["n"]) == 0:
-        raise SlurmOptionsError(
-            f"mem_per_task {value!r} is not a memory size: use a positive integer with an "
-            "optional unit K, M, G or T (e.g. '2G', '500M')"
-        )
-    return int(m["n"]) * _MEM_FACTOR_MIB[m["unit"]]
-
-
-def _check_int(name: str, value: object, minimum: int = 1) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise SlurmOptionsError(f"{name} must be an integer >= {minimum}, got {value!r}")
-
-
-@dataclass(frozen=True)
-class SlurmOptions:
-    """sbatch settings shared by every task of a job array.
-
-    ``mem_per_task`` is the memory of one MPI rank (one of ``ntasks``); it is passed as
-    ``--mem-per-cpu`` divided by ``cpus_per_task``. ``ntasks`` is the number of MPI ranks each
-    array task gets (the task's command starts them, e.g. with ``srun`` or ``mpirun``).
-    ``max_parallel`` caps how many array tasks run at once (``--array=...%N``).
-    """
-
-    partition: str | None = None
-    time_limit: str = "01:00:00"
-    mem_per_task: str | None = None
-    account: str | None = None
-    cpus_per_task: int = 1
-    ntasks: int = 1
-    extra_sbatch_lines: tuple[str, ...] = ()
-    job_name: str = "regomech"
-    max_parallel: int | None = None
-
-    def __post_init__(self) -> None:
-        for field in ("partition", "account"):
-            value = getattr(self, field)
-            if value is not None and (not isinstance(value, str) or not _NAME_RE.match(value)):
-                raise SlurmOptionsError(
-                    f"{field} {value!r} is not a valid Slurm name (letters, digits, '._+-')"
-                )
-        if not isinstance(self.job_name, str) or not _NAME_RE.match(self.job_name):
-            raise SlurmOptionsError(
-                f"job_name {self.job_name!r} must be 1-128 characters of letters, digits, '._+-'"
-            )
-        _check_time_limit(self.time_limit)
-        if self.mem_per_task is not None:
-            _mem_mib(self.mem_per_task)
-        _check_int("cpus_per_task", self.cpus_per_task)
-        _check_int("ntasks", self.ntasks)
-        if self.max_parallel is not None:
-            _check_int("max_parallel", self.max_parallel)
-        if isinstance(self.extra_sbatch_lines, str) or not isinstance(
-            self.extra_sbatch_lines, tuple
-        ):
-            raise SlurmOptionsError(
-                "extra_sbatch_lines must be a tuple of strings, e.g. ('#SBATCH --qos=short',), "
-                f"got {type(self.extra_sbatch_lines).__name__}"
-            )
-        for line in self.extra_sbatch_lines:
-            if not isinstance(line, str):
-                raise SlurmOptionsError(f"extra_sbatch_lines entry {line!r} is not a string")
-            if "\n" in line or "\r" in line or "\0" in line:
-                raise SlurmOptionsError(
-                    f"extra_sbatch_lines entry {line!r} contains a newline or NUL: "
-                    "give one '#SBATCH ...' directive per entry"
-                )
-            if not line.startswith("#SBATCH ") or not line[len("#SBATCH "):].strip():
-                raise SlurmOptionsError(
-                    f"extra_sbatch_lines entry {line!r} must start with '#SBATCH ' followed by "
-                    "an option, e.g. '#SBATCH --qos=short'"
-                )
-
-    def sbatch_directives(self) -> list[str]:
-        """The ``#SBATCH`` lines for these options (without array, output and chdir lines)."""
-        lines = [
-            f"#SBATCH --job-name={self.job_name}",
-            f"#SBATCH --time={self.time_limit}",
-            f"#SBATCH --ntasks={self.ntasks}",
-            f"#SBATCH --cpus-per-task={self.cpus_per_task}",
-        ]
-        if self.partition is not None:
-            lines.append(f"#SBATCH --partition={self.partition}")
-        if self.account is not None:
-            lines.append(f"#SBATCH --account={self.account}")
-        if self.mem_per_task is not None:
-            per_cpu = math.ceil(_mem_mib(self.mem_per_task) / self.cpus_per_task)
-            lines.append(f"#SBATCH --mem-per-cpu={per_cpu}M")
-        lines.extend(self.extra_sbatch_lines)
-        return lines
-
-
-# --------------------------------------------------------------------------------------------
-# scripts
-# --------------------------------------------------------------------------------------------
-
-
-def _check_command(i: int, command: object) -> str:
-    if not isinstance(command, str):
-        raise SlurmOptionsError(f"command {i} is not a string: {command!r}")
-    if "\n" in command or "\r" in command or "\0" in command:
-        raise SlurmOptionsError(
-            f"command {i} {command!r} contains a newline or NUL: each array task runs one line "
-            "of the task list; join steps with ';' or '&&', or call a script"
-        )
-    if not command.strip():
-        raise SlurmOptionsError(f"command {i} is empty")
-    return command
-
-
-def write_task_list(commands: Sequence[str], path: Path) -> Path:
-    """Write one command per line to ``path`` (array task ``i`` runs line ``i + 1``)."""
-    if isinstance(commands, str):
-        raise SlurmOptionsError("commands must be a sequence of command strings, not one string")
-    checked = [_check_command(i, c) for i, c in enumerate(commands)]
-    if not checked:
-        raise SlurmOptionsError("no commands: a job array needs at least one task")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(c + "\n" for c in checked), encoding="utf-8")
-    return path
-
-
-def _count_tasks(path: Path) -> int:
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except OSError as exc:
-        raise SlurmOptionsError(f"cannot read task list {path}: {exc}") from exc
-    for i, line in enumerate(lines):
-        _check_command(i, line)
-    if not lines:
-        raise SlurmOptionsError(f"task list {path} is empty")
-    return len(lines)
-
-
-def _directive_path(what: str, path: Path) -> str:
-    text = str(path)
-    if re.search(r"[\s%\"'\\]", text):
-        raise SlurmOptionsError(
-            f"{what} {text!r} contains whitespace, a quote, a backslash or '%', which "
-            "#SBATCH lines cannot carry: use a plainer path"
-        )
-    return text
-
-
-def array_spec(n_tasks: int, max_parallel: int | None = None) -> str:
-    """``--array`` value for ``n_tasks`` tasks numbered from 0, e.g. ``'0-9%4'``."""
-    _check_int("n_tasks", n_tasks)
-    spec = "0" if n_tasks == 1 else f"0-{n_tasks - 1}"
-    if max_parallel is not None:
-        _check_int("max_parallel", max_parallel)
-        spec += f"%{max_parallel}"
-    return spec
-
-
-def render_array_script(
-    commands: Sequence[str] | os.PathLike[str],
-    options: SlurmOptions,
-    log_dir: Path,
-    workdir: Path,
-) -> str:
-    """Return the text of an sbatch script running a job array over a task list.
-
-    ``commands`` is either a sequence of shell command lines, which are written to
-    ``workdir/tasks.txt``, or the path of an existing task-list file (one command a line).
-    The array covers every line (``#SBATCH --array=0-(n-1)``; ``submit(array=...)`` overrides).
-    Array task ``i`` runs line ``i + 1`` with ``bash -c`` in ``workdir``; its exit status is the
-    task's. ``log_dir`` is created, since Slurm silently drops output to a missing directory.
-    """
-    if not isinstance(options, SlurmOptions):
-        raise SlurmOptionsError(f"options must be SlurmOptions, got {type(options).__name__}")
-    workdir = Path(workdir).absolute()
-    log_dir = Path(log_dir).absolute()
-    workdir_s = _directive_path("workdir", workdir)
-    log_dir_s = _directive_path("log_dir", log_dir)
-
-    if isinstance(commands, os.PathLike):
-        tasks_path = Path(commands).absolute()
-        n_tasks = _count_tasks(tasks_path)
-    elif isinstance(commands, str):
-        raise SlurmOptionsError(
-            "commands is a single string: pass a list of command lines, or a pathlib.Path "
-            "to a task-list file"
-        )
-    else:
-        tasks_path = write_task_list(commands, workdir / "tasks.txt")
-        n_tasks = len(commands)
-    if any(c in str(tasks_path) for c in "\n\r\0"):
-        raise SlurmOptionsError(f"task list path {str(tasks_path)!r} contains a newline")
-
-    log_dir.mkdir(parents=True, exist_ok=True)
-    lines = [
-        "#!/bin/bash",
-        *options.sbatch_directives(),
-        f"#SBATCH --array={array_spec(n_tasks, options.max_parallel)}",
-        f"#SBATCH --chdir={workdir_s}",
-        f"#SBATCH --output={log_dir_s}/%A_%a.out",
-        f"#SBATCH --error={log_dir_s}/%A_%a.err",
-        "# Generated by regomech.execution.slurm: array task i runs line i+1 of the task list.",
-        "set -uo pipefail",
-        f"TASKS={shlex.quote(str(tasks_path))}",
-        'if [ -z "${SLURM_ARRAY_TASK_ID:-}" ]; then',
-        '    echo "regomech: not run as a job array task (submit with --array)" >&2',
-        "    exit 98",
-        "fi",
-        'if [ ! -r "$TASKS" ]; then',
-        '    echo "regomech: task list $TASKS is not readable" >&2',
-        "    exit 97",
-        "fi",
-        'LINE=$(sed -n "$((SLURM_ARRAY_TASK_ID+1))p" "$TASKS")',
-        'if [ -z "$LINE" ]; then',
-        '    echo "regomech: no line $((SLURM_ARRAY_TASK_ID+1)) in $TASKS" >&2',
-        "    exit 96",
-        "fi",
-        f"cd {shlex.quote(str(workdir))} || exit 95",
-        'echo "regomech: task ${SLURM_ARRAY_TASK_ID} on $(hostname -s): ${LINE}" >&2',
-        'exec bash -c "$LINE"',
-        "",
-    ]
-    return "\n".join(lines)
-
-
 # --------------------------------------------------------------------------------------------
 # commands
 # --------------------------------------------------------------------------------------------

@@ -172,7 +172,7 @@ def cost_caps(environ: Mapping[str, str] | None = None) -> dict[str, float]:
     ``[limits]`` table of the user's ``engine.toml``, else :data:`DEFAULT_CAPS`."""
     import tomllib
 
-    from regomech.engine.liggghts import user_config_path
+    from regomech.engine.settings import user_config_path
 
     env = os.environ if environ is None else environ
     caps = dict(DEFAULT_CAPS)

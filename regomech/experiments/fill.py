@@ -27,7 +27,10 @@ from regomech.experiments.decks import bed_box, common_context
 from regomech.engine.liggghts import Engine, ProgressCallback, RunResult
 from regomech.errors import ConfigError, EngineError
 from regomech.io.dump import read_dump
-from regomech.study.identity import fill_inputs, fill_key  # noqa: F401  (re-exported: regomech.experiments.fill.fill_key)
+from regomech.study.identity import (  # noqa: F401  (re-exported: regomech.experiments.fill.fill_key)
+    fill_inputs,
+    fill_key,
+)
 from regomech.study.timestep import record_and_check_overlap
 from regomech.experiments.materials import grain_mass_kg, material_tables, seed_primes
 from regomech.engine.render import RenderedDeck, render_template

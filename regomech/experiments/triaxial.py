@@ -60,7 +60,6 @@ from regomech.io.avetime import read_fix_print
 from regomech.io.dump import read_dump
 from regomech.experiments.materials import MaterialTables, material_tables, processor_grid, seed_primes
 from regomech.experiments.meshes import write_rectangle_stl
-from regomech.analysis.contact import inertial_number
 from regomech.study.timestep import record_and_check_overlap
 from regomech.analysis.mohr_coulomb import (
     extract_states,
@@ -71,6 +70,8 @@ from regomech.analysis.mohr_coulomb import (
 )
 from regomech.engine.render import RenderedDeck, render_template
 from regomech.util import write_json_atomic, write_text_atomic
+from regomech.experiments.triaxial_report import cell_report, shear_curve
+
 
 __all__ = [
     "CellPlan",
@@ -104,12 +105,6 @@ HISTORY_COLUMNS = (
     "step", "phase", "Xp", "Xm", "Yp", "Ym", "Zp", "Zm",
     "Fxp", "Fxm", "Fyp", "Fym", "Fzp", "Fzm", "n", "ke",
 )
-CURVE_COLUMNS = (
-    "sigma3_Pa", "time_s", "axial_strain", "volumetric_strain", "sigma1_Pa", "sigma3_meas_Pa",
-    "deviator_stress_Pa", "mean_stress_Pa", "void_ratio", "inertial_number",
-    "lateral_stress_error", "sigma_xx_Pa", "sigma_yy_Pa", "height_m", "volume_m3",
-)
-
 SERVO_LAW = {
     "lateral_walls": (
         "LIGGGHTS mesh/surface/stress/servo, ctrlPV force, PID branch: e = sigma3*A(t) - F_n [N], "
@@ -461,116 +456,6 @@ def read_history(plan: CellPlan, run_dir: Path) -> pd.DataFrame:
     return hist.drop_duplicates("step", keep="first").reset_index(drop=True)
 
 
-def shear_curve(
-    hist: pd.DataFrame, plan: CellPlan, study: Study, solid_volume_m3: float
-) -> pd.DataFrame:
-    """Curves of one test from its wall history (shear rows), in the ``mohr_coulomb`` convention.
-
-    Strains are engineering strains from the consolidated state at the start of shear
-    (compression and contraction positive); stresses are wall forces over current face
-    areas, opposite walls averaged; ``time_s`` is time since the start of the test.
-    """
-    s3 = plan.sigma3_Pa
-    tri = study.triaxial
-    h = hist[hist["step"] >= plan.shear_start_step].reset_index(drop=True)
-    if len(h) < 3 or int(h["step"].iloc[0]) != plan.shear_start_step:
-        raise ParseError(
-            f"history of test sigma3={s3:g} Pa has no row at the start of shear (step {plan.shear_start_step})"
-        )
-    lx = (h["Xp"] - h["Xm"]).to_numpy()
-    ly = (h["Yp"] - h["Ym"]).to_numpy()
-    lz = (h["Zp"] - h["Zm"]).to_numpy()
-    ax, ay, az = ly * lz, lx * lz, lx * ly
-    sxx = 0.5 * (h["Fxp"] + h["Fxm"]).to_numpy() / ax
-    syy = 0.5 * (h["Fyp"] + h["Fym"]).to_numpy() / ay
-    szz = 0.5 * (h["Fzp"] + h["Fzm"]).to_numpy() / az
-    vol = lx * ly * lz
-    s3m = 0.5 * (sxx + syy)
-    p = (szz + 2.0 * s3m) / 3.0
-    d_mean = 2.0 * study.grains.mean_radius_m()
-    rho = study.grains.density_kgm3
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inertial = np.where(p > 0, inertial_number(tri.axial_strain_rate_per_s, d_mean, rho, np.where(p > 0, p, 1.0)), np.nan)
-    return pd.DataFrame(
-        {
-            "sigma3_Pa": s3,
-            "time_s": h["step"].to_numpy() * plan.dt_s,
-            "axial_strain": 1.0 - lz / lz[0],
-            "volumetric_strain": 1.0 - vol / vol[0],
-            "sigma1_Pa": szz,
-            "sigma3_meas_Pa": s3m,
-            "deviator_stress_Pa": szz - s3m,
-            "mean_stress_Pa": p,
-            "void_ratio": vol / solid_volume_m3 - 1.0,
-            "inertial_number": inertial,
-            "lateral_stress_error": s3m / s3 - 1.0,
-            "sigma_xx_Pa": sxx,
-            "sigma_yy_Pa": syy,
-            "height_m": lz,
-            "volume_m3": vol,
-        },
-        columns=list(CURVE_COLUMNS),
-    )
-
-
-def _cell_report(
-    plan: CellPlan, study: Study, hist: pd.DataFrame, curve: pd.DataFrame, screen: dict[str, Any],
-    solid_volume: float, wall_s: float, run_dir: Path,
-) -> dict[str, Any]:
-    s3 = plan.sigma3_Pa
-    band = study.triaxial.lateral_stress_band
-    cons = screen["consolidated"]
-    v0 = float(curve["volume_m3"].iloc[0])
-    err = curve["lateral_stress_error"].to_numpy()[1:]  # the first row is the rest state
-    mean_err = float(np.mean(err))
-    n_lost = int(screen["inserted"] - screen["final_n"])
-    n_min = int(hist["n"].min())
-    return {
-        "tag": plan.tag,
-        "sigma3_Pa": s3,
-        "run_dir": str(run_dir),
-        "n_grains": int(screen["final_n"]),
-        "inserted_grains": int(screen["inserted"]),
-        "expected_grains": plan.expected_grains,
-        "lost_grains": max(n_lost, int(screen["inserted"]) - n_min),
-        "inserted_solid_fraction": solid_volume / (plan.width_m**2 * plan.height_m),
-        "consolidated": {
-            "solid_fraction": solid_volume / v0,
-            "void_ratio": v0 / solid_volume - 1.0,
-            "height_m": float(curve["height_m"].iloc[0]),
-            "volume_m3": v0,
-            "sigma_xx_Pa": cons["sigma_xx_Pa"],
-            "sigma_yy_Pa": cons["sigma_yy_Pa"],
-            "sigma_zz_Pa": cons["sigma_zz_Pa"],
-        },
-        "shear": {
-            "strain_rate_per_s": study.triaxial.axial_strain_rate_per_s,
-            "platen_speed_ms": 0.5 * study.triaxial.axial_strain_rate_per_s * float(curve["height_m"].iloc[0]),
-            "inertial_number_mean": float(inertial_number(
-                study.triaxial.axial_strain_rate_per_s, 2.0 * study.grains.mean_radius_m(),
-                study.grains.density_kgm3, float(curve["mean_stress_Pa"].iloc[1:].mean()),
-            )),
-            "inertial_number_max": float(np.nanmax(curve["inertial_number"].to_numpy()[1:])),
-            "inertial_number_definition": "I = rate * d_mean * sqrt(rho_p / p), p = mean stress (mean over shear for _mean)",
-            "lateral_stress_error_mean": mean_err,
-            "lateral_stress_error_mean_abs": float(np.mean(np.abs(err))),
-            "lateral_stress_error_max_abs": float(np.max(np.abs(err))),
-            "lateral_stress_error_std": float(np.std(err)),
-            "lateral_stress_band": band,
-            "within_band": bool(abs(mean_err) <= band),
-            "final_axial_strain": float(curve["axial_strain"].iloc[-1]),
-        },
-        "dt_s": plan.dt_s,
-        "steps": {
-            "consolidation": plan.consolidation_steps,
-            "rest": plan.rest_steps,
-            "shear": plan.shear_steps,
-            "print_every": plan.print_every,
-        },
-        "wall_s": wall_s,
-    }
-
-
 def _run_cell(
     plan: CellPlan, study: Study, run_dir: Path, engine: Engine,
     progress: ProgressCallback | None, offset: int, grand_total: int,
@@ -592,7 +477,7 @@ def _run_cell(
     hist = read_history(plan, run_dir)
     hist.assign(time_s=hist["step"] * plan.dt_s).to_csv(run_dir / "history.csv", index=False, float_format="%.15g")
     curve = shear_curve(hist, plan, study, solid_volume)
-    rep = _cell_report(plan, study, hist, curve, screen, solid_volume, result.wall_s, run_dir)
+    rep = cell_report(plan, study, hist, curve, screen, solid_volume, result.wall_s, run_dir)
     final = read_dump(run_dir / DUMP_FILE)
     rep["overlap"] = record_and_check_overlap(
         cell_study(study), "triaxial", final[final["step"] == final["step"].max()], run_dir, max_types=1

@@ -19,7 +19,13 @@ from pydantic import (
 
 from regomech.study.strict import Int, Num
 from regomech.analysis.contact import rayleigh_time_s
-from regomech.study.timestep import DEFAULT_RAYLEIGH_FRACTION, MAX_RAYLEIGH_FRACTION, check_numerics, decide_timestep, study_experiments
+from regomech.study.timestep import (
+    DEFAULT_RAYLEIGH_FRACTION,
+    MAX_RAYLEIGH_FRACTION,
+    check_numerics,
+    decide_timestep,
+    study_experiments,
+)
 
 if sys.version_info >= (3, 11):
     pass
