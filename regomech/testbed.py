@@ -28,16 +28,9 @@ steady.json. Only then does the spin start, about the centre as it is then, with
 carriage. A settle that never converges is run through to the end, its outputs written,
 and then raised as an EngineError.
 
-Steady state (``steady.json``). The drive is cut into ``n_blocks`` equal blocks (equal
-travel). For each candidate window made of the last k blocks (k from all to
-``min_steady_blocks``), a straight line is fitted to each channel's block means; a channel
-drifts when |slope| > ``drift_t`` x the slope's standard error. The steady window is the
-longest one in which drawbar pull, torque and sinkage do not drift and the window's first
-block lies within ``drift_t`` x the other blocks' scatter of their mean (a trend test alone
-misses a transient confined to the first block). Means carry a standard
-error from block averaging (std of block means / sqrt(blocks)) and the spread (std of the
-samples). If no window passes, ``steady`` is false and ``no_steady_state`` names the
-drifting channels; the statistics are then over the last ``min_steady_blocks`` blocks.
+Steady state (``steady.json``): regomech.steady_state's drift test on block means over the
+drive, cut into ``n_blocks`` equal blocks (equal travel); drawbar pull, torque and sinkage (and
+the spin rate when it is free) must not drift. Means carry a block-averaging standard error.
 """
 from __future__ import annotations
 
@@ -60,6 +53,7 @@ from regomech.io import read_dump, read_fix_print
 from regomech.io.bindump import COLUMNS_SUFFIX
 from regomech.meshes import build_wheel_stl, check_mesh, load_user_stl
 from regomech.render import RenderedDeck, render_template
+from regomech.steady_state import steady_state
 from regomech.util import save_figure_atomic, write_json_atomic, write_text_atomic
 
 MESH_DIR = Path(__file__).resolve().parent.parent / "meshes"
@@ -355,81 +349,6 @@ def testbed_timeseries(raw: pd.DataFrame, plan: TestbedPlan, drive_step: int) ->
     )
 
 
-def _slope_t(tc: np.ndarray, m: np.ndarray) -> tuple[float, float]:
-    """Slope of block means against block centre time and its standard error."""
-    n = len(m)
-    if n < 3 or np.ptp(tc) == 0:
-        return float("nan"), float("nan")
-    A = np.column_stack([tc - tc.mean(), np.ones(n)])
-    coef, *_ = np.linalg.lstsq(A, m, rcond=None)
-    resid = m - A @ coef
-    s2 = float(resid @ resid) / (n - 2)
-    se = math.sqrt(s2 / float(((tc - tc.mean()) ** 2).sum()))
-    return float(coef[0]), se
-
-
-def steady_state(drive: pd.DataFrame, n_blocks: int, min_blocks: int, drift_t: float) -> dict[str, Any]:
-    """The steady window by the drift test on block means (see the module docstring)."""
-    t = drive["time_s"].to_numpy()
-    edges = np.linspace(t[0], t[-1] + 1e-12, n_blocks + 1)
-    block = np.clip(np.searchsorted(edges, t, side="right") - 1, 0, n_blocks - 1)
-    centres = 0.5 * (edges[:-1] + edges[1:])
-    means = {c: np.array([drive[c].to_numpy()[block == b].mean() for b in range(n_blocks)]) for c in CHANNELS}
-
-    def window_drift(start: int) -> dict[str, dict[str, float]]:
-        out: dict[str, dict[str, float]] = {}
-        for c in DRIFT_CHANNELS:
-            m = means[c][start:]
-            slope, se = _slope_t(centres[start:], m)
-            rest = m[1:]
-            scatter = float(rest.std(ddof=1)) * math.sqrt(1.0 + 1.0 / len(rest))
-            first_z = abs(m[0] - rest.mean()) / scatter if scatter > 0 else 0.0
-            # a trend test alone misses a short transient in the first block: it must also
-            # lie within drift_t of the other blocks' scatter
-            drifting = bool((np.isfinite(slope) and se > 0 and abs(slope) > drift_t * se) or first_z > drift_t)
-            out[c] = {"slope_per_s": slope, "slope_se_per_s": se, "first_block_z": first_z, "drifts": drifting}
-        return out
-
-    chosen: int | None = None
-    for start in range(0, n_blocks - min_blocks + 1):  # longest window first
-        if not any(d["drifts"] for d in window_drift(start).values()):
-            chosen = start
-            break
-    start = chosen if chosen is not None else n_blocks - min_blocks
-    drifts = window_drift(start)
-    win = drive[block >= start]
-    k = n_blocks - start
-    stats: dict[str, Any] = {}
-    for c in CHANNELS:
-        bm = means[c][start:]
-        stats[c] = {
-            "mean": float(win[c].mean()),
-            "se": float(bm.std(ddof=1) / math.sqrt(k)),
-            "spread_std": float(win[c].std(ddof=1)),
-            "block_means": [float(v) for v in bm],
-        }
-    drifting = [c for c, d in drifts.items() if d["drifts"]]
-    out: dict[str, Any] = {
-        "steady": chosen is not None,
-        "criterion": (
-            f"drive cut into {n_blocks} equal blocks; the steady window is the longest run of final blocks "
-            f"(at least {min_blocks}) in which no channel of {list(DRIFT_CHANNELS)} has a block-mean slope "
-            f"above {drift_t} x its standard error, nor a first block more than {drift_t} x the other blocks' "
-            f"scatter from their mean; se = std(block means)/sqrt(blocks)"
-        ),
-        "window_s": [float(edges[start]), float(edges[-1])],
-        "window_blocks": k,
-        "drift": drifts,
-        "channels": stats,
-    }
-    if chosen is None:
-        out["no_steady_state"] = (
-            f"no steady state within the travel: {', '.join(drifting) or 'a channel'} still drift(s) over the last "
-            f"{min_blocks} blocks; statistics are over those blocks"
-        )
-    return out
-
-
 def measured_spin_angle(initial_stl: Path, final_stl: Path, centre0: np.ndarray, centre1: np.ndarray,
                         axle: np.ndarray, commanded_rad: float) -> tuple[float, float]:
     """Rotation of the final mesh about the axle against the initial one (same vertex order),
@@ -462,7 +381,7 @@ def summarise(ts: pd.DataFrame, study: Study, plan: TestbedPlan, markers: dict[s
     if len(drive) < 2 * tb.n_blocks:
         raise EngineError(f"the testbed drive wrote {len(drive)} rows; at least {2 * tb.n_blocks} are needed "
                           f"(testbed.output_every_s too coarse for testbed.travel_m / carriage_speed_ms)")
-    steady = steady_state(drive, tb.n_blocks, tb.min_steady_blocks, tb.drift_t)
+    steady = steady_state(drive, tb.n_blocks, tb.min_steady_blocks, tb.drift_t, CHANNELS, DRIFT_CHANNELS)
     # measured slip: the mesh's travel and its own rotation over the drive
     drive_start = markers["drive_start"]
     done = markers.get("done") or {}

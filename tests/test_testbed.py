@@ -22,6 +22,7 @@ from regomech.config import study_from_dict
 from regomech.engine import Engine
 from regomech.errors import ConfigError
 from regomech.fill import run_fill
+from regomech.steady_state import steady_state
 
 BASE: dict[str, Any] = {
     "name": "testbedtest",
@@ -101,13 +102,13 @@ def test_steady_state_drift_test_on_synthetic_series() -> None:
     # a transient over the first 30 % then flat: the window excludes it
     trans = flat.copy()
     trans["drawbar_pull_N"] = np.where(t < 0.3, -2.0 + 10.0 * t, 1.0) + 0.05 * rng.standard_normal(t.size)
-    s = tb_step.steady_state(trans, 10, 4, 2.0)
+    s = steady_state(trans, 10, 4, 2.0, tb_step.CHANNELS, tb_step.DRIFT_CHANNELS)
     assert s["steady"] and s["window_s"][0] >= 0.29
     assert s["channels"]["drawbar_pull_N"]["mean"] == pytest.approx(1.0, abs=0.03)
     # a channel that drifts all the way: no steady state, and it is named
     drift = flat.copy()
     drift["sinkage_m"] = 0.01 + 0.02 * t + 1e-4 * rng.standard_normal(t.size)
-    s = tb_step.steady_state(drift, 10, 4, 2.0)
+    s = steady_state(drift, 10, 4, 2.0, tb_step.CHANNELS, tb_step.DRIFT_CHANNELS)
     assert not s["steady"] and "sinkage_m" in s["no_steady_state"]
 
 
