@@ -13,7 +13,6 @@ The pipeline is ``read_triaxial_csv`` (or a DEM-produced frame) ->
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Sequence
@@ -22,6 +21,8 @@ import numpy as np
 import pandas as pd
 
 from regomech.errors import ConfigError, FitError
+from regomech.measured_io import check_units, read_table
+from regomech.triaxial_data import OPTIONAL_COLUMNS, REQUIRED_COLUMNS, validate_triaxial_curves
 
 __all__ = [
     "REQUIRED_COLUMNS",
@@ -37,117 +38,34 @@ __all__ = [
     "plot_mohr_circles",
 ]
 
-REQUIRED_COLUMNS: tuple[str, ...] = ("sigma3_Pa", "axial_strain", "deviator_stress_Pa")
-OPTIONAL_COLUMNS: tuple[str, ...] = (
-    "volumetric_strain",
-    "sigma1_Pa",
-    "sigma3_meas_Pa",
-    "mean_stress_Pa",
-    "void_ratio",
-)
-
 CohesionMode = Literal["free", "zero"]
 StateKind = Literal["peak", "critical"]
 
 _trapezoid = getattr(np, "trapezoid", None) or getattr(np, "trapz")  # noqa: B009  (numpy < 2 lacks trapezoid)
 
-# Below this largest confining pressure a file in Pa is suspicious (kPa typed
-# into a Pa column); lunar low-stress tests can legitimately get there, so it
-# is only a warning.
-_KPA_HINT_THRESHOLD_PA = 1000.0
-
 
 # --------------------------------------------------------------------------- #
-# Reading and validation
+# Reading and validation: one rule set, in regomech.triaxial_data
 # --------------------------------------------------------------------------- #
 def read_triaxial_csv(path: str | Path, *, warn_units: bool = True) -> pd.DataFrame:
     """Read a triaxial-curves CSV and validate it, so bad lab files fail before any fit.
 
-    Lines starting with ``#`` are comments. Raises ``ConfigError`` naming the
-    file and the column for a missing required column, a non-numeric or
-    non-finite value in a required column, a negative confining pressure, or
-    an axial strain that decreases within one confining pressure. With
-    ``warn_units`` a ``UserWarning`` hints at kPa-instead-of-Pa when every
-    confining pressure is below 1 kPa.
+    Lines starting with ``#`` are comments. The rules are those of
+    :func:`regomech.triaxial_data.validate_triaxial_curves` (ConfigError naming the
+    file, the column, the data row and its line); a column in other units
+    (``sigma3_kPa``, ``axial_strain_pct``) is refused with the factor to SI. With
+    ``warn_units`` a ``UserWarning`` hints at kPa when the largest confining
+    pressure is below 1 kPa.
     """
-    p = Path(path)
-    try:
-        raw = pd.read_csv(p, comment="#", skipinitialspace=True)
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{p}: triaxial data file not found") from exc
-    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: cannot read triaxial CSV: {exc}") from exc
-    raw.columns = [str(c).strip() for c in raw.columns]
-    curves = validate_triaxial_curves(raw, source=str(p))
-    if warn_units:
-        s3max = float(curves["sigma3_Pa"].max())
-        if 0.0 < s3max < _KPA_HINT_THRESHOLD_PA:
-            warnings.warn(
-                f"{p}: column 'sigma3_Pa' peaks at {s3max:g} Pa (< 1 kPa); if these values "
-                "are in kPa, multiply stress columns by 1000 (ignore for genuine low-stress tests)",
-                UserWarning,
-                stacklevel=2,
-            )
+    raw, lines = read_table(path, "triaxial data")
+    check_units(path, list(raw.columns), set(REQUIRED_COLUMNS + OPTIONAL_COLUMNS))
+    curves = validate_triaxial_curves(raw, source=str(path), lines=lines, warn_units=warn_units)
+    for col in curves.columns:  # other columns: numbers where they are numbers
+        if col not in REQUIRED_COLUMNS + OPTIONAL_COLUMNS:
+            as_num = pd.to_numeric(curves[col], errors="coerce")
+            if as_num.notna().all():
+                curves[col] = as_num
     return curves
-
-
-def validate_triaxial_curves(curves: pd.DataFrame, source: str = "curves") -> pd.DataFrame:
-    """Check a curves frame against the data convention and return a clean float copy.
-
-    Shared by the CSV reader and by in-memory DEM results so both fail the same
-    way; ``source`` names the data in messages. NaN in optional columns is
-    allowed (treated as missing); the required columns must be finite.
-    """
-    if not isinstance(curves, pd.DataFrame):
-        raise ConfigError(f"{source}: expected a pandas DataFrame, got {type(curves).__name__}")
-    missing = [c for c in REQUIRED_COLUMNS if c not in curves.columns]
-    if missing:
-        raise ConfigError(
-            f"{source}: missing required column(s) {', '.join(repr(c) for c in missing)} "
-            f"(have {', '.join(repr(str(c)) for c in curves.columns)})"
-        )
-    if len(curves) == 0:
-        raise ConfigError(f"{source}: no data rows")
-    out = curves.copy()
-    out.index = pd.RangeIndex(len(out))
-    for col in REQUIRED_COLUMNS + OPTIONAL_COLUMNS:
-        if col not in out.columns:
-            continue
-        values = pd.to_numeric(out[col], errors="coerce")
-        bad_text = values.isna() & out[col].notna()
-        if bad_text.any():
-            row = int(np.flatnonzero(bad_text.to_numpy())[0])
-            raise ConfigError(
-                f"{source}: column {col!r} has a non-numeric value {out[col].iloc[row]!r} "
-                f"at data row {row + 1}"
-            )
-        out[col] = values.astype(float)
-        if col in REQUIRED_COLUMNS:
-            nonfinite = ~np.isfinite(out[col].to_numpy())
-            if nonfinite.any():
-                rows = np.flatnonzero(nonfinite)
-                raise ConfigError(
-                    f"{source}: column {col!r} has {rows.size} NaN/non-finite value(s), "
-                    f"first at data row {int(rows[0]) + 1}"
-                )
-    s3 = out["sigma3_Pa"].to_numpy()
-    if (s3 < 0).any():
-        row = int(np.flatnonzero(s3 < 0)[0])
-        raise ConfigError(
-            f"{source}: column 'sigma3_Pa' is negative ({s3[row]:g} Pa) at data row {row + 1}; "
-            "compression is positive"
-        )
-    for s3_value, group in out.groupby("sigma3_Pa", sort=True):
-        eps = group["axial_strain"].to_numpy()
-        drops = np.flatnonzero(np.diff(eps) < 0)
-        if drops.size:
-            row = int(group.index[drops[0] + 1])
-            raise ConfigError(
-                f"{source}: column 'axial_strain' decreases within sigma3_Pa={s3_value:g} "
-                f"({eps[drops[0]]:g} -> {eps[drops[0] + 1]:g}) at data row {row + 1}; "
-                "each test must be in loading order"
-            )
-    return out
 
 
 # --------------------------------------------------------------------------- #

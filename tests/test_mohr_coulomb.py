@@ -368,7 +368,8 @@ def test_read_decreasing_strain_named(tmp_path: Path) -> None:
     i = 3001 + 100  # inside the second test
     df.loc[i, "axial_strain"] = df.loc[i - 1, "axial_strain"] - 1e-3
     p = _write(tmp_path, df)
-    with pytest.raises(ConfigError, match="axial_strain.*decreases.*sigma3_Pa=50000") as info:
+    # one message format for measured files and lab CSVs (regomech.triaxial_data): "sigma3_Pa = 50000"
+    with pytest.raises(ConfigError, match="axial_strain.*decreases.*sigma3_Pa = 50000.*line 3103") as info:
         read_triaxial_csv(p)
     assert str(p) in str(info.value)
 
@@ -393,6 +394,36 @@ def test_read_kpa_hint(tmp_path: Path) -> None:
         warnings.simplefilter("error")
         read_triaxial_csv(p, warn_units=False)
         read_triaxial_csv(_write(tmp_path, synthetic_curves(), "pa.csv"))
+
+
+def test_one_rule_set_with_measured_data(tmp_path: Path) -> None:
+    """read_triaxial_csv and the loop's measured-data reader share regomech.triaxial_data's rules.
+
+    Before, a peak sigma3 below 1 kPa was only a warning here while measured.py refused one below
+    50 Pa: now below 50 Pa is an error for both (no cell is modelled there; kPa typed as Pa), and
+    50 Pa - 1 kPa stays a warning."""
+    df = synthetic_curves()
+    df["sigma3_Pa"] /= 1e4  # 2.5 .. 20 "Pa": kPa / 10
+    df["deviator_stress_Pa"] /= 1e4
+    with pytest.raises(ConfigError, match="sigma3_Pa.*below 50 Pa.*kPa"):
+        read_triaxial_csv(_write(tmp_path, df))
+    pct = synthetic_curves()
+    pct["axial_strain"] *= 100
+    with pytest.raises(ConfigError, match="axial_strain.*percent"):
+        read_triaxial_csv(_write(tmp_path, pct, "pct.csv"))
+    with pytest.raises(ConfigError, match="'sigma3_kPa'.*'sigma3_Pa'.*multiply by 1000"):
+        read_triaxial_csv(_write(tmp_path, synthetic_curves().rename(columns={"sigma3_Pa": "sigma3_kPa"}), "k.csv"))
+    short = synthetic_curves().iloc[list(range(10)) + [3001, 3002]]
+    with pytest.raises(ConfigError, match="sigma3_Pa = 50000 has 2 row"):
+        validate_triaxial_curves(short)
+    text = synthetic_curves()
+    text["volumetric_strain"] = text["volumetric_strain"].astype(object)
+    text.loc[5, "volumetric_strain"] = "x"
+    with pytest.raises(ConfigError, match="volumetric_strain.*'x'.*data row 6"):
+        validate_triaxial_curves(text)
+    missing_optional = synthetic_curves()
+    missing_optional.loc[5, "volumetric_strain"] = np.nan  # optional: missing is allowed in a frame
+    assert np.isnan(validate_triaxial_curves(missing_optional)["volumetric_strain"].iloc[5])
 
 
 def test_validate_in_memory_frame() -> None:
