@@ -116,7 +116,14 @@ from regomech.measured_io import (
     toml_dumps,
     where,
 )
-from regomech.measured_slip import DEFAULT_ANGLE_TOL_DEG, DEFAULT_SLIP_TOL, SlipChannels, load_slip_curve
+from regomech.measured_slip import (
+    DEFAULT_ANGLE_TOL_DEG,
+    DEFAULT_SLIP_TOL,
+    SlipChannels,
+    add_sigma,
+    average_replicates,
+    read_slip_rows,
+)
 from regomech.triaxial_data import MIN_SIGMA3_PA, OPTIONAL_COLUMNS, validate_triaxial_curves
 
 if sys.version_info >= (3, 11):
@@ -300,12 +307,13 @@ _where = where
 def read_measured_csv(path: str | Path, kind: str) -> tuple[pd.DataFrame, np.ndarray]:
     """Read and check a measured CSV of ``kind``; return the frame (float, SI) and each row's file line.
 
-    A slip curve comes back averaged into points (default replicate tolerances), with the line of
-    each point's first row; :func:`regomech.measured_slip.load_slip_curve` gives its record too.
+    A slip curve comes back averaged into points (default replicate tolerances, no ``_sigma``),
+    with the line of each point's first row; :func:`regomech.measured_slip.load_slip_curve`
+    gives its record and sigmas too.
     """
     p = Path(path)
     if kind == "slip_curve":
-        points, record = load_slip_curve(p)
+        points, record = average_replicates(*read_slip_rows(p))
         return points, np.array(record.first_lines, dtype=np.int64)
     if kind not in COLUMNS:
         raise ConfigError(f"{p}: unknown kind {kind!r} (wheel, triaxial or slip_curve)")
@@ -419,8 +427,8 @@ def load_measured(path: str | Path) -> Measured:
     specs = side.noise_specs()
     slip: SlipChannels | None = None
     if side.kind == "slip_curve":
-        frame, slip = load_slip_curve(data_path, slip_tol=side.compare.slip_tol,
-                                      angle_tol_deg=side.compare.slip_angle_tol_deg)
+        frame, slip = average_replicates(*read_slip_rows(data_path), slip_tol=side.compare.slip_tol,
+                                         angle_tol_deg=side.compare.slip_angle_tol_deg)
         lines = np.array(slip.first_lines, dtype=np.int64)
         present = list(slip.channels)
         measured_cols = list(slip.channels)
@@ -458,8 +466,6 @@ def load_measured(path: str | Path) -> Measured:
     else:
         _check_wheel(side, frame, lines, data_path, "testbed")
     if slip is not None:
-        from regomech.measured_slip import add_sigma
-
         frame = add_sigma(frame, slip, specs, str(data_path))
     noise, source = _noise(side, frame, channels, specs, slip)
     return Measured(

@@ -156,8 +156,8 @@ def check_units(path: str | Path, columns: list[str], wanted: set[str], known_on
                 factor = factors.get(unit)
                 if factor is None and known_only:
                     continue
-                if any(low.startswith(w.lower() + "_") for w in wanted):
-                    continue  # e.g. drawbar_pull_N_se: a suffix of a wanted column
+                if low.startswith(si.lower() + "_"):
+                    continue  # e.g. torque_Nm_se: a suffix on the SI column, not another unit
                 hint = f" (multiply by {factor:g})" if factor is not None else ""
                 raise ConfigError(
                     f"{path}: column {col!r} is {stem.replace('_', ' ')} in {unit!r}; regomech needs SI: "
@@ -181,7 +181,7 @@ class NoiseSpec:
 
     def describe(self) -> str:
         parts = ([f"{self.absolute:g}"] if self.absolute else []) + ([f"{100 * self.relative:g} %"] if self.relative else [])
-        return " + ".join(parts) + (" (in quadrature)" if len(parts) == 2 else "")
+        return " + ".join(parts)
 
 
 def _percent(text: str, where_: str) -> float:

@@ -22,7 +22,8 @@ Other columns (``case_id``, ``slip_measured``, coefficients, ``load_N``, ``stead
 ``steady`` column is false are listed in :attr:`SlipChannels.unsteady_rows`.
 
 Replicates: rows whose slip angles agree within ``angle_tol_deg`` and slips within ``slip_tol``
-(each group starts at its smallest value) are one point, keyed by the mean slip and slip angle.
+(each group starts at its smallest value) are one point, keyed by the mean slip and slip angle
+(rounded to 9 decimals).
 Per channel the point has the n-weighted mean, its standard error ``_se`` and the trial count
 ``_n``. With k >= 2 rows, se^2 = max(pooled variance / N, sum (n_j se_j)^2 / N^2), the pooled
 variance being (sum (n_j - 1) sd_j^2 + sum n_j (y_j - mean)^2) / (N - 1) when every row has an
@@ -71,6 +72,7 @@ SLIP_RANGE = (-1.0, 1.0)
 SLIP_ANGLE_RANGE_DEG = (0.0, 90.0)
 DEFAULT_SLIP_TOL = 0.005
 DEFAULT_ANGLE_TOL_DEG = 0.5
+KEY_DECIMALS = 9  # keys (group means) are rounded, so (0.199 + 0.2 + 0.201) / 3 is 0.2
 _FALSE = ("false", "0", "no", "n", "f")
 
 
@@ -123,14 +125,14 @@ def read_slip_rows(path: str | Path) -> tuple[pd.DataFrame, np.ndarray, SlipChan
         raise ConfigError(f"{p}: missing required column 'slip' for a slip-curve measurement "
                           f"(have {', '.join(repr(c) for c in raw.columns)})")
     present = tuple(c for c in CHANNELS if c in raw.columns)
-    if not any(c in present for c in FORCE_OR_SINKAGE):
-        raise ConfigError(f"{p}: a slip-curve measurement needs at least one force or sinkage column "
-                          f"({', '.join(FORCE_OR_SINKAGE)}); have {', '.join(repr(c) for c in raw.columns)}")
     for col in raw.columns:
         for suffix in ("_sd", "_se", "_n"):
             stem = col[: -len(suffix)]
             if col.endswith(suffix) and stem in CHANNELS and stem not in raw.columns:
                 raise ConfigError(f"{p}: column {col!r} has no channel column {stem!r}")
+    if not any(c in present for c in FORCE_OR_SINKAGE):
+        raise ConfigError(f"{p}: a slip-curve measurement needs at least one force or sinkage column "
+                          f"({', '.join(FORCE_OR_SINKAGE)}); have {', '.join(repr(c) for c in raw.columns)}")
     out = pd.DataFrame(index=pd.RangeIndex(len(raw)))
     slip = numeric_column(raw["slip"], "slip", str(p), lines)
     hint = ""
@@ -255,8 +257,8 @@ def average_replicates(rows: pd.DataFrame, lines: np.ndarray, info: SlipChannels
     var1: dict[str, list[tuple[float, float]]] = {c: [] for c in info.channels}  # (variance, k - 1)
     for label in range(next_label):
         idx = np.flatnonzero(point == label)
-        rec: dict[str, float] = {"slip": float(rows["slip"].iloc[idx].mean()),
-                                 "slip_angle_deg": float(rows["slip_angle_deg"].iloc[idx].mean()),
+        rec: dict[str, float] = {"slip": round(float(rows["slip"].iloc[idx].mean()), KEY_DECIMALS),
+                                 "slip_angle_deg": round(float(rows["slip_angle_deg"].iloc[idx].mean()), KEY_DECIMALS),
                                  "n_rows": float(idx.size)}
         for c in info.channels:
             y = rows[c].to_numpy()[idx]

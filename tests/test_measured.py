@@ -8,10 +8,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from regomech.errors import ConfigError
 from regomech.measured import load_measured, read_measured_csv, toml_dumps, write_sidecar
+from regomech.measured_slip import KEY, load_slip_curve
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -235,3 +237,199 @@ def test_read_csv_directly_names_the_file(tmp_path: Path) -> None:
     p.write_text("time_s,torque_Nm,sinkage_m\n")
     with pytest.raises(ConfigError, match="a.csv: no data rows"):
         read_measured_csv(p, "wheel")
+
+
+def test_relative_noise_on_a_wheel(tmp_path: Path) -> None:
+    side = WHEEL_SIDECAR.replace("[noise]\ntorque_Nm = 0.01", '[noise]\ntorque_Nm = "5%"\nsinkage_m = { absolute = 1e-4, relative = "2%" }')
+    m = load_measured(_wheel(tmp_path, sidecar=side))
+    t = m.frame["torque_Nm"].to_numpy()
+    np.testing.assert_allclose(m.noise_sigma("torque_Nm"), 0.05 * np.abs(t))
+    s = m.frame["sinkage_m"].to_numpy()
+    np.testing.assert_allclose(m.noise_sigma("sinkage_m"), np.sqrt(1e-4 ** 2 + (0.02 * s) ** 2))
+    assert m.noise["torque_Nm"] == pytest.approx(0.05 * np.median(np.abs(t)))
+    assert "5 %" in m.noise_source["torque_Nm"] and "relative" in m.noise_source["torque_Nm"]
+    absolute = load_measured(_wheel(tmp_path))
+    np.testing.assert_allclose(absolute.noise_sigma("torque_Nm"), 0.01)
+
+
+@pytest.mark.parametrize(
+    "value, fragments",
+    [('"150%"', ("noise.torque_Nm", "between 0 and 100 %")), ('"abc"', ("noise.torque_Nm", '"5%"')),
+     ("0.0", ("noise.torque_Nm", "positive")), ("[1, 2]", ("noise.torque_Nm", "positive number")),
+     ('{ absolute = 0.1, rel = "5%" }', ("noise.torque_Nm", "absolute and relative only")),
+     ('{ absolute = -0.1 }', ("noise.torque_Nm.absolute", "non-negative"))],
+)
+def test_bad_noise_declarations(tmp_path: Path, value: str, fragments: tuple[str, ...]) -> None:
+    _refused(_wheel(tmp_path, sidecar=WHEEL_SIDECAR.replace("torque_Nm = 0.01", f"torque_Nm = {value}")), *fragments)
+
+
+# ---------------------------------------------------------------- slip curves
+FIXTURES = Path(__file__).parent / "fixtures" / "measured"
+REFERENCE_SLIP_CURVE = REPO / "studies" / "reference_results" / "single_wheel_testbed_slip_curve.csv"
+SLIP_CSV = "slip,slip_angle_deg,drawbar_pull_N,drawbar_pull_N_se,torque_Nm\n-0.5,0,-9,0.4,0.1\n0.2,0,-1,0.3,0.6\n0.5,30,1,0.5,0.8\n"
+
+
+def test_slip_channels_are_the_testbeds() -> None:
+    """The reader's channels are those ``collect`` writes; every column it writes is known."""
+    from regomech import measured_slip, testbed
+
+    assert measured_slip.CHANNELS == testbed.CHANNELS
+    assert set(testbed.SLIP_CURVE_COLUMNS) <= measured_slip._wanted()
+
+
+def test_collect_table_on_record_is_read_as_is() -> None:
+    points, rec = load_slip_curve(REFERENCE_SLIP_CURVE)
+    assert rec.channels == ("drawbar_pull_N", "side_force_N", "normal_load_N", "torque_Nm", "sinkage_m")
+    assert rec.n_points == rec.n_rows == 7 and rec.replicated_points == 0
+    assert rec.slip_angles_deg == (0.0, 30.0) and rec.has_slip_angle
+    assert {"case_id", "slip_measured", "tractive_efficiency", "load_N"} <= set(rec.ignored_columns)
+    assert rec.unsteady_rows == (2, 4, 5, 6)  # the table's steady = False rows, said, not dropped
+    assert not points.duplicated(list(KEY)).any()
+    assert list(points["slip_angle_deg"]) == sorted(points["slip_angle_deg"])
+    raw = pd.read_csv(REFERENCE_SLIP_CURVE)
+    merged = points.merge(raw, on=list(KEY), suffixes=("", "_raw"))
+    assert len(merged) == 7
+    for c in rec.channels:
+        np.testing.assert_allclose(merged[c], merged[c + "_raw"])
+        np.testing.assert_allclose(merged[c + "_se"], merged[c + "_se_raw"])
+        np.testing.assert_allclose(merged[c + "_sigma"], merged[c + "_se_raw"])  # no noise declared
+        assert (merged[c + "_n"] == 1).all()
+    assert "table" in rec.uncertainty["torque_Nm"]
+
+
+def test_collect_writer_output_is_accepted(tmp_path: Path) -> None:
+    """What ``regomech collect`` writes for a 3-point testbed sweep (testbed.write_slip_curve on
+    a results table) loads, and as a slip_curve measurement too."""
+    from regomech.testbed import CHANNELS, SLIP_CURVE_CSV, write_slip_curve
+
+    slips = [-0.2, 0.2, 0.5]
+    results = pd.DataFrame({"case_id": [f"c-{i}" for i in range(3)], "state": "done",
+                            "testbed.slip_commanded": slips, "testbed.slip_angle_deg": 0.0,
+                            "testbed.slip_measured": slips, "testbed.load_N": 25.0, "testbed.slip_radius_m": 0.058,
+                            "testbed.steady": [True, True, False], "testbed.tractive_efficiency": [np.nan, 0.3, 0.5]})
+    for k, c in enumerate(CHANNELS):
+        results[f"testbed.{c}"] = [25.0 if c == "normal_load_N" else 0.01 * (k + 1) * (i + 1) for i in range(3)]
+        results[f"testbed.{c}_se"] = 0.001 * (k + 1)
+    assert write_slip_curve(results, tmp_path) == tmp_path / SLIP_CURVE_CSV
+    points, rec = load_slip_curve(tmp_path / SLIP_CURVE_CSV)
+    assert list(points["slip"]) == slips and rec.channels == CHANNELS and rec.unsteady_rows == (3,)
+    (tmp_path / "m.toml").write_text(f'kind = "slip_curve"\ndata = "{SLIP_CURVE_CSV}"\n[conditions.testbed]\n'
+                                     'normal_load_N = 25.0\n[free]\n"contact.friction" = [0.3, 0.8]\n')
+    m = load_measured(tmp_path / "m.toml")
+    assert m.kind == "slip_curve" and m.channels == CHANNELS and m.x_column == "slip" and m.groups == [0.0]
+
+
+def test_slip_trials_fixture_replicates_and_noise() -> None:
+    m = load_measured(FIXTURES / "slip_trials.toml")
+    assert m.slip is not None and m.kind == "slip_curve"
+    assert m.channels == ("drawbar_pull_N", "side_force_N", "torque_Nm", "sinkage_m")  # only those present
+    assert m.slip.n_rows == 9 and m.slip.n_points == 6 and m.slip.replicated_points == 2
+    f = m.frame.set_index(list(KEY))
+    # slip 0.2 (0.199, 0.2, 0.201 within slip_tol): mean, sd of the mean from the scatter
+    p = f.loc[(0.2, 0.0)]
+    assert p["n_rows"] == 3 and p["drawbar_pull_N"] == pytest.approx(-2.0)
+    assert p["drawbar_pull_N_se"] == pytest.approx(1.0 / np.sqrt(3))
+    assert p["side_force_N"] == pytest.approx(0.2) and p["side_force_N_n"] == 2  # one trial had no side force
+    # slip 0.5: two rows of n = 2 trials with sd 0.7: pooled within + between
+    q = f.loc[(0.5, 0.0)]
+    assert q["drawbar_pull_N_n"] == 4 and q["drawbar_pull_N"] == pytest.approx(2.0)
+    assert q["drawbar_pull_N_se"] == pytest.approx(np.sqrt((2 * 0.49 + 2 * 2 * 0.25) / 3 / 4))
+    # single rows without an sd take the pooled replicate scatter (torque: 0.02 N m)
+    assert f.loc[(-0.3, 0.0), "torque_Nm_se"] == pytest.approx(0.02)
+    assert np.isnan(f.loc[(-0.3, 0.0), "side_force_N"]) and f.loc[(-0.3, 0.0), "side_force_N_n"] == 0
+    # sigma = se (+) declared noise: absolute 0.2 N + 5 % for drawbar pull, 10 % side force
+    r = f.loc[(0.2, 30.0)]
+    assert r["drawbar_pull_N_sigma"] == pytest.approx(np.sqrt(0.9 ** 2 + 0.2 ** 2 + (0.05 * 4.5) ** 2))
+    assert r["side_force_N_sigma"] == pytest.approx(np.sqrt(f["side_force_N_se"].loc[(0.2, 30.0)] ** 2 + 0.98 ** 2))
+    np.testing.assert_allclose(m.noise_sigma("sinkage_m"), m.frame["sinkage_m_sigma"])
+    assert m.groups == [0.0, 30.0] and m.lines[0] == 5
+    assert m.summary()["slip_curve"]["replicated_points"] == 2
+
+
+def test_replicate_tolerance_from_the_sidecar(tmp_path: Path) -> None:
+    csv = "slip,drawbar_pull_N,drawbar_pull_N_se\n0.20,1.0,0.1\n0.21,2.0,0.1\n0.5,3.0,0.1\n"
+    (tmp_path / "s.csv").write_text(csv)
+    side = 'kind = "slip_curve"\ndata = "s.csv"\n[free]\n"contact.friction" = [0.3, 0.8]\n'
+    (tmp_path / "s.toml").write_text(side)
+    assert len(load_measured(tmp_path / "s.toml").frame) == 3  # default slip_tol 0.005
+    (tmp_path / "s.toml").write_text(side + "[compare]\nslip_tol = 0.02\n")
+    m = load_measured(tmp_path / "s.toml")
+    assert len(m.frame) == 2 and m.frame["slip"].iloc[0] == pytest.approx(0.205)
+    assert m.frame["slip_angle_deg"].eq(0.0).all() and not m.slip.has_slip_angle  # type: ignore[union-attr]
+
+
+def _slip_refused(tmp_path: Path, csv: str, *fragments: str, sidecar: str = "") -> None:
+    (tmp_path / "s.csv").write_text(csv)
+    (tmp_path / "s.toml").write_text('kind = "slip_curve"\ndata = "s.csv"\n' + sidecar + '[free]\n"contact.friction" = [0.3, 0.8]\n')
+    msg = _refused(tmp_path / "s.toml", *fragments)
+    assert "s.csv" in msg or "s.toml" in msg
+
+
+def _edit(csv: str, row: int, col: str, value: str) -> str:
+    lines = csv.splitlines()
+    head = lines[0].split(",")
+    cells = lines[row].split(",")
+    cells[head.index(col)] = value
+    lines[row] = ",".join(cells)
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize(
+    "make, fragments",
+    [
+        (lambda c: _edit(c, 2, "drawbar_pull_N", "NaN"), ("'drawbar_pull_N'", "NaN", "data row 2", "line 3")),
+        (lambda c: _edit(c, 2, "torque_Nm", "abc"), ("'torque_Nm'", "'abc'", "data row 2")),
+        (lambda c: _edit(c, 3, "slip", "1.5"), ("'slip'", "1.5", "data row 3", "[-1, 1]")),
+        (lambda c: c.replace("-0.5,", "-50,").replace("0.2,", "20,").replace("\n0.5,", "\n50,"), ("'slip'", "percent")),
+        (lambda c: _edit(c, 1, "slip", ""), ("'slip'", "empty", "data row 1")),
+        (lambda c: _edit(c, 3, "slip_angle_deg", "120"), ("'slip_angle_deg'", "120", "[0, 90]")),
+        (lambda c: _edit(c, 3, "slip_angle_deg", "-30"), ("'slip_angle_deg'", "[0, 90]", "magnitude")),
+        (lambda c: _edit(c, 1, "drawbar_pull_N_se", "-0.4"), ("'drawbar_pull_N_se'", "negative", "data row 1")),
+        (lambda c: c.replace("drawbar_pull_N,drawbar_pull_N_se,", "x,drawbar_pull_N_se,"),
+         ("'drawbar_pull_N_se'", "no channel column 'drawbar_pull_N'")),
+        (lambda c: c.replace("drawbar_pull_N,drawbar_pull_N_se,", "x,y,"), ("at least one force or sinkage", "torque_Nm")),
+        (lambda c: c.replace("slip,slip_angle", "slp,slip_angle"), ("missing required column 'slip'",)),
+        (lambda c: c.replace("drawbar_pull_N,", "drawbar_pull_kN,"), ("'drawbar_pull_kN'", "'drawbar_pull_N'", "multiply by 1000")),
+        (lambda c: c.replace("slip_angle_deg", "slip_angle_rad"), ("'slip_angle_rad'", "'slip_angle_deg'", "57.29")),
+        (lambda c: c.replace("torque_Nm\n", "torque_Nmm\n"), ("'torque_Nmm'", "multiply by 0.001")),
+        (lambda c: c.replace("torque_Nm\n", "sinkage_m\n").replace(",0.6\n", ",60\n"), ("'sinkage_m'", "mm")),
+        (lambda c: c.replace("torque_Nm\n", "normal_load_N\n").replace(",0.6\n", ",-25\n"), ("'normal_load_N'", "positive")),
+        (lambda c: c.replace("torque_Nm\n", "torque_Nm,n\n").replace("\n-0.5,0,-9,0.4,0.1\n", "\n-0.5,0,-9,0.4,0.1,2.5\n")
+         .replace(",0.6\n", ",0.6,1\n").replace(",0.8\n", ",0.8,1\n"), ("'n'", "2.5", "whole number")),
+        (lambda c: c.replace("drawbar_pull_N_se,", "drawbar_pull_N_se,drawbar_pull_N_sd,").replace(",0.4,", ",0.4,0.4,")
+         .replace(",0.3,", ",0.3,0.3,").replace(",0.5,0.8", ",0.5,0.5,0.8"), ("give one of them",)),
+        (lambda c: _edit(_edit(c, 2, "drawbar_pull_N", ""), 2, "torque_Nm", ""), ("data row 2", "no channel value")),
+        (lambda c: c, ("'torque_Nm'", "no uncertainty", "slip = -0.5", "line 2", "[noise] torque_Nm")),
+    ],
+)
+def test_bad_slip_curves_refused(tmp_path: Path, make, fragments: tuple[str, ...]) -> None:  # type: ignore[no-untyped-def]
+    csv = SLIP_CSV.replace("torque_Nm\n", "torque_Nm\n")
+    noise = "" if "no uncertainty" in fragments else "[noise]\ntorque_Nm = 0.01\n"
+    _slip_refused(tmp_path, make(csv), *fragments, sidecar=noise)
+
+
+@pytest.mark.parametrize(
+    "sidecar, fragments",
+    [
+        ("[conditions.testbed]\nslip = 0.3\n[noise]\ntorque_Nm = 0.01\n", ("may not set testbed.slip", "rows give them")),
+        ("[noise]\ntorque_Nm = 0.01\nsinkage_m = 0.001\n", ("noise.sinkage_m", "no column")),
+        ('[noise]\ntorque_Nm = "5%"\n[compare]\nchannels = ["side_force_N"]\n', ("compare.channels", "side_force_N")),
+        ("[noise]\ntorque_Nm = 0.01\n[compare]\nslip_tol = 0.5\n", ("compare.slip_tol",)),
+        ("[noise]\ntorque_Nm = 0.01\n[conditions.testbed.geometry]\ndiameter_m = 0.116\n", ()),  # accepted
+    ],
+)
+def test_bad_slip_sidecars_refused(tmp_path: Path, sidecar: str, fragments: tuple[str, ...]) -> None:
+    if not fragments:
+        (tmp_path / "s.csv").write_text(SLIP_CSV)
+        (tmp_path / "s.toml").write_text('kind = "slip_curve"\ndata = "s.csv"\n' + sidecar)
+        assert load_measured(tmp_path / "s.toml").noise_spec["torque_Nm"].absolute == 0.01
+        return
+    _slip_refused(tmp_path, SLIP_CSV, *fragments, sidecar=sidecar)
+
+
+def test_read_measured_csv_slip_curve(tmp_path: Path) -> None:
+    (tmp_path / "s.csv").write_text("# a comment\n" + SLIP_CSV)
+    frame, lines = read_measured_csv(tmp_path / "s.csv", "slip_curve")
+    assert list(frame["slip"]) == [-0.5, 0.2, 0.5] and list(lines) == [3, 4, 5]
+    with pytest.raises(ConfigError, match="unknown kind 'rover'"):
+        read_measured_csv(tmp_path / "s.csv", "rover")
