@@ -224,9 +224,42 @@ STUDY_ROWS: list[Row] = [
 ]
 
 
+# measured data given to `regomech loop` (regomech.measured, measured_slip): refused on loading, before
+# the loop plans a DEM run; the sidecar (the row's file) names a CSV in tests/fixtures/measured/
+_MEASURED = Path(__file__).parent / "fixtures" / "measured"
+_LOOP = ("loop",)
+_LOOP_ARGS = ("--study", str(STUDIES / "sweep_tiny.toml"), "--dry-run")
+
+
+def _slip_sidecar(csv: str, extra: str = "") -> str:
+    return f'kind = "slip_curve"\ndata = "{_MEASURED / csv}"\n{extra}[free]\n"contact.friction" = [0.3, 0.8]\n'
+
+
+MEASURED_ROWS: list[Row] = [
+    Row("slip-nan", _slip_sidecar("bad_slip_nan.csv"), "column 'drawbar_pull_N' is NaN at data row 2 (line 3)",
+        commands=_LOOP, args=_LOOP_ARGS, full=True),
+    Row("slip-percent", _slip_sidecar("bad_slip_range.csv"),
+        "column 'slip' is 20 at data row 2 (line 3), outside the allowed range [-1, 1]", commands=_LOOP,
+        args=_LOOP_ARGS, full=True),
+    Row("slip-angle-range", _slip_sidecar("bad_slip_angle.csv"), "column 'slip_angle_deg' is 95 at data row 2 (line 3), "
+        "outside the allowed range [0, 90]", commands=_LOOP, args=_LOOP_ARGS, full=True),
+    Row("slip-torque-only", _slip_sidecar("bad_slip_no_force.csv"), "needs at least one force or sinkage column",
+        commands=_LOOP, args=_LOOP_ARGS, full=True),
+    Row("slip-sd-negative", _slip_sidecar("bad_slip_negative_sd.csv"),
+        "column 'drawbar_pull_N_sd' is negative (-0.3) at data row 2 (line 3)", commands=_LOOP, args=_LOOP_ARGS, full=True),
+    Row("slip-no-uncertainty", _slip_sidecar("bad_slip_no_sigma.csv"), "channel 'drawbar_pull_N' has no uncertainty",
+        commands=_LOOP, args=_LOOP_ARGS, full=True),
+    Row("slip-noise-pct", _slip_sidecar("bad_slip_no_sigma.csv", '[noise]\ndrawbar_pull_N = "500%"\n'),
+        "noise.drawbar_pull_N = '500%': a relative noise is between 0 and 100 %", commands=_LOOP, args=_LOOP_ARGS,
+        full=True),
+    Row("slip-condition", _slip_sidecar("bad_slip_no_sigma.csv", "[conditions.testbed]\nslip = 0.3\n"),
+        "[conditions] may not set testbed.slip", commands=_LOOP, args=_LOOP_ARGS, full=True),
+]
+
+
 def _cases() -> list[tuple[Row, str]]:
     out = []
-    for row in STUDY_ROWS:
+    for row in STUDY_ROWS + MEASURED_ROWS:
         for command in row.commands:
             marks = [pytest.mark.xfail(reason=row.xfail, strict=False)] if row.xfail else []
             out.append(pytest.param(row, command, id=f"{row.id}-{command}", marks=marks))
