@@ -68,6 +68,9 @@ The sidecar (``NAME.toml``)
     normalisation = "range"             # NRMSE / (1st-99th percentile span) or "noise"
     channels = ["torque_Nm", "sinkage_m"]
 
+    [states]                            # optional: scalar states as data, with a 1-sigma sd
+    static_sinkage_m = { value = 0.004, sd = 0.0003 }   # (see regomech.measured_states)
+
     [effects]                           # optional: candidates left out, bounds changed
     exclude = ["dense_layer_at_depth"]
     bounds = { "cohesion:energy_density_Jm3" = [0.0, 1e5] }
@@ -124,6 +127,7 @@ from regomech.measured_slip import (
     average_replicates,
     read_slip_rows,
 )
+from regomech.measured_states import ScalarState, parse_states
 from regomech.triaxial_data import MIN_SIGMA3_PA, OPTIONAL_COLUMNS, validate_triaxial_curves
 
 if sys.version_info >= (3, 11):
@@ -143,6 +147,7 @@ __all__ = [
     "toml_dumps",
     "NoiseSpec",
     "SlipChannels",
+    "ScalarState",
     "MIN_SIGMA3_PA",
 ]
 
@@ -199,6 +204,7 @@ class Sidecar(_M):
     free: dict[str, tuple[float, float]] = {}
     compare: CompareOptions = CompareOptions()
     effects: EffectOptions = EffectOptions()
+    states: dict[str, Any] = {}  # scalar states as data (regomech.measured_states)
 
     @field_validator("noise")
     @classmethod
@@ -218,10 +224,6 @@ class Sidecar(_M):
     def noise_specs(self) -> dict[str, NoiseSpec]:
         """``[noise]`` parsed: channel -> absolute and relative sigma."""
         return {k: parse_noise(k, s) for k, s in self.noise.items()}
-
-
-_flatten = flatten  # the names used before measured_io held them
-_deep_merge = deep_merge
 
 
 # ---------------------------------------------------------------- the measurement
@@ -253,6 +255,7 @@ class Measured:
     effects: EffectOptions = field(default_factory=EffectOptions)
     noise_spec: dict[str, NoiseSpec] = field(default_factory=dict)  # as declared
     slip: SlipChannels | None = None  # slip curve: what the file holds
+    states: tuple[ScalarState, ...] = ()  # scalar states as data ([states])
 
     @property
     def x_column(self) -> str:
@@ -293,15 +296,15 @@ class Measured:
             "free": {k: list(v) for k, v in self.free.items()},
             "groups": self.groups,
         }
+        if self.states:
+            out["states"] = [{"name": st.name, "value": st.value, "sigma": st.sigma, "sigma3_Pa": st.sigma3_Pa}
+                             for st in self.states]
         if self.slip is not None:
             out["slip_curve"] = {"points": self.slip.n_points, "rows": self.slip.n_rows,
                                  "replicated_points": self.slip.replicated_points,
                                  "uncertainty": self.slip.uncertainty, "unsteady_rows": list(self.slip.unsteady_rows),
                                  "ignored_columns": list(self.slip.ignored_columns)}
         return out
-
-
-_where = where
 
 
 def read_measured_csv(path: str | Path, kind: str) -> tuple[pd.DataFrame, np.ndarray]:
@@ -405,7 +408,7 @@ def _read_sidecar(sp: Path) -> Sidecar:
             msg = e["msg"].removeprefix("Value error, ")
             if e["type"] == "extra_forbidden":
                 msg = ("unknown key (allowed: kind, data, name, description, spin_start_s, sinkage_zero, "
-                       "conditions, noise, free, compare, effects)")
+                       "conditions, noise, free, compare, effects, states)")
             if loc.startswith("noise.") and e["type"] != "value_error":
                 # one line per key, not one per member of the union
                 loc = ".".join(str(x) for x in e["loc"][:2])
@@ -468,12 +471,14 @@ def load_measured(path: str | Path) -> Measured:
     if slip is not None:
         frame = add_sigma(frame, slip, specs, str(data_path))
     noise, source = _noise(side, frame, channels, specs, slip)
+    groups = sorted(float(v) for v in frame["sigma3_Pa"].unique()) if side.kind == "triaxial" else []
+    states = parse_states(str(sp), side.states, side.kind, groups)
     return Measured(
         kind=side.kind, name=side.name or sp.stem, description=side.description, sidecar_path=sp.resolve(),
         data_path=data_path, frame=frame, lines=lines, conditions=side.conditions, noise=noise,
         noise_source=source, free=dict(side.free), channels=channels, spin_start_s=side.spin_start_s,
         sinkage_zero=side.sinkage_zero, compare=side.compare, effects=side.effects,
-        noise_spec={c: specs[c] for c in channels if c in specs}, slip=slip,
+        noise_spec={c: specs[c] for c in channels if c in specs}, slip=slip, states=states,
     )
 
 

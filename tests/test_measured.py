@@ -433,3 +433,40 @@ def test_read_measured_csv_slip_curve(tmp_path: Path) -> None:
     assert list(frame["slip"]) == [-0.5, 0.2, 0.5] and list(lines) == [3, 4, 5]
     with pytest.raises(ConfigError, match="unknown kind 'rover'"):
         read_measured_csv(tmp_path / "s.csv", "rover")
+
+
+# ---------------------------------------------------------------- scalar states as data
+def test_scalar_states_as_data(tmp_path: Path) -> None:
+    side = (TRIAX_SIDECAR + '[states.consolidated_void_ratio]\n"2000" = { value = 0.71, sd = 0.01 }\n'
+            '"6000.0" = { value = 0.69, sd = "2%" }\n')
+    m = load_measured(_triax(tmp_path, sidecar=side))
+    assert [(s.name, s.sigma3_Pa, s.value) for s in m.states] == [("consolidated_void_ratio", 2000.0, 0.71),
+                                                                  ("consolidated_void_ratio", 6000.0, 0.69)]
+    assert m.states[0].sigma == pytest.approx(0.01) and m.states[1].sigma == pytest.approx(0.02 * 0.69)
+    assert m.summary()["states"][1]["sigma3_Pa"] == 6000.0
+    w = load_measured(_wheel(tmp_path, sidecar=WHEEL_SIDECAR + "[states]\nstatic_sinkage_m = { value = 0.004, sd = 3e-4 }\n"))
+    assert w.states[0].model_field == "sinkage_at_spin_start_m" and w.states[0].sigma == pytest.approx(3e-4)
+    slip = FIXTURES / "slip_trials.toml"
+    (tmp_path / "slip_trials.csv").write_text((FIXTURES / "slip_trials.csv").read_text())
+    (tmp_path / "st.toml").write_text(slip.read_text() + "\n[states]\nstatic_sinkage_m = { value = 0.02, sd = \"5%\" }\n")
+    assert load_measured(tmp_path / "st.toml").states[0].sigma == pytest.approx(0.001)
+
+
+@pytest.mark.parametrize(
+    "states, fragments",
+    [
+        ("[states]\nstatic_sinkage_m = { value = 4.0, sd = 0.1 }\n", ("states.static_sinkage_m.value", "mm")),
+        ("[states]\nstatic_sinkage_m = { value = 0.004 }\n", ("states.static_sinkage_m", "value = ..., sd = ...")),
+        ("[states]\nstatic_sinkage_m = { value = 0.004, sd = -1.0 }\n", ("static_sinkage_m.sd", "positive")),
+        ("[states]\nconsolidated_void_ratio = { value = 0.7, sd = 0.01 }\n", ("states.consolidated_void_ratio",
+                                                                               "not a state of a wheel measurement")),
+        ("[states]\nporosity = 0.4\n", ("states.porosity", "allowed: static_sinkage_m")),
+    ],
+)
+def test_bad_scalar_states(tmp_path: Path, states: str, fragments: tuple[str, ...]) -> None:
+    _refused(_wheel(tmp_path, sidecar=WHEEL_SIDECAR + states), *fragments)
+
+
+def test_void_ratio_at_an_unknown_pressure(tmp_path: Path) -> None:
+    side = TRIAX_SIDECAR + '[states.consolidated_void_ratio]\n"3000" = { value = 0.71, sd = 0.01 }\n'
+    _refused(_triax(tmp_path, sidecar=side), "states.consolidated_void_ratio.3000", "none of the data's confining pressures")
