@@ -513,6 +513,9 @@ class TimeScalingConfig(_Model):
 
 # ---------------------------------------------------------------- single-wheel testbed
 DEFAULT_TESTBED_LOAD_N = 25.0
+#: Largest |drive_torque_Nm| / (W r_tip) accepted: a loose soil resists a torque coefficient of
+#: well under 1 (0.69 at slip 0.75 in the reference study); beyond this the wheel spins out.
+MAX_TORQUE_COEFFICIENT = 1.5
 
 
 def _testbed_wheel() -> WheelGeometry:
@@ -531,6 +534,8 @@ class TestbedConfig(_Model):
     Slip i = 1 - v_x / (omega r), with v_x = v cos(beta) the carriage speed along the wheel's
     heading and r the radius named by ``slip_radius``; i < 0 is a braked wheel. The vertical
     degree of freedom follows Newton's law (soil force + load), so sinkage is an outcome.
+    ``drive`` = "towed" or "torque" frees the spin instead: I domega/dt = T_drive + T_soil about
+    the axle (T_drive = 0 towed, ``drive_torque_Nm`` with "torque"), and the slip is measured.
     Protocol: settle under the load with carriage and spin off until the slide carries the
     load within ``load_tolerance`` at rest, then spin and drive. Validation refuses a travel
     that does not fit before the far wall (check_testbed_fits, called by Study validation).
@@ -557,6 +562,19 @@ class TestbedConfig(_Model):
         "grouser_tip", description="radius r in the slip definition: the grouser tips (default: at i = 0 the "
         "lowest grouser tip does not slide over the ground; on the rim radius i = 0 already sweeps the tips "
         "backward by h/r) or the rim; the slip on both radii is recorded"
+    )
+    drive: Literal["slip", "towed", "torque"] = Field(
+        "slip", description="how the spin is set: 'slip' prescribes the spin rate from testbed.slip; 'towed' "
+        "leaves the wheel free about its axle (no motor torque); 'torque' applies testbed.drive_torque_Nm. In "
+        "'towed' and 'torque' the spin follows I domega/dt = T_drive + T_soil and the slip is measured"
+    )
+    drive_torque_Nm: Num | None = Field(
+        None, ge=-1e4, le=1e4, description="motor torque about the axle for drive = 'torque' (positive drives the "
+        "wheel forward); |T| at most 1.5 W r_tip (checked with the study)"
+    )
+    wheel_inertia_kgm2: Num | None = Field(
+        None, gt=0.0, le=1e4, description="moment of inertia about the axle when the spin is free (default: a "
+        "uniform disc of the slide's mass and the rim radius, m r^2 / 2)"
     )
     carriage_speed_ms: Num = Field(0.05, gt=0.0, le=5.0, description="carriage speed along +x")
     travel_m: Num = Field(0.2, gt=0.0, le=50.0, description="carriage travel while driving")
@@ -592,6 +610,13 @@ class TestbedConfig(_Model):
             raise ValueError("testbed.min_steady_blocks must not exceed testbed.n_blocks")
         if self.settle_min_s > self.settle_max_s:
             raise ValueError("testbed.settle_min_s must not exceed testbed.settle_max_s")
+        if self.drive == "torque" and self.drive_torque_Nm is None:
+            raise ValueError("testbed.drive = 'torque' needs testbed.drive_torque_Nm (the motor torque about the axle, N m)")
+        if self.drive != "torque" and self.drive_torque_Nm is not None:
+            raise ValueError(
+                f"testbed.drive_torque_Nm = {self.drive_torque_Nm:g} N m is used only with testbed.drive = 'torque' "
+                f"(drive = '{self.drive}'{': a towed wheel has no motor torque' if self.drive == 'towed' else ''})"
+            )
         return self
 
     def load_N(self, g: float) -> float:
@@ -611,6 +636,17 @@ class TestbedConfig(_Model):
         ey = outer_radius_m * abs(math.sin(b)) + 0.5 * width_m * abs(math.cos(b))
         return ex, ey
 
+    def inertia_kgm2(self, g: float, rim_radius_m: float) -> float:
+        """Moment of inertia about the axle of the free spin (``wheel_inertia_kgm2`` or m r_rim^2 / 2)."""
+        if self.wheel_inertia_kgm2 is not None:
+            return self.wheel_inertia_kgm2
+        return 0.5 * self.mass_kg(g) * rim_radius_m**2
+
+    @property
+    def spin_free(self) -> bool:
+        """True when the spin follows Newton's law (towed or prescribed torque), not the slip."""
+        return self.drive != "slip"
+
     @property
     def drive_s(self) -> float:
         """Driving time: the travel at the carriage speed."""
@@ -622,6 +658,17 @@ def check_testbed_fits(study: "Study") -> None:
     yawed wheel does not fit across it; the message names the fields. A user STL is checked
     later, when its size is known (regomech.testbed.plan_testbed)."""
     tb = study.testbed
+    if tb.drive == "torque" and tb.stl_file is None:
+        assert tb.drive_torque_Nm is not None
+        load = tb.load_N(study.gravity_ms2)
+        limit = MAX_TORQUE_COEFFICIENT * load * tb.geometry.outer_radius_m
+        if abs(tb.drive_torque_Nm) > limit:
+            raise ValueError(
+                f"testbed.drive_torque_Nm = {tb.drive_torque_Nm:g} N m is out of range for this wheel: allowed "
+                f"{-limit:.4g} to {limit:.4g} N m, |T| <= {MAX_TORQUE_COEFFICIENT:g} W r_tip (load W = {load:.4g} N, "
+                f"grouser-tip radius {tb.geometry.outer_radius_m:.4g} m); a soil carrying W resists far less, so the "
+                f"wheel would spin up without bound (N mm given as N m?)"
+            )
     if tb.stl_file is not None:
         return
     rmax = max(g.max_radius_m() for g in study.layer_grains())

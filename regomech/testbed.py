@@ -69,6 +69,11 @@ MOVIE_COLUMNS = ("id", "type", "x", "y", "z", "vx", "vy", "vz", "radius")
 CHANNELS = ("drawbar_pull_N", "side_force_N", "normal_load_N", "torque_Nm", "sinkage_m")
 #: Channels whose drift decides whether a window is steady.
 DRIFT_CHANNELS = ("drawbar_pull_N", "torque_Nm", "sinkage_m")
+#: With a free spin (towed, torque) the spin rate is a channel too, and must not drift.
+SPIN_CHANNEL = "spin_rate_rads"
+#: Lever L of the free spin's proxy atom: its x-velocity is L omega, so it moves by L x (wheel
+#: angle): 0.1 mm per radian keeps it inside any bed over hundreds of turns.
+SPIN_LEVER_M = 1e-4
 
 
 @dataclass(frozen=True)
@@ -85,7 +90,10 @@ class TestbedPlan:
     width_m: float
     slip_radius_m: float
     slip_angle_rad: float
-    spin_omega_rads: float
+    spin_omega_rads: float  # commanded (drive = "slip"), or the free spin's start (free rolling)
+    spin_free: bool
+    drive_torque_Nm: float  # 0 unless drive = "torque"
+    inertia_kgm2: float | None  # the free spin's moment of inertia about the axle
     load_N: float
     mass_kg: float
     settle_chunk_steps: int
@@ -190,7 +198,10 @@ def plan_testbed(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path =
             f"needs a domain at least {need_top:.4g} m high; it is {box.ztop:.4g} m"
         )
     r_slip = rim if tb.slip_radius == "rim" else outer
-    omega = spin_rate_for_slip(tb.slip, tb.carriage_speed_ms, beta, r_slip)
+    # a free spin (towed, torque) starts at the free-rolling rate
+    omega = spin_rate_for_slip(0.0 if tb.spin_free else tb.slip, tb.carriage_speed_ms, beta, r_slip)
+    inertia = tb.inertia_kgm2(g, rim) if tb.spin_free else None
+    torque = float(tb.drive_torque_Nm or 0.0)
     dt = float(ctx["dt_s"])  # the step the deck runs at (decks.common_context)
     print_every = max(1, int(round(tb.output_every_s / dt)))
     chunk = max(1, int(round(tb.settle_chunk_s / dt / print_every))) * print_every
@@ -215,6 +226,11 @@ def plan_testbed(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path =
             "proxy_xyz": [x0, box.ylo + 2 * proxy_d, box.ztop - 2 * proxy_d],
             "proxy_diameter_m": proxy_d,
             "proxy_density_kgm3": mass / (math.pi / 6.0 * proxy_d**3),
+            "spin_free": tb.spin_free,
+            "spin_lever_m": SPIN_LEVER_M,
+            "drive_torque_Nm": torque,
+            "spin_proxy_xyz": [0.5 * (box.xlo + box.xhi), box.ylo + 2 * proxy_d, box.ztop - 2 * proxy_d],
+            "spin_proxy_density_kgm3": (inertia or 0.0) / SPIN_LEVER_M**2 / (math.pi / 6.0 * proxy_d**3),
             "settle_damping_Nsm": damping,
             "drive_damping_Nsm": tb.drive_damping_Nsm,
             "load_tolerance": tb.load_tolerance,
@@ -238,7 +254,8 @@ def plan_testbed(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path =
     deck = render_template("testbed.in.j2", ctx, deck_name="testbed.in")
     return TestbedPlan(
         deck=deck, wheel_stl=stl, centre0=(x0, 0.0, zc0), rim_radius_m=rim, outer_radius_m=outer, width_m=width,
-        slip_radius_m=r_slip, slip_angle_rad=beta, spin_omega_rads=omega, load_N=load, mass_kg=mass,
+        slip_radius_m=r_slip, slip_angle_rad=beta, spin_omega_rads=omega, spin_free=tb.spin_free,
+        drive_torque_Nm=torque, inertia_kgm2=inertia, load_N=load, mass_kg=mass,
         settle_chunk_steps=chunk, drive_steps=drive_steps, print_every=print_every, dt_s=dt,
     )
 
@@ -381,14 +398,16 @@ def summarise(ts: pd.DataFrame, study: Study, plan: TestbedPlan, markers: dict[s
     if len(drive) < 2 * tb.n_blocks:
         raise EngineError(f"the testbed drive wrote {len(drive)} rows; at least {2 * tb.n_blocks} are needed "
                           f"(testbed.output_every_s too coarse for testbed.travel_m / carriage_speed_ms)")
-    steady = steady_state(drive, tb.n_blocks, tb.min_steady_blocks, tb.drift_t, CHANNELS, DRIFT_CHANNELS)
+    extra = (SPIN_CHANNEL,) if plan.spin_free else ()
+    steady = steady_state(drive, tb.n_blocks, tb.min_steady_blocks, tb.drift_t, CHANNELS + extra, DRIFT_CHANNELS + extra)
     # measured slip: the mesh's travel and its own rotation over the drive
     drive_start = markers["drive_start"]
     done = markers.get("done") or {}
     t_drive = plan.drive_steps * plan.dt_s
     h, a = heading_axle(plan.slip_angle_rad)
     v_meas = (float(done.get("cx", drive["centre_x_m"].iloc[-1])) - float(drive_start["cx"])) / t_drive
-    commanded_angle = plan.spin_omega_rads * t_drive
+    # the angle to unwrap the mesh's rotation near: commanded, or the free spin's integrated rate
+    commanded_angle = float(drive["wheel_angle_rad"].iloc[-1]) if plan.spin_free else plan.spin_omega_rads * t_drive
     finals = sorted(run_dir.glob(FINAL_STL))
     angle, resid = float("nan"), float("nan")
     if finals:
@@ -402,13 +421,16 @@ def summarise(ts: pd.DataFrame, study: Study, plan: TestbedPlan, markers: dict[s
     v_head = v_meas * math.cos(plan.slip_angle_rad)
     power_in = T * omega_meas
     eff = dp * v_head / power_in if np.isfinite(power_in) and power_in > 0 and dp > 0 else None
+    spin = free_spin_figures(ch, v_meas, plan) if plan.spin_free else {}
     settle = markers.get("settled") or markers.get("settle_failed") or {}
     settled_ok = markers.get("settled") is not None
     g = study.gravity_ms2
     grains = study.layer_grains()
     summary: dict[str, Any] = {
         **steady,
-        "slip_commanded": tb.slip,
+        "drive": tb.drive,
+        "slip_commanded": None if plan.spin_free else tb.slip,
+        **spin,
         "slip_angle_deg": tb.slip_angle_deg,
         "slip_radius": tb.slip_radius,
         "slip_radius_m": plan.slip_radius_m,
@@ -419,7 +441,7 @@ def summarise(ts: pd.DataFrame, study: Study, plan: TestbedPlan, markers: dict[s
         "slip_measured_rim": slip_from(v_meas, omega_meas, plan.slip_angle_rad, plan.rim_radius_m),
         "slip_measured_grouser_tip": slip_from(v_meas, omega_meas, plan.slip_angle_rad, plan.outer_radius_m),
         "carriage_speed_measured_ms": v_meas,
-        "spin_rate_commanded_rads": plan.spin_omega_rads,
+        "spin_rate_commanded_rads": None if plan.spin_free else plan.spin_omega_rads,
         "spin_rate_measured_rads": omega_meas,
         "spin_fit_residual_m": resid,
         "load_N": W,
@@ -443,7 +465,7 @@ def summarise(ts: pd.DataFrame, study: Study, plan: TestbedPlan, markers: dict[s
         "drive_start_time_s": float(drive_start.get("step", 0.0)) * plan.dt_s,
         "travel_m": float(drive["travel_m"].iloc[-1]),
         "inertial_number": inertial_number(
-            plan.spin_omega_rads, plan.outer_radius_m, plan.width_m, plan.mass_kg, g,
+            spin.get("spin_rate_rads", plan.spin_omega_rads), plan.outer_radius_m, plan.width_m, plan.mass_kg, g,
             max(ch["sinkage_m"]["mean"], 0.0), 2 * grains[-1].mean_radius_m(), grains[-1].density_kgm3,
         ),
         "dt_s": plan.dt_s,
@@ -456,6 +478,27 @@ def summarise(ts: pd.DataFrame, study: Study, plan: TestbedPlan, markers: dict[s
     if wall_s is not None:
         summary["wall_s"] = wall_s
     return summary
+
+
+def free_spin_figures(ch: dict[str, Any], v_meas: float, plan: TestbedPlan) -> dict[str, Any]:
+    """Figures of a free spin (towed, torque) for steady.json: the steady spin rate and the slip
+    it gives, i = 1 - v cos(beta) / (omega r), with se (1 - i) se_omega / omega by propagation."""
+    w, w_se = ch[SPIN_CHANNEL]["mean"], ch[SPIN_CHANNEL]["se"]
+    slip = slip_from(v_meas, w, plan.slip_angle_rad, plan.slip_radius_m)
+    return {
+        "drive_torque_Nm": plan.drive_torque_Nm,
+        "wheel_inertia_kgm2": plan.inertia_kgm2,
+        "spin_rate_start_rads": plan.spin_omega_rads,
+        "spin_rate_rads": w,
+        "spin_rate_rads_se": w_se,
+        "slip_steady": slip,
+        "slip_steady_se": abs((1.0 - slip) * w_se / w) if w else float("nan"),
+        "slip_steady_rim": slip_from(v_meas, w, plan.slip_angle_rad, plan.rim_radius_m),
+        "slip_steady_grouser_tip": slip_from(v_meas, w, plan.slip_angle_rad, plan.outer_radius_m),
+        "torque_balance_Nm": ch["torque_Nm"]["mean"] - plan.drive_torque_Nm,
+        "torque_balance_note": "steady mean of torque_Nm (minus the soil torque about the axle) less the drive "
+                               "torque: zero within its se when the spin is in equilibrium",
+    }
 
 
 def plot_testbed(ts: pd.DataFrame, steady: dict[str, Any], path: Path) -> Path:
@@ -488,7 +531,9 @@ def plot_testbed(ts: pd.DataFrame, steady: dict[str, Any], path: Path) -> Path:
             ax.legend(fontsize=8)
     axes[-1].set_xlabel("travel (mm)")
     state = "steady" if steady["steady"] else "NOT steady"
-    axes[0].set_title(f"slip {steady['slip_commanded']:g}, beta {steady['slip_angle_deg']:g} deg ({state} window shaded)", fontsize=9)
+    what = (f"slip {steady['slip_commanded']:g}" if steady["slip_commanded"] is not None else
+            f"{steady['drive']} (T {steady['drive_torque_Nm']:g} N m), slip {steady['slip_steady']:.3g}")
+    axes[0].set_title(f"{what}, beta {steady['slip_angle_deg']:g} deg ({state} window shaded)", fontsize=9)
     save_figure_atomic(fig, path, dpi=110)
     return path
 
@@ -550,6 +595,10 @@ def analyse(study: Study, plan: TestbedPlan, run_dir: Path, bed: dict[str, Any],
         )
     if lost:
         raise EngineError(f"the testbed run lost {lost} grains", run_dir=str(run_dir))
+    if plan.spin_free and (markers.get("done") or {}).get("spin_proxy") != 1.0:
+        raise EngineError("the testbed's spin proxy atom left the box: the wheel spun out (turned more than "
+                          f"{0.5 * (study.bed.length_m) / SPIN_LEVER_M:.0f} rad); lower testbed.drive_torque_Nm",
+                          run_dir=str(run_dir))
     return summary
 
 
@@ -580,12 +629,17 @@ SLIP_CURVE_PNG = "slip_curve.png"
 def slip_curve_table(results: pd.DataFrame) -> pd.DataFrame:
     """The slip curve from a sweep's results table (regomech.results.load_study): one row
     per finished testbed case, sorted by slip angle then slip. ``slip`` is the commanded
-    slip; the measured one, the coefficients and the steady flag follow the standard columns."""
-    need = [f"testbed.{c}" for c in ("slip_commanded", "slip_angle_deg", *CHANNELS)]
+    slip, or with a free spin (towed, torque) the steady slip measured; the measured one, the
+    coefficients and the steady flag follow the standard columns."""
+    need = [f"testbed.{c}" for c in ("slip_angle_deg", *CHANNELS)]
     if any(c not in results.columns for c in need):
         return pd.DataFrame(columns=list(SLIP_CURVE_COLUMNS))
-    done = results.dropna(subset=["testbed.slip_commanded", "testbed.drawbar_pull_N"])
-    out = pd.DataFrame({"slip": done["testbed.slip_commanded"].astype(float),
+    slip = pd.Series(np.nan, index=results.index, dtype=float)
+    for col in ("testbed.slip_steady", "testbed.slip_commanded"):  # commanded wins where there is one
+        if col in results.columns:
+            slip = pd.to_numeric(results[col], errors="coerce").where(lambda x: x.notna(), slip)
+    done = results.assign(_slip=slip).dropna(subset=["_slip", "testbed.drawbar_pull_N"])
+    out = pd.DataFrame({"slip": done["_slip"].astype(float),
                         "slip_angle_deg": done["testbed.slip_angle_deg"].astype(float)})
     for ch in CHANNELS:
         out[ch] = done[f"testbed.{ch}"].astype(float)
@@ -594,6 +648,7 @@ def slip_curve_table(results: pd.DataFrame) -> pd.DataFrame:
         "slip_measured": "testbed.slip_measured", "drawbar_pull_coefficient": "testbed.drawbar_pull_coefficient",
         "torque_coefficient": "testbed.torque_coefficient", "tractive_efficiency": "testbed.tractive_efficiency",
         "load_N": "testbed.load_N", "slip_radius_m": "testbed.slip_radius_m", "steady": "testbed.steady",
+        "drive": "testbed.drive", "drive_torque_Nm": "testbed.drive_torque_Nm", "slip_steady_se": "testbed.slip_steady_se",
     }
     for name, col in extra.items():
         if col in done.columns:

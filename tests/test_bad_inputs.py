@@ -56,6 +56,8 @@ def _sweep(body: str, mode: str = "list") -> str:
 _LAYERS2 = ('[[bed.layers]]\nname = "a"\nthickness_m = 0.01\n[[bed.layers]]\nname = "b"\nthickness_m = 0.01\n')
 # a wheel step on the tiny base (its soft grains overlap more under the default wheel)
 _WHEEL = 'steps = ["fill", "wheel"]\n[overlap]\nwarn_ratio = 0.4\nmax_ratio = 0.4\n'
+# a testbed step on the tiny base (the free-spin checks come before the travel-fits-the-bed check)
+_TESTBED = 'steps = ["fill", "testbed"]\n[overlap]\nmax_ratio = 0.12\n[testbed]\n'
 RUN = ("run",)
 RUN_RENDER = ("run", "render")
 
@@ -221,6 +223,15 @@ STUDY_ROWS: list[Row] = [
     Row("stl-relative-missing", _WHEEL + '[wheel]\nstl_file = "cube.stl"\n', "row/cube.stl", commands=RUN_RENDER),
     Row("wheel-gt-bed", _WHEEL + "[wheel.geometry]\ndiameter_m = 0.5\n", "is too large for bed.length_m",
         commands=RUN_RENDER),
+    # the testbed's free spin (towed, prescribed torque)
+    Row("tb-drive-unknown", _TESTBED + 'drive = "free"\n', "testbed.drive: Input should be 'slip', 'towed' or 'torque'"),
+    Row("tb-torque-missing", _TESTBED + 'drive = "torque"\n', "testbed.drive = 'torque' needs testbed.drive_torque_Nm"),
+    Row("tb-towed-with-torque", _TESTBED + 'drive = "towed"\ndrive_torque_Nm = 0.2\n',
+        "testbed.drive_torque_Nm = 0.2 N m is used only with testbed.drive = 'torque'"),
+    Row("tb-torque-Nmm", _TESTBED + 'drive = "torque"\ndrive_torque_Nm = 500.0\n',
+        "testbed.drive_torque_Nm = 500 N m is out of range for this wheel: allowed -2.4 to 2.4 N m"),
+    Row("tb-torque-huge", _TESTBED + 'drive = "torque"\ndrive_torque_Nm = 1e6\n', "testbed.drive_torque_Nm"),
+    Row("tb-inertia-neg", _TESTBED + 'drive = "towed"\nwheel_inertia_kgm2 = -1.0\n', "testbed.wheel_inertia_kgm2"),
 ]
 
 

@@ -95,6 +95,28 @@ def test_load_or_mass_not_both() -> None:
     assert s.testbed.mass_kg(9.81) == pytest.approx(0.5)
 
 
+def test_free_spin_inputs_checked_at_validation() -> None:
+    s = _study(drive="torque", drive_torque_Nm=0.1)
+    assert s.testbed.spin_free and s.testbed.drive_torque_Nm == 0.1
+    # default inertia: a uniform disc of the slide's mass (W / g) and the rim radius
+    assert s.testbed.inertia_kgm2(9.81, 0.045) == pytest.approx(0.5 * (W / 9.81) * 0.045**2)
+    assert _study(drive="towed", wheel_inertia_kgm2=2e-3).testbed.inertia_kgm2(9.81, 0.045) == 2e-3
+    assert not _study().testbed.spin_free  # the default stays the prescribed slip
+    with pytest.raises(ConfigError, match="testbed.drive = 'torque' needs testbed.drive_torque_Nm"):
+        _study(drive="torque")
+    with pytest.raises(ConfigError, match="testbed.drive_torque_Nm = 0.1 N m is used only with testbed.drive = 'torque'"):
+        _study(drive="towed", drive_torque_Nm=0.1)
+    with pytest.raises(ConfigError, match="testbed.drive_torque_Nm"):
+        _study(drive_torque_Nm=0.1)  # drive = "slip"
+    # 1.5 W r_tip = 1.5 x 7 N x 0.05 m = 0.525 N m
+    with pytest.raises(ConfigError, match=r"allowed -0.525 to 0.525 N m"):
+        _study(drive="torque", drive_torque_Nm=-0.6)
+    with pytest.raises(ConfigError, match="testbed.wheel_inertia_kgm2"):
+        _study(drive="towed", wheel_inertia_kgm2=0.0)
+    with pytest.raises(ConfigError, match="testbed.drive"):
+        _study(drive="free")
+
+
 def test_steady_state_drift_test_on_synthetic_series() -> None:
     rng = np.random.default_rng(3)
     t = np.linspace(0.0, 1.0, 400)
@@ -141,6 +163,25 @@ def point(engine: Engine, bed_dir: Path, tmp_path_factory: pytest.TempPathFactor
 
 
 SLIPS = (-0.6, 0.0, 0.3, 0.6)
+#: A short drive for the free-spin points (towed, prescribed torque): 50 mm, sampled every 2.5 ms.
+FREE = {"travel_m": 0.05, "output_every_s": 0.0025, "n_blocks": 8}
+DRIVE_TORQUE_NM = 0.12  # between the torques of slips 0 and 0.3 on this wheel
+
+
+@pytest.fixture(scope="module")
+def free_point(engine: Engine, bed_dir: Path, tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """A function running (once per module) the testbed with a free spin: towed or torque."""
+    runs: dict[str, tuple[dict[str, Any], pd.DataFrame]] = {}
+
+    def get(drive: str) -> tuple[dict[str, Any], pd.DataFrame]:
+        if drive not in runs:
+            out = tmp_path_factory.mktemp(f"tb_{drive}")
+            extra = {"drive_torque_Nm": DRIVE_TORQUE_NM} if drive == "torque" else {}
+            summary = tb_step.run(_study(drive=drive, **FREE, **extra), out, engine, None, bed_dir)
+            runs[drive] = (summary, pd.read_csv(out / "testbed" / "timeseries.csv"))
+        return runs[drive]
+
+    return get
 
 
 @pytest.mark.engine
@@ -284,3 +325,43 @@ def test_paraview_export_one_frame_per_dump(engine: Engine, bed_dir: Path, tmp_p
         centroid = meshio.read(w).points.mean(axis=0)
         row = ts.loc[step]
         assert centroid == pytest.approx([row["centre_x_m"], row["centre_y_m"], row["centre_z_m"]], abs=2e-4)
+
+
+@pytest.mark.engine
+@pytest.mark.slow
+def test_towed_wheel_has_no_axle_torque_and_skids(free_point) -> None:  # type: ignore[no-untyped-def]
+    summary, ts = free_point("towed")
+    T, T_se = summary["torque_Nm"], summary["torque_Nm_se"]
+    print("towed:", {k: summary[k] for k in ("torque_Nm", "torque_Nm_se", "slip_steady", "slip_steady_se", "slip_measured",
+                                            "spin_rate_rads", "drawbar_pull_N", "drawbar_pull_N_se", "wall_s")})
+    assert summary["drive"] == "towed" and summary["slip_commanded"] is None and summary["drive_torque_Nm"] == 0.0
+    # no motor: the soil's mean torque about the axle is zero within its standard error
+    assert abs(T) < 3 * T_se + 1e-3, f"towed wheel axle torque {T:.3g} +- {T_se:.2g} N m"
+    # free rolling or skidding, never driven; the soil resists the towed wheel
+    assert summary["slip_steady"] < 0.02 + 3 * summary["slip_steady_se"]
+    assert summary["drawbar_pull_N"] < 0.0
+    # the spin is free: it starts at the free-rolling rate and then follows the soil
+    drive = ts[ts["phase"] == "drive"]
+    assert drive["spin_rate_rads"].std() > 0.0
+    assert np.isfinite(summary["slip_measured"]) and summary["spin_fit_residual_m"] < 1e-4
+    assert (ts[ts["phase"] == "settle"]["spin_rate_rads"] == 0).all()
+    assert "slip" in ts.columns and np.nanmedian(drive["slip"]) == pytest.approx(summary["slip_steady"], abs=0.1)
+
+
+@pytest.mark.engine
+@pytest.mark.slow
+def test_prescribed_torque_balances_soil_torque(free_point) -> None:  # type: ignore[no-untyped-def]
+    summary, _ = free_point("torque")
+    towed, _ = free_point("towed")
+    T, T_se = summary["torque_Nm"], summary["torque_Nm_se"]
+    print("torque:", {k: summary[k] for k in ("torque_Nm", "torque_Nm_se", "torque_balance_Nm", "slip_steady",
+                                             "slip_steady_se", "spin_rate_rads", "drawbar_pull_N", "wall_s")})
+    # Newton about the axle: in the steady window the soil's torque is equal and opposite to the drive
+    assert summary["drive_torque_Nm"] == DRIVE_TORQUE_NM
+    assert abs(T - DRIVE_TORQUE_NM) < 3 * T_se + 0.05 * DRIVE_TORQUE_NM, f"{T:.4g} +- {T_se:.2g} N m vs {DRIVE_TORQUE_NM}"
+    assert summary["torque_balance_Nm"] == pytest.approx(T - DRIVE_TORQUE_NM)
+    # a driven wheel slips forward, more than the towed one, and pulls better
+    se = math.hypot(summary["slip_steady_se"], towed["slip_steady_se"])
+    assert summary["slip_steady"] > 0.0 and summary["slip_steady"] > towed["slip_steady"] + 3 * se
+    assert summary["drawbar_pull_N"] > towed["drawbar_pull_N"]
+    assert summary["spin_rate_rads"] > towed["spin_rate_rads"]
