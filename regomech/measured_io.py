@@ -108,8 +108,11 @@ def numeric_column(cells: pd.Series, col: str, source: str, lines: np.ndarray | 
     Every cell must be a finite number; with ``allow_empty`` an empty cell (or a missing value
     in a frame) is NaN, "not measured". A literal NaN, inf or text is always an error.
     """
-    if cells.dtype.kind in "fiub":
+    if cells.dtype.kind in "fiub":  # numbers already (a DEM frame): no text to parse
         values = cells.to_numpy(dtype=float)
+        bad = ~np.isfinite(values) & ~(np.isnan(values) & allow_empty)
+        if not bad.any():
+            return values
         text = pd.Series(["" if math.isnan(v) else repr(v) for v in values], index=cells.index)
     else:
         text = cells.map(lambda c: "" if c is None or (isinstance(c, float) and math.isnan(c)) else str(c).strip())
