@@ -17,8 +17,10 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    SerializerFunctionWrapHandler,
     ValidationError,
     field_validator,
+    model_serializer,
     model_validator,
 )
 
@@ -618,6 +620,16 @@ class TestbedConfig(_Model):
                 f"(drive = '{self.drive}'{': a towed wheel has no motor torque' if self.drive == 'towed' else ''})"
             )
         return self
+
+    @model_serializer(mode="wrap")
+    def _omit_default_drive(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        """Dumps leave the free-spin fields out at their defaults (prescribed slip), so a study
+        written before they existed keeps its case ID (regomech.identity hashes the dump)."""
+        data: dict[str, Any] = handler(self)
+        for name, default in (("drive", "slip"), ("drive_torque_Nm", None), ("wheel_inertia_kgm2", None)):
+            if name in data and data[name] == default:
+                del data[name]
+        return data
 
     def load_N(self, g: float) -> float:
         """The vertical load W the slide carries (N)."""
