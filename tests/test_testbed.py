@@ -117,6 +117,17 @@ def test_free_spin_inputs_checked_at_validation() -> None:
         _study(drive="free")
 
 
+def test_free_spin_fields_keep_prescribed_slip_case_ids() -> None:
+    from regomech.identity import case_id
+
+    plain = _study()
+    assert "drive" not in plain.model_dump(mode="json")["testbed"]  # IDs from before the field stay
+    assert case_id(_study(drive="slip")) == case_id(plain)
+    towed = _study(drive="towed")
+    assert case_id(towed) != case_id(plain)
+    assert study_from_dict(towed.model_dump(mode="json")).testbed.drive == "towed"
+
+
 def test_steady_state_drift_test_on_synthetic_series() -> None:
     rng = np.random.default_rng(3)
     t = np.linspace(0.0, 1.0, 400)
