@@ -150,6 +150,8 @@ def read_slip_rows(path: str | Path) -> tuple[pd.DataFrame, np.ndarray, SlipChan
     n_all = _counts(p, raw, "n", lines) if "n" in raw.columns else np.ones(len(raw))
     for c in present:
         y = numeric_column(raw[c], c, str(p), lines, allow_empty=True)
+        if np.isnan(y).all():
+            raise ConfigError(f"{p}: column {c!r} is empty in every row; drop the column or fill it")
         if c == "sinkage_m" and np.nanmax(np.abs(y), initial=0.0) > 1.0:
             row = int(np.nanargmax(np.abs(y)))
             raise ConfigError(f"{p}: column 'sinkage_m' reaches {y[row]:g} m at {where(lines, row)}: more than a "

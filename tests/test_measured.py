@@ -399,6 +399,8 @@ def _edit(csv: str, row: int, col: str, value: str) -> str:
         (lambda c: c.replace("drawbar_pull_N_se,", "drawbar_pull_N_se,drawbar_pull_N_sd,").replace(",0.4,", ",0.4,0.4,")
          .replace(",0.3,", ",0.3,0.3,").replace(",0.5,0.8", ",0.5,0.5,0.8"), ("give one of them",)),
         (lambda c: _edit(_edit(c, 2, "drawbar_pull_N", ""), 2, "torque_Nm", ""), ("data row 2", "no channel value")),
+        (lambda c: c.replace(",0.1\n", ",\n").replace(",0.6\n", ",\n").replace(",0.8\n", ",\n"),
+         ("'torque_Nm'", "empty in every row")),
         (lambda c: c, ("'torque_Nm'", "no uncertainty", "slip = -0.5", "line 2", "[noise] torque_Nm")),
     ],
 )
