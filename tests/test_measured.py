@@ -306,13 +306,16 @@ def test_collect_writer_output_is_accepted(tmp_path: Path) -> None:
     results = pd.DataFrame({"case_id": [f"c-{i}" for i in range(3)], "state": "done",
                             "testbed.slip_commanded": slips, "testbed.slip_angle_deg": 0.0,
                             "testbed.slip_measured": slips, "testbed.load_N": 25.0, "testbed.slip_radius_m": 0.058,
-                            "testbed.steady": [True, True, False], "testbed.tractive_efficiency": [np.nan, 0.3, 0.5]})
+                            "testbed.steady": [True, True, False], "testbed.tractive_efficiency": [np.nan, 0.3, 0.5],
+                            "testbed.drive": ["slip", "slip", "towed"], "testbed.drive_torque_Nm": np.nan,
+                            "testbed.slip_steady_se": [np.nan, np.nan, 0.01]})
     for k, c in enumerate(CHANNELS):
         results[f"testbed.{c}"] = [25.0 if c == "normal_load_N" else 0.01 * (k + 1) * (i + 1) for i in range(3)]
         results[f"testbed.{c}_se"] = 0.001 * (k + 1)
     assert write_slip_curve(results, tmp_path) == tmp_path / SLIP_CURVE_CSV
     points, rec = load_slip_curve(tmp_path / SLIP_CURVE_CSV)
     assert list(points["slip"]) == slips and rec.channels == CHANNELS and rec.unsteady_rows == (3,)
+    assert {"case_id", "slip_measured", "load_N", "slip_radius_m"} <= set(rec.ignored_columns)  # read past
     (tmp_path / "m.toml").write_text(f'kind = "slip_curve"\ndata = "{SLIP_CURVE_CSV}"\n[conditions.testbed]\n'
                                      'normal_load_N = 25.0\n[free]\n"contact.friction" = [0.3, 0.8]\n')
     m = load_measured(tmp_path / "m.toml")
