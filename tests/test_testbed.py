@@ -22,6 +22,7 @@ from regomech.study.load import study_from_dict
 from regomech.engine.liggghts import Engine
 from regomech.errors import ConfigError
 from regomech.experiments.fill import run_fill
+from regomech.analysis.steady_state import steady_state
 
 BASE: dict[str, Any] = {
     "name": "testbedtest",
@@ -94,6 +95,52 @@ def test_load_or_mass_not_both() -> None:
     assert s.testbed.mass_kg(9.81) == pytest.approx(0.5)
 
 
+def test_free_spin_inputs_checked_at_validation() -> None:
+    s = _study(drive="torque", drive_torque_Nm=0.1)
+    assert s.testbed.spin_free and s.testbed.drive_torque_Nm == 0.1
+    # default inertia: a uniform disc of the slide's mass (W / g) and the rim radius
+    assert s.testbed.inertia_kgm2(9.81, 0.045) == pytest.approx(0.5 * (W / 9.81) * 0.045**2)
+    assert _study(drive="towed", wheel_inertia_kgm2=2e-3).testbed.inertia_kgm2(9.81, 0.045) == 2e-3
+    assert not _study().testbed.spin_free  # the default stays the prescribed slip
+    with pytest.raises(ConfigError, match="testbed.drive = 'torque' needs testbed.drive_torque_Nm"):
+        _study(drive="torque")
+    with pytest.raises(ConfigError, match="testbed.drive_torque_Nm = 0.1 N m is used only with testbed.drive = 'torque'"):
+        _study(drive="towed", drive_torque_Nm=0.1)
+    with pytest.raises(ConfigError, match="testbed.drive_torque_Nm"):
+        _study(drive_torque_Nm=0.1)  # drive = "slip"
+    # 1.5 W r_tip = 1.5 x 7 N x 0.05 m = 0.525 N m
+    with pytest.raises(ConfigError, match=r"allowed -0.525 to 0.525 N m"):
+        _study(drive="torque", drive_torque_Nm=-0.6)
+    with pytest.raises(ConfigError, match="testbed.wheel_inertia_kgm2"):
+        _study(drive="towed", wheel_inertia_kgm2=0.0)
+    with pytest.raises(ConfigError, match="testbed.drive"):
+        _study(drive="free")
+
+
+def test_free_spin_fields_keep_prescribed_slip_case_ids() -> None:
+    from regomech.study.identity import case_id
+
+    plain = _study()
+    assert "drive" not in plain.model_dump(mode="json")["testbed"]  # IDs from before the field stay
+    assert case_id(_study(drive="slip")) == case_id(plain)
+    towed = _study(drive="towed")
+    assert case_id(towed) != case_id(plain)
+    assert study_from_dict(towed.model_dump(mode="json")).testbed.drive == "towed"
+
+
+def test_slip_curve_takes_measured_slip_of_free_spin_points() -> None:
+    row = {f"testbed.{c}": 1.0 for c in tb_step.CHANNELS} | {f"testbed.{c}_se": 0.1 for c in tb_step.CHANNELS}
+    results = pd.DataFrame([
+        {"case_id": "c-slip", **row, "testbed.slip_commanded": 0.2, "testbed.slip_angle_deg": 0.0, "testbed.drive": "slip"},
+        {"case_id": "c-towed", **row, "testbed.slip_commanded": None, "testbed.slip_steady": -0.12,
+         "testbed.slip_angle_deg": 0.0, "testbed.drive": "towed"},
+    ])
+    curve = tb_step.slip_curve_table(results)
+    assert curve["case_id"].tolist() == ["c-towed", "c-slip"]
+    assert curve["slip"].tolist() == [-0.12, 0.2]
+    assert curve["drive"].tolist() == ["towed", "slip"]
+
+
 def test_steady_state_drift_test_on_synthetic_series() -> None:
     rng = np.random.default_rng(3)
     t = np.linspace(0.0, 1.0, 400)
@@ -101,13 +148,13 @@ def test_steady_state_drift_test_on_synthetic_series() -> None:
     # a transient over the first 30 % then flat: the window excludes it
     trans = flat.copy()
     trans["drawbar_pull_N"] = np.where(t < 0.3, -2.0 + 10.0 * t, 1.0) + 0.05 * rng.standard_normal(t.size)
-    s = tb_step.steady_state(trans, 10, 4, 2.0)
+    s = steady_state(trans, 10, 4, 2.0, tb_step.CHANNELS, tb_step.DRIFT_CHANNELS)
     assert s["steady"] and s["window_s"][0] >= 0.29
     assert s["channels"]["drawbar_pull_N"]["mean"] == pytest.approx(1.0, abs=0.03)
     # a channel that drifts all the way: no steady state, and it is named
     drift = flat.copy()
     drift["sinkage_m"] = 0.01 + 0.02 * t + 1e-4 * rng.standard_normal(t.size)
-    s = tb_step.steady_state(drift, 10, 4, 2.0)
+    s = steady_state(drift, 10, 4, 2.0, tb_step.CHANNELS, tb_step.DRIFT_CHANNELS)
     assert not s["steady"] and "sinkage_m" in s["no_steady_state"]
 
 
@@ -140,6 +187,25 @@ def point(engine: Engine, bed_dir: Path, tmp_path_factory: pytest.TempPathFactor
 
 
 SLIPS = (-0.6, 0.0, 0.3, 0.6)
+#: A short drive for the free-spin points (towed, prescribed torque): 50 mm, sampled every 2.5 ms.
+FREE = {"travel_m": 0.05, "output_every_s": 0.0025, "n_blocks": 8}
+DRIVE_TORQUE_NM = 0.12  # between the torques of slips 0 and 0.3 on this wheel
+
+
+@pytest.fixture(scope="module")
+def free_point(engine: Engine, bed_dir: Path, tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    """A function running (once per module) the testbed with a free spin: towed or torque."""
+    runs: dict[str, tuple[dict[str, Any], pd.DataFrame]] = {}
+
+    def get(drive: str) -> tuple[dict[str, Any], pd.DataFrame]:
+        if drive not in runs:
+            out = tmp_path_factory.mktemp(f"tb_{drive}")
+            extra = {"drive_torque_Nm": DRIVE_TORQUE_NM} if drive == "torque" else {}
+            summary = tb_step.run(_study(drive=drive, **FREE, **extra), out, engine, None, bed_dir)
+            runs[drive] = (summary, pd.read_csv(out / "testbed" / "timeseries.csv"))
+        return runs[drive]
+
+    return get
 
 
 @pytest.mark.engine
@@ -233,7 +299,7 @@ def test_outputs_and_plot(point, tmp_path: Path) -> None:  # type: ignore[no-unt
 @pytest.mark.engine
 @pytest.mark.slow
 def test_collect_on_slip_sweep_writes_slip_curve(engine: Engine, tmp_path: Path) -> None:
-    from regomech.execution import local
+    from regomech import executors
     from regomech.execution.results import collect
     from regomech.study.sweep import plan_sweep
 
@@ -241,7 +307,7 @@ def test_collect_on_slip_sweep_writes_slip_curve(engine: Engine, tmp_path: Path)
     d["sweep"] = {"mode": "list", "parameters": {"testbed.slip": [-0.2, 0.2, 0.5]}}
     plan = plan_sweep(study_from_dict(d))
     out = tmp_path / "sweep"
-    outcome = local.run_local(plan, out, jobs=1)
+    outcome = executors.run_local(plan, out, jobs=1)
     assert outcome.counts().get("done") == 3, outcome.states
     df, _, _ = collect(out)
     curve = pd.read_csv(out / tb_step.SLIP_CURVE_CSV)
@@ -257,7 +323,7 @@ def test_collect_on_slip_sweep_writes_slip_curve(engine: Engine, tmp_path: Path)
 def test_paraview_export_one_frame_per_dump(engine: Engine, bed_dir: Path, tmp_path: Path) -> None:
     import meshio
 
-    from regomech.cli.main import main
+    from regomech.cli import main
     from regomech.analysis.paraview import PVD_NAME
 
     d = _study_dict(travel_m=0.02, settle_min_s=0.05, n_blocks=4)
@@ -283,3 +349,43 @@ def test_paraview_export_one_frame_per_dump(engine: Engine, bed_dir: Path, tmp_p
         centroid = meshio.read(w).points.mean(axis=0)
         row = ts.loc[step]
         assert centroid == pytest.approx([row["centre_x_m"], row["centre_y_m"], row["centre_z_m"]], abs=2e-4)
+
+
+@pytest.mark.engine
+@pytest.mark.slow
+def test_towed_wheel_has_no_axle_torque_and_skids(free_point) -> None:  # type: ignore[no-untyped-def]
+    summary, ts = free_point("towed")
+    T, T_se = summary["torque_Nm"], summary["torque_Nm_se"]
+    print("towed:", {k: summary[k] for k in ("torque_Nm", "torque_Nm_se", "slip_steady", "slip_steady_se", "slip_measured",
+                                            "spin_rate_rads", "drawbar_pull_N", "drawbar_pull_N_se", "wall_s")})
+    assert summary["drive"] == "towed" and summary["slip_commanded"] is None and summary["drive_torque_Nm"] == 0.0
+    # no motor: the soil's mean torque about the axle is zero within its standard error
+    assert abs(T) < 3 * T_se + 1e-3, f"towed wheel axle torque {T:.3g} +- {T_se:.2g} N m"
+    # free rolling or skidding, never driven; the soil resists the towed wheel
+    assert summary["slip_steady"] < 0.02 + 3 * summary["slip_steady_se"]
+    assert summary["drawbar_pull_N"] < 0.0
+    # the spin is free: it starts at the free-rolling rate and then follows the soil
+    drive = ts[ts["phase"] == "drive"]
+    assert drive["spin_rate_rads"].std() > 0.0
+    assert np.isfinite(summary["slip_measured"]) and summary["spin_fit_residual_m"] < 1e-4
+    assert (ts[ts["phase"] == "settle"]["spin_rate_rads"] == 0).all()
+    assert "slip" in ts.columns and np.nanmedian(drive["slip"]) == pytest.approx(summary["slip_steady"], abs=0.1)
+
+
+@pytest.mark.engine
+@pytest.mark.slow
+def test_prescribed_torque_balances_soil_torque(free_point) -> None:  # type: ignore[no-untyped-def]
+    summary, _ = free_point("torque")
+    towed, _ = free_point("towed")
+    T, T_se = summary["torque_Nm"], summary["torque_Nm_se"]
+    print("torque:", {k: summary[k] for k in ("torque_Nm", "torque_Nm_se", "torque_balance_Nm", "slip_steady",
+                                             "slip_steady_se", "spin_rate_rads", "drawbar_pull_N", "wall_s")})
+    # Newton about the axle: in the steady window the soil's torque is equal and opposite to the drive
+    assert summary["drive_torque_Nm"] == DRIVE_TORQUE_NM
+    assert abs(T - DRIVE_TORQUE_NM) < 3 * T_se + 0.05 * DRIVE_TORQUE_NM, f"{T:.4g} +- {T_se:.2g} N m vs {DRIVE_TORQUE_NM}"
+    assert summary["torque_balance_Nm"] == pytest.approx(T - DRIVE_TORQUE_NM)
+    # a driven wheel slips forward, more than the towed one, and pulls better
+    se = math.hypot(summary["slip_steady_se"], towed["slip_steady_se"])
+    assert summary["slip_steady"] > 0.0 and summary["slip_steady"] > towed["slip_steady"] + 3 * se
+    assert summary["drawbar_pull_N"] > towed["drawbar_pull_N"]
+    assert summary["spin_rate_rads"] > towed["spin_rate_rads"]

@@ -28,21 +28,13 @@ steady.json. Only then does the spin start, about the centre as it is then, with
 carriage. A settle that never converges is run through to the end, its outputs written,
 and then raised as an EngineError.
 
-Steady state (``steady.json``). The drive is cut into ``n_blocks`` equal blocks (equal
-travel). For each candidate window made of the last k blocks (k from all to
-``min_steady_blocks``), a straight line is fitted to each channel's block means; a channel
-drifts when |slope| > ``drift_t`` x the slope's standard error. The steady window is the
-longest one in which drawbar pull, torque and sinkage do not drift and the window's first
-block lies within ``drift_t`` x the other blocks' scatter of their mean (a trend test alone
-misses a transient confined to the first block). Means carry a standard
-error from block averaging (std of block means / sqrt(blocks)) and the spread (std of the
-samples). If no window passes, ``steady`` is false and ``no_steady_state`` names the
-drifting channels; the statistics are then over the last ``min_steady_blocks`` blocks.
+Steady state (``steady.json``): regomech.analysis.steady_state's drift test on block means over the
+drive, cut into ``n_blocks`` equal blocks (equal travel); drawbar pull, torque and sinkage (and
+the spin rate when it is free) must not drift. Means carry a block-averaging standard error.
 """
 from __future__ import annotations
 
 import math
-import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,11 +50,12 @@ from regomech.errors import ConfigError, EngineError
 from regomech.experiments.fill import RESTART_NAME, link_bed_restart, load_bed
 from regomech.io import read_dump, read_fix_print
 from regomech.io.bindump import COLUMNS_SUFFIX
-from regomech.experiments.meshes import build_wheel_stl, check_mesh, load_user_stl
+from regomech.experiments.meshes import build_wheel_stl, mesh_cache_dir
+from regomech.experiments.mesh_checks import check_mesh, load_user_stl
 from regomech.engine.render import RenderedDeck, render_template
+from regomech.analysis.steady_state import steady_state
 from regomech.util import save_figure_atomic, write_json_atomic, write_text_atomic
 
-MESH_DIR = Path(__file__).resolve().parent.parent / "meshes"
 STEP_DIR = "testbed"
 TIMESERIES_RAW = "testbed_raw.txt"
 TIMESERIES_COLUMNS = ["step", "Fx", "Fy", "Fz", "Tx", "Ty", "Tz", "cx", "cy", "cz", "vz", "w_spin", "drive"]
@@ -75,6 +68,11 @@ MOVIE_COLUMNS = ("id", "type", "x", "y", "z", "vx", "vy", "vz", "radius")
 CHANNELS = ("drawbar_pull_N", "side_force_N", "normal_load_N", "torque_Nm", "sinkage_m")
 #: Channels whose drift decides whether a window is steady.
 DRIFT_CHANNELS = ("drawbar_pull_N", "torque_Nm", "sinkage_m")
+#: With a free spin (towed, torque) the spin rate is a channel too, and must not drift.
+SPIN_CHANNEL = "spin_rate_rads"
+#: Lever L of the free spin's proxy atom: its x-velocity is L omega, so it moves by L x (wheel
+#: angle): 0.1 mm per radian keeps it inside any bed over hundreds of turns.
+SPIN_LEVER_M = 1e-4
 
 
 @dataclass(frozen=True)
@@ -91,7 +89,10 @@ class TestbedPlan:
     width_m: float
     slip_radius_m: float
     slip_angle_rad: float
-    spin_omega_rads: float
+    spin_omega_rads: float  # commanded (drive = "slip"), or the free spin's start (free rolling)
+    spin_free: bool
+    drive_torque_Nm: float  # 0 unless drive = "torque"
+    inertia_kgm2: float | None  # the free spin's moment of inertia about the axle
     load_N: float
     mass_kg: float
     settle_chunk_steps: int
@@ -121,7 +122,7 @@ def slip_from(speed_ms: float, omega_rads: float, beta_rad: float, radius_m: flo
     return 1.0 - speed_ms * math.cos(beta_rad) / (omega_rads * radius_m) if omega_rads else float("nan")
 
 
-def testbed_mesh(study: Study, mesh_dir: Path = MESH_DIR) -> tuple[Path, float, float, float]:
+def testbed_mesh(study: Study, mesh_dir: Path | None = None) -> tuple[Path, float, float, float]:
     """The unyawed wheel STL (generated and cached, or the user's), its rim radius, outer
     radius and width. A user STL's rim radius is taken as its outer radius."""
     tb = study.testbed
@@ -129,7 +130,7 @@ def testbed_mesh(study: Study, mesh_dir: Path = MESH_DIR) -> tuple[Path, float, 
     if tb.stl_file is not None:
         path = load_user_stl(Path(tb.stl_file), grain_r)
     else:
-        path = build_wheel_stl(tb.geometry, Path(os.environ.get("REGOMECH_MESH_DIR", mesh_dir)))
+        path = build_wheel_stl(tb.geometry, mesh_dir or mesh_cache_dir())  # never inside the installed package
     report = check_mesh(path, grain_r)
     lo, hi = np.asarray(report.bbox_min), np.asarray(report.bbox_max)
     outer = 0.5 * float(max(hi[0] - lo[0], hi[2] - lo[2]))
@@ -158,7 +159,7 @@ def write_yawed_stl(src: Path, dst: Path, beta_rad: float) -> Path:
 
 
 # ---------------------------------------------------------------- plan
-def plan_testbed(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path = MESH_DIR) -> TestbedPlan:
+def plan_testbed(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path | None = None) -> TestbedPlan:
     """Place the wheel near the -x end just above the bed and render the deck; check the
     travel fits before the far wall and the wheel fits in the box."""
     tb = study.testbed
@@ -196,7 +197,10 @@ def plan_testbed(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path =
             f"needs a domain at least {need_top:.4g} m high; it is {box.ztop:.4g} m"
         )
     r_slip = rim if tb.slip_radius == "rim" else outer
-    omega = spin_rate_for_slip(tb.slip, tb.carriage_speed_ms, beta, r_slip)
+    # a free spin (towed, torque) starts at the free-rolling rate
+    omega = spin_rate_for_slip(0.0 if tb.spin_free else tb.slip, tb.carriage_speed_ms, beta, r_slip)
+    inertia = tb.inertia_kgm2(g, rim) if tb.spin_free else None
+    torque = float(tb.drive_torque_Nm or 0.0)
     dt = float(ctx["dt_s"])  # the step the deck runs at (decks.common_context)
     print_every = max(1, int(round(tb.output_every_s / dt)))
     chunk = max(1, int(round(tb.settle_chunk_s / dt / print_every))) * print_every
@@ -221,6 +225,11 @@ def plan_testbed(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path =
             "proxy_xyz": [x0, box.ylo + 2 * proxy_d, box.ztop - 2 * proxy_d],
             "proxy_diameter_m": proxy_d,
             "proxy_density_kgm3": mass / (math.pi / 6.0 * proxy_d**3),
+            "spin_free": tb.spin_free,
+            "spin_lever_m": SPIN_LEVER_M,
+            "drive_torque_Nm": torque,
+            "spin_proxy_xyz": [0.5 * (box.xlo + box.xhi), box.ylo + 2 * proxy_d, box.ztop - 2 * proxy_d],
+            "spin_proxy_density_kgm3": (inertia or 0.0) / SPIN_LEVER_M**2 / (math.pi / 6.0 * proxy_d**3),
             "settle_damping_Nsm": damping,
             "drive_damping_Nsm": tb.drive_damping_Nsm,
             "load_tolerance": tb.load_tolerance,
@@ -244,7 +253,8 @@ def plan_testbed(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path =
     deck = render_template("testbed.in.j2", ctx, deck_name="testbed.in")
     return TestbedPlan(
         deck=deck, wheel_stl=stl, centre0=(x0, 0.0, zc0), rim_radius_m=rim, outer_radius_m=outer, width_m=width,
-        slip_radius_m=r_slip, slip_angle_rad=beta, spin_omega_rads=omega, load_N=load, mass_kg=mass,
+        slip_radius_m=r_slip, slip_angle_rad=beta, spin_omega_rads=omega, spin_free=tb.spin_free,
+        drive_torque_Nm=torque, inertia_kgm2=inertia, load_N=load, mass_kg=mass,
         settle_chunk_steps=chunk, drive_steps=drive_steps, print_every=print_every, dt_s=dt,
     )
 
@@ -355,81 +365,6 @@ def testbed_timeseries(raw: pd.DataFrame, plan: TestbedPlan, drive_step: int) ->
     )
 
 
-def _slope_t(tc: np.ndarray, m: np.ndarray) -> tuple[float, float]:
-    """Slope of block means against block centre time and its standard error."""
-    n = len(m)
-    if n < 3 or np.ptp(tc) == 0:
-        return float("nan"), float("nan")
-    A = np.column_stack([tc - tc.mean(), np.ones(n)])
-    coef, *_ = np.linalg.lstsq(A, m, rcond=None)
-    resid = m - A @ coef
-    s2 = float(resid @ resid) / (n - 2)
-    se = math.sqrt(s2 / float(((tc - tc.mean()) ** 2).sum()))
-    return float(coef[0]), se
-
-
-def steady_state(drive: pd.DataFrame, n_blocks: int, min_blocks: int, drift_t: float) -> dict[str, Any]:
-    """The steady window by the drift test on block means (see the module docstring)."""
-    t = drive["time_s"].to_numpy()
-    edges = np.linspace(t[0], t[-1] + 1e-12, n_blocks + 1)
-    block = np.clip(np.searchsorted(edges, t, side="right") - 1, 0, n_blocks - 1)
-    centres = 0.5 * (edges[:-1] + edges[1:])
-    means = {c: np.array([drive[c].to_numpy()[block == b].mean() for b in range(n_blocks)]) for c in CHANNELS}
-
-    def window_drift(start: int) -> dict[str, dict[str, float]]:
-        out: dict[str, dict[str, float]] = {}
-        for c in DRIFT_CHANNELS:
-            m = means[c][start:]
-            slope, se = _slope_t(centres[start:], m)
-            rest = m[1:]
-            scatter = float(rest.std(ddof=1)) * math.sqrt(1.0 + 1.0 / len(rest))
-            first_z = abs(m[0] - rest.mean()) / scatter if scatter > 0 else 0.0
-            # a trend test alone misses a short transient in the first block: it must also
-            # lie within drift_t of the other blocks' scatter
-            drifting = bool((np.isfinite(slope) and se > 0 and abs(slope) > drift_t * se) or first_z > drift_t)
-            out[c] = {"slope_per_s": slope, "slope_se_per_s": se, "first_block_z": first_z, "drifts": drifting}
-        return out
-
-    chosen: int | None = None
-    for start in range(0, n_blocks - min_blocks + 1):  # longest window first
-        if not any(d["drifts"] for d in window_drift(start).values()):
-            chosen = start
-            break
-    start = chosen if chosen is not None else n_blocks - min_blocks
-    drifts = window_drift(start)
-    win = drive[block >= start]
-    k = n_blocks - start
-    stats: dict[str, Any] = {}
-    for c in CHANNELS:
-        bm = means[c][start:]
-        stats[c] = {
-            "mean": float(win[c].mean()),
-            "se": float(bm.std(ddof=1) / math.sqrt(k)),
-            "spread_std": float(win[c].std(ddof=1)),
-            "block_means": [float(v) for v in bm],
-        }
-    drifting = [c for c, d in drifts.items() if d["drifts"]]
-    out: dict[str, Any] = {
-        "steady": chosen is not None,
-        "criterion": (
-            f"drive cut into {n_blocks} equal blocks; the steady window is the longest run of final blocks "
-            f"(at least {min_blocks}) in which no channel of {list(DRIFT_CHANNELS)} has a block-mean slope "
-            f"above {drift_t} x its standard error, nor a first block more than {drift_t} x the other blocks' "
-            f"scatter from their mean; se = std(block means)/sqrt(blocks)"
-        ),
-        "window_s": [float(edges[start]), float(edges[-1])],
-        "window_blocks": k,
-        "drift": drifts,
-        "channels": stats,
-    }
-    if chosen is None:
-        out["no_steady_state"] = (
-            f"no steady state within the travel: {', '.join(drifting) or 'a channel'} still drift(s) over the last "
-            f"{min_blocks} blocks; statistics are over those blocks"
-        )
-    return out
-
-
 def measured_spin_angle(initial_stl: Path, final_stl: Path, centre0: np.ndarray, centre1: np.ndarray,
                         axle: np.ndarray, commanded_rad: float) -> tuple[float, float]:
     """Rotation of the final mesh about the axle against the initial one (same vertex order),
@@ -462,14 +397,16 @@ def summarise(ts: pd.DataFrame, study: Study, plan: TestbedPlan, markers: dict[s
     if len(drive) < 2 * tb.n_blocks:
         raise EngineError(f"the testbed drive wrote {len(drive)} rows; at least {2 * tb.n_blocks} are needed "
                           f"(testbed.output_every_s too coarse for testbed.travel_m / carriage_speed_ms)")
-    steady = steady_state(drive, tb.n_blocks, tb.min_steady_blocks, tb.drift_t)
+    extra = (SPIN_CHANNEL,) if plan.spin_free else ()
+    steady = steady_state(drive, tb.n_blocks, tb.min_steady_blocks, tb.drift_t, CHANNELS + extra, DRIFT_CHANNELS + extra)
     # measured slip: the mesh's travel and its own rotation over the drive
     drive_start = markers["drive_start"]
     done = markers.get("done") or {}
     t_drive = plan.drive_steps * plan.dt_s
     h, a = heading_axle(plan.slip_angle_rad)
     v_meas = (float(done.get("cx", drive["centre_x_m"].iloc[-1])) - float(drive_start["cx"])) / t_drive
-    commanded_angle = plan.spin_omega_rads * t_drive
+    # the angle to unwrap the mesh's rotation near: commanded, or the free spin's integrated rate
+    commanded_angle = float(drive["wheel_angle_rad"].iloc[-1]) if plan.spin_free else plan.spin_omega_rads * t_drive
     finals = sorted(run_dir.glob(FINAL_STL))
     angle, resid = float("nan"), float("nan")
     if finals:
@@ -483,13 +420,16 @@ def summarise(ts: pd.DataFrame, study: Study, plan: TestbedPlan, markers: dict[s
     v_head = v_meas * math.cos(plan.slip_angle_rad)
     power_in = T * omega_meas
     eff = dp * v_head / power_in if np.isfinite(power_in) and power_in > 0 and dp > 0 else None
+    spin = free_spin_figures(ch, v_meas, plan) if plan.spin_free else {}
     settle = markers.get("settled") or markers.get("settle_failed") or {}
     settled_ok = markers.get("settled") is not None
     g = study.gravity_ms2
     grains = study.layer_grains()
     summary: dict[str, Any] = {
         **steady,
-        "slip_commanded": tb.slip,
+        "drive": tb.drive,
+        "slip_commanded": None if plan.spin_free else tb.slip,
+        **spin,
         "slip_angle_deg": tb.slip_angle_deg,
         "slip_radius": tb.slip_radius,
         "slip_radius_m": plan.slip_radius_m,
@@ -500,7 +440,7 @@ def summarise(ts: pd.DataFrame, study: Study, plan: TestbedPlan, markers: dict[s
         "slip_measured_rim": slip_from(v_meas, omega_meas, plan.slip_angle_rad, plan.rim_radius_m),
         "slip_measured_grouser_tip": slip_from(v_meas, omega_meas, plan.slip_angle_rad, plan.outer_radius_m),
         "carriage_speed_measured_ms": v_meas,
-        "spin_rate_commanded_rads": plan.spin_omega_rads,
+        "spin_rate_commanded_rads": None if plan.spin_free else plan.spin_omega_rads,
         "spin_rate_measured_rads": omega_meas,
         "spin_fit_residual_m": resid,
         "load_N": W,
@@ -524,7 +464,7 @@ def summarise(ts: pd.DataFrame, study: Study, plan: TestbedPlan, markers: dict[s
         "drive_start_time_s": float(drive_start.get("step", 0.0)) * plan.dt_s,
         "travel_m": float(drive["travel_m"].iloc[-1]),
         "inertial_number": inertial_number(
-            plan.spin_omega_rads, plan.outer_radius_m, plan.width_m, plan.mass_kg, g,
+            spin.get("spin_rate_rads", plan.spin_omega_rads), plan.outer_radius_m, plan.width_m, plan.mass_kg, g,
             max(ch["sinkage_m"]["mean"], 0.0), 2 * grains[-1].mean_radius_m(), grains[-1].density_kgm3,
         ),
         "dt_s": plan.dt_s,
@@ -537,6 +477,27 @@ def summarise(ts: pd.DataFrame, study: Study, plan: TestbedPlan, markers: dict[s
     if wall_s is not None:
         summary["wall_s"] = wall_s
     return summary
+
+
+def free_spin_figures(ch: dict[str, Any], v_meas: float, plan: TestbedPlan) -> dict[str, Any]:
+    """Figures of a free spin (towed, torque) for steady.json: the steady spin rate and the slip
+    it gives, i = 1 - v cos(beta) / (omega r), with se (1 - i) se_omega / omega by propagation."""
+    w, w_se = ch[SPIN_CHANNEL]["mean"], ch[SPIN_CHANNEL]["se"]
+    slip = slip_from(v_meas, w, plan.slip_angle_rad, plan.slip_radius_m)
+    return {
+        "drive_torque_Nm": plan.drive_torque_Nm,
+        "wheel_inertia_kgm2": plan.inertia_kgm2,
+        "spin_rate_start_rads": plan.spin_omega_rads,
+        "spin_rate_rads": w,
+        "spin_rate_rads_se": w_se,
+        "slip_steady": slip,
+        "slip_steady_se": abs((1.0 - slip) * w_se / w) if w else float("nan"),
+        "slip_steady_rim": slip_from(v_meas, w, plan.slip_angle_rad, plan.rim_radius_m),
+        "slip_steady_grouser_tip": slip_from(v_meas, w, plan.slip_angle_rad, plan.outer_radius_m),
+        "torque_balance_Nm": ch["torque_Nm"]["mean"] - plan.drive_torque_Nm,
+        "torque_balance_note": "steady mean of torque_Nm (minus the soil torque about the axle) less the drive "
+                               "torque: zero within its se when the spin is in equilibrium",
+    }
 
 
 def plot_testbed(ts: pd.DataFrame, steady: dict[str, Any], path: Path) -> Path:
@@ -569,7 +530,9 @@ def plot_testbed(ts: pd.DataFrame, steady: dict[str, Any], path: Path) -> Path:
             ax.legend(fontsize=8)
     axes[-1].set_xlabel("travel (mm)")
     state = "steady" if steady["steady"] else "NOT steady"
-    axes[0].set_title(f"slip {steady['slip_commanded']:g}, beta {steady['slip_angle_deg']:g} deg ({state} window shaded)", fontsize=9)
+    what = (f"slip {steady['slip_commanded']:g}" if steady["slip_commanded"] is not None else
+            f"{steady['drive']} (T {steady['drive_torque_Nm']:g} N m), slip {steady['slip_steady']:.3g}")
+    axes[0].set_title(f"{what}, beta {steady['slip_angle_deg']:g} deg ({state} window shaded)", fontsize=9)
     save_figure_atomic(fig, path, dpi=110)
     return path
 
@@ -631,6 +594,10 @@ def analyse(study: Study, plan: TestbedPlan, run_dir: Path, bed: dict[str, Any],
         )
     if lost:
         raise EngineError(f"the testbed run lost {lost} grains", run_dir=str(run_dir))
+    if plan.spin_free and (markers.get("done") or {}).get("spin_proxy") != 1.0:
+        raise EngineError("the testbed's spin proxy atom left the box: the wheel spun out (turned more than "
+                          f"{0.5 * (study.bed.length_m) / SPIN_LEVER_M:.0f} rad); lower testbed.drive_torque_Nm",
+                          run_dir=str(run_dir))
     return summary
 
 
@@ -661,12 +628,17 @@ SLIP_CURVE_PNG = "slip_curve.png"
 def slip_curve_table(results: pd.DataFrame) -> pd.DataFrame:
     """The slip curve from a sweep's results table (regomech.execution.results.load_study): one row
     per finished testbed case, sorted by slip angle then slip. ``slip`` is the commanded
-    slip; the measured one, the coefficients and the steady flag follow the standard columns."""
-    need = [f"testbed.{c}" for c in ("slip_commanded", "slip_angle_deg", *CHANNELS)]
+    slip, or with a free spin (towed, torque) the steady slip measured; the measured one, the
+    coefficients and the steady flag follow the standard columns."""
+    need = [f"testbed.{c}" for c in ("slip_angle_deg", *CHANNELS)]
     if any(c not in results.columns for c in need):
         return pd.DataFrame(columns=list(SLIP_CURVE_COLUMNS))
-    done = results.dropna(subset=["testbed.slip_commanded", "testbed.drawbar_pull_N"])
-    out = pd.DataFrame({"slip": done["testbed.slip_commanded"].astype(float),
+    slip = pd.Series(np.nan, index=results.index, dtype=float)
+    for col in ("testbed.slip_steady", "testbed.slip_commanded"):  # commanded wins where there is one
+        if col in results.columns:
+            slip = pd.to_numeric(results[col], errors="coerce").where(lambda x: x.notna(), slip)
+    done = results.assign(_slip=slip).dropna(subset=["_slip", "testbed.drawbar_pull_N"])
+    out = pd.DataFrame({"slip": done["_slip"].astype(float),
                         "slip_angle_deg": done["testbed.slip_angle_deg"].astype(float)})
     for ch in CHANNELS:
         out[ch] = done[f"testbed.{ch}"].astype(float)
@@ -675,6 +647,7 @@ def slip_curve_table(results: pd.DataFrame) -> pd.DataFrame:
         "slip_measured": "testbed.slip_measured", "drawbar_pull_coefficient": "testbed.drawbar_pull_coefficient",
         "torque_coefficient": "testbed.torque_coefficient", "tractive_efficiency": "testbed.tractive_efficiency",
         "load_N": "testbed.load_N", "slip_radius_m": "testbed.slip_radius_m", "steady": "testbed.steady",
+        "drive": "testbed.drive", "drive_torque_Nm": "testbed.drive_torque_Nm", "slip_steady_se": "testbed.slip_steady_se",
     }
     for name, col in extra.items():
         if col in done.columns:

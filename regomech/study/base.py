@@ -1,7 +1,6 @@
 """The base of every study table: unknown keys are errors, and a validated table is frozen."""
 from __future__ import annotations
 
-import sys
 
 from pydantic import (
     BaseModel,
@@ -9,10 +8,6 @@ from pydantic import (
 )
 
 
-if sys.version_info >= (3, 11):
-    pass
-else:  # pragma: no cover
-    pass
 
 
 class FrozenModel(BaseModel):

@@ -8,7 +8,6 @@ All quantities are SI. Names carry a unit suffix where the unit is not obvious
 from __future__ import annotations
 
 import json
-import sys
 from typing import Any, Literal
 
 from pydantic import (
@@ -27,10 +26,6 @@ from regomech.study.timestep import (
     study_experiments,
 )
 
-if sys.version_info >= (3, 11):
-    pass
-else:  # pragma: no cover
-    pass
 from regomech.study.base import FrozenModel
 from regomech.study.soil import Bed, Contact, Grains, check_cohesion
 from regomech.study.rigs import TestbedConfig, TimeScalingConfig, TriaxialConfig, WheelConfig, check_testbed_fits

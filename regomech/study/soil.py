@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-import sys
 from typing import Annotated, Literal, Union
 
 from pydantic import (
@@ -12,10 +11,6 @@ from pydantic import (
 
 from regomech.study.strict import Int, Num
 
-if sys.version_info >= (3, 11):
-    pass
-else:  # pragma: no cover
-    pass
 from regomech.study.base import FrozenModel
 
 
