@@ -160,7 +160,7 @@ def _with_cloud_dump(text: str, cut: bool) -> str:
     dump = ["dump dcloud all custom 1 cloud.dump id type x y z radius mass", "dump_modify dcloud sort id"]
     rest = ["undump dcloud"]
     if cut:
-        tail = [ln for ln in lines[k + 1:] if ln.startswith("unfix ins") or ln.startswith('print "INSERTED')]
+        tail = [ln for ln in lines[k + 1:] if ln.startswith("unfix ins") or ln.startswith('print "CELL_INSERTED')]
         return "\n".join(lines[:k] + dump + [lines[k]] + rest + tail) + "\n"
     return "\n".join(lines[:k] + dump + [lines[k]] + rest + lines[k + 1:]) + "\n"
 

@@ -56,3 +56,34 @@ def test_layer_name_cannot_inject() -> None:
         study_from_dict(
             {"bed": {"fill_height_m": 0.04, "layers": [{"name": "x\nshell touch /tmp/pwned", "thickness_m": 0.04}]}}
         )
+
+
+def test_markers_round_trip_through_the_deck_environment() -> None:
+    """Every protocol marker renders through the strict environment and parses back by the same object."""
+    from regomech.engine.markers import MARKERS
+    from regomech.engine.render import make_environment
+
+    env = make_environment()
+    for name, marker in MARKERS.items():
+        text = env.from_string("{{ markers[name].render(tag='soil', threshold=1e-6) }}").render(name=name)
+        assert text.split()[0] == marker.word
+        # as the engine prints it: each expression replaced by a number
+        printed = " ".join([marker.word, *(f"{k} 1.5" for k, _ in marker.fields)])
+        parsed = marker.parse(printed)
+        assert parsed is not None and set(parsed) == {k for k, _ in marker.fields}
+        assert marker.parse("OTHER step 1") is None
+
+
+def test_marker_missing_field_is_a_parse_error() -> None:
+    from regomech.engine.markers import MARKERS
+    from regomech.errors import ParseError
+
+    with pytest.raises(ParseError, match="lacks"):
+        MARKERS["consolidated"].parse("CONSOLIDATED step 10 H0 0.1")
+
+
+def test_marker_value_is_checked() -> None:
+    from regomech.engine.markers import MARKERS
+
+    with pytest.raises(RenderError):
+        MARKERS["settled"].render(tag="soil; shell rm -rf /")

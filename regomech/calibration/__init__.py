@@ -1,1 +1,2 @@
-"""calibration."""
+"""The loop with measured data: measurements, effects, the model study, DEM evaluation,
+comparison, surrogate, criteria, procedure and report."""

@@ -1,1 +1,1 @@
-"""cli."""
+"""The command line: the only modules that print or set exit codes."""

@@ -10,8 +10,6 @@ a LIGGGHTS command (LIGGGHTS has ``shell``, ``$()`` and ``&`` continuation).
 from __future__ import annotations
 
 import hashlib
-import math
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +17,8 @@ from typing import Any
 
 import jinja2
 
+from regomech.engine.deck_values import FILTERS, DeckToken
+from regomech.engine.markers import MARKERS
 from regomech.errors import RenderError
 
 def template_dir() -> Path:
@@ -32,65 +32,6 @@ def template_dir() -> Path:
 
 
 TEMPLATE_DIR = template_dir()
-
-_IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,63}$")
-_PATH = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+/*-]{0,250}$")  # '*': per-step dump file names
-_WORD = re.compile(r"^[a-z][a-z0-9_/]{0,31}$")
-
-
-class DeckToken(str):
-    """A string that has been checked by a deck filter and may be written into a deck."""
-
-
-def _num(value: Any) -> DeckToken:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise RenderError(f"expected a number for a deck value, got {value!r}")
-    v = float(value)
-    if not math.isfinite(v):
-        raise RenderError(f"non-finite number {value!r} cannot go into a deck")
-    return DeckToken(repr(v))
-
-
-def _int(value: Any) -> DeckToken:
-    if isinstance(value, bool) or not isinstance(value, int):
-        if isinstance(value, float) and value.is_integer():
-            value = int(value)
-        else:
-            raise RenderError(f"expected an integer for a deck value, got {value!r}")
-    return DeckToken(str(int(value)))
-
-
-def _ident(value: Any) -> DeckToken:
-    if not isinstance(value, str) or not _IDENT.fullmatch(value):
-        raise RenderError(f"{value!r} is not a safe LIGGGHTS identifier (allowed: [A-Za-z_][A-Za-z0-9_]*)")
-    return DeckToken(value)
-
-
-def _path(value: Any) -> DeckToken:
-    s = str(value)
-    if not _PATH.fullmatch(s) or ".." in s.split("/"):
-        raise RenderError(
-            f"{s!r} is not a safe deck file name (allowed: letters, digits, _ . + - /, "
-            "relative, no '..', no spaces or shell characters)"
-        )
-    return DeckToken(s)
-
-
-def _word(value: Any) -> DeckToken:
-    if not isinstance(value, str) or not _WORD.fullmatch(value):
-        raise RenderError(f"{value!r} is not a safe LIGGGHTS keyword")
-    return DeckToken(value)
-
-
-def _words(values: Any) -> DeckToken:
-    if isinstance(values, str):
-        raise RenderError(f"expected a list of keywords, got the string {values!r}")
-    return DeckToken(" ".join(_word(v) for v in values))
-
-
-def _nums(values: Any) -> DeckToken:
-    return DeckToken(" ".join(_num(v) for v in values))
-
 
 def _finalize(value: Any) -> Any:
     if isinstance(value, DeckToken):
@@ -114,7 +55,8 @@ def make_environment(template_dir: Path = TEMPLATE_DIR, extra_dirs: Sequence[Pat
         trim_blocks=True,
         lstrip_blocks=True,
     )
-    env.filters.update(num=_num, int=_int, ident=_ident, path=_path, word=_word, words=_words, nums=_nums)
+    env.filters.update(FILTERS)
+    env.globals["markers"] = MARKERS  # the deck protocol's print lines (regomech.engine.markers)
     return env
 
 
@@ -150,5 +92,5 @@ def render_template(
     except jinja2.TemplateNotFound as err:
         raise RenderError(f"template not found: {err.name} (in {TEMPLATE_DIR})") from None
     name = deck_name or template.removesuffix(".j2")
-    _path(name)
+    FILTERS["path"](name)  # the deck file name is checked as any path
     return RenderedDeck(name=name, text=text)

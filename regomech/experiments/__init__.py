@@ -1,1 +1,2 @@
-"""experiments."""
+"""One module per experiment (fill, wheel, time scaling, testbed, triaxial), registered in
+:mod:`regomech.experiments.registry`, and the study pipeline."""

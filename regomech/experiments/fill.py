@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 import shutil
 import warnings
 from dataclasses import dataclass
@@ -33,6 +32,7 @@ from regomech.study.identity import (  # noqa: F401  (re-exported: regomech.expe
 )
 from regomech.study.timestep import record_and_check_overlap
 from regomech.experiments.materials import grain_mass_kg, material_tables, seed_primes
+from regomech.engine.markers import MARKERS
 from regomech.engine.render import RenderedDeck, render_template
 from regomech.util import write_json_atomic
 
@@ -193,18 +193,11 @@ def write_fill_inputs(plan: FillPlan, study: Study, run_dir: Path) -> Path:
 
 
 # ---------------------------------------------------------------- analysis
-_INSERTED_RE = re.compile(r"^INSERTED (\S+) (\d+) grains mass (\S+) kg")
-_SETTLED_RE = re.compile(r"^SETTLED (\S+) step (\d+) ke (\S+)")
-
-
 def parse_fill_screen(screen: Path) -> dict[str, Any]:
-    inserted: dict[str, int] = {}
-    settled: dict[str, float] = {}
-    for line in screen.read_text(errors="replace").splitlines():
-        if m := _INSERTED_RE.match(line):
-            inserted[m.group(1)] = int(m.group(2))
-        elif m := _SETTLED_RE.match(line):
-            settled[m.group(1)] = float(m.group(3))
+    """Grains inserted and settled kinetic energy per layer, from the deck's markers."""
+    lines = screen.read_text(errors="replace").splitlines()
+    inserted = {m["layer"]: int(m["grains"]) for m in MARKERS["inserted"].find_all(lines)}
+    settled = {m["layer"]: float(m["ke"]) for m in MARKERS["settled"].find_all(lines)}
     return {"inserted": inserted, "settled_ke_J": settled}
 
 

@@ -52,6 +52,7 @@ from regomech.io import read_dump, read_fix_print
 from regomech.io.bindump import COLUMNS_SUFFIX
 from regomech.experiments.meshes import build_wheel_stl, mesh_cache_dir
 from regomech.experiments.mesh_checks import check_mesh, load_user_stl
+from regomech.engine.markers import MARKERS
 from regomech.engine.render import RenderedDeck, render_template
 from regomech.analysis.steady_state import steady_state
 from regomech.util import save_figure_atomic, write_json_atomic, write_text_atomic
@@ -239,6 +240,7 @@ def plan_testbed(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path |
             "settle_max_chunks": max(1, int(math.ceil(tb.settle_max_s / (chunk * dt) - 1e-9))),
             "print_every": print_every,
             "timeseries_file": TIMESERIES_RAW,
+            "timeseries_columns": TIMESERIES_COLUMNS,
             "drive_steps": drive_steps,
             "dump_file": DUMP_NAME,
             "final_stl": FINAL_STL,
@@ -286,26 +288,18 @@ def parse_screen(screen: Path) -> dict[str, Any]:
     """The deck's markers: start step, settle chunks, settled/failed line, drive start, end."""
     out: dict[str, Any] = {"settle_chunks": [], "settled": None, "settle_failed": None}
 
-    def fields(words: list[str]) -> dict[str, float]:
-        return {words[i]: float(words[i + 1]) for i in range(0, len(words) - 1, 2)}
+    def numbers(pairs: dict[str, str]) -> dict[str, float]:
+        return {k: float(v) for k, v in pairs.items()}
 
-    for line in screen.read_text(errors="replace").splitlines():
-        w = line.split()
-        if not w:
-            continue
-        if w[0] == "TESTBED_START":
-            out["start_step"] = int(w[2])
-            out["grains_start"] = int(w[4])
-        elif w[0] == "SETTLE" and len(w) > 3:
-            out["settle_chunks"].append(fields(w[1:]))
-        elif w[0] == "SETTLED":
-            out["settled"] = fields(w[1:])
-        elif w[0] == "SETTLE_FAILED":
-            out["settle_failed"] = fields(w[1:])
-        elif w[0] == "DRIVE_START":
-            out["drive_start"] = fields(w[1:])
-        elif w[0] == "TESTBED_DONE":
-            out["done"] = fields(w[1:])
+    lines = screen.read_text(errors="replace").splitlines()
+    if start := MARKERS["testbed_start"].find_all(lines):
+        out["start_step"] = int(start[0]["step"])
+        out["grains_start"] = int(start[0]["grains"])
+    out["settle_chunks"] = [numbers(p) for p in MARKERS["slide_settle"].find_all(lines)]
+    for key, name in (("settled", "slide_settled"), ("settle_failed", "slide_settle_failed"),
+                      ("drive_start", "drive_start"), ("done", "testbed_done")):
+        if found := MARKERS[name].find_all(lines):
+            out[key] = numbers(found[-1])
     if "start_step" not in out:
         raise EngineError(f"{screen}: no TESTBED_START line; the deck did not start")
     if "drive_start" not in out:
@@ -564,7 +558,7 @@ def analyse(study: Study, plan: TestbedPlan, run_dir: Path, bed: dict[str, Any],
     """Time series, steady.json and plots from a finished run; raise after writing them if
     the slide never settled or grains were lost."""
     markers = parse_screen(run_dir / "screen.txt")
-    raw = read_fix_print(run_dir / TIMESERIES_RAW, columns=TIMESERIES_COLUMNS)
+    raw = read_fix_print(run_dir / TIMESERIES_RAW, expect=TIMESERIES_COLUMNS)
     drive_step = int(markers["drive_start"]["step"])
     ts = testbed_timeseries(raw, plan, drive_step)
     summary = summarise(ts, study, plan, markers, run_dir, wall_s)

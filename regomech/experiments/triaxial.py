@@ -42,7 +42,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +67,7 @@ from regomech.analysis.mohr_coulomb import (
     plot_stress_strain,
     strength_summary,
 )
+from regomech.engine.markers import MARKERS
 from regomech.engine.render import RenderedDeck, render_template
 from regomech.util import write_json_atomic, write_text_atomic
 from regomech.experiments.triaxial_report import cell_report, shear_curve
@@ -328,6 +328,7 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
             "rest_steps": rest_steps,
             "shear_steps": shear_steps,
             "history_file": HISTORY_FILE,
+            "history_columns": list(HISTORY_COLUMNS),
             "dump_file": DUMP_FILE,
         }
     )
@@ -413,27 +414,21 @@ def render(study: Study, out_dir: Path, ranks: int, bed_dir: Path | None = None)
     return written
 
 
-_INSERTED_RE = re.compile(r"^INSERTED n (\d+) mass (\S+)")
-_CONSOLIDATED_RE = re.compile(
-    r"^CONSOLIDATED step (\d+) H0 (\S+) V0 (\S+) sxx (\S+) syy (\S+) szz (\S+) n (\d+) mass (\S+)"
-)
-_DONE_RE = re.compile(r"^SHEAR_DONE step (\d+) n (\d+)")
-
-
 def _parse_screen(screen: Path) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    for line in screen.read_text(errors="replace").splitlines():
-        if m := _INSERTED_RE.match(line):
-            out["inserted"] = int(m.group(1))
-            out["mass_kg"] = float(m.group(2))
-        elif m := _CONSOLIDATED_RE.match(line):
-            out["consolidated"] = {
-                "step": int(m.group(1)), "height_m": float(m.group(2)), "volume_m3": float(m.group(3)),
-                "sigma_xx_Pa": float(m.group(4)), "sigma_yy_Pa": float(m.group(5)),
-                "sigma_zz_Pa": float(m.group(6)), "n": int(m.group(7)),
-            }
-        elif m := _DONE_RE.match(line):
-            out["final_n"] = int(m.group(2))
+    lines = screen.read_text(errors="replace").splitlines()
+    if found := MARKERS["cell_inserted"].find_all(lines):
+        out["inserted"] = int(found[-1]["grains"])
+        out["mass_kg"] = float(found[-1]["mass_kg"])
+    if found := MARKERS["consolidated"].find_all(lines):
+        c = found[-1]
+        out["consolidated"] = {
+            "step": int(c["step"]), "height_m": float(c["H0"]), "volume_m3": float(c["V0"]),
+            "sigma_xx_Pa": float(c["sxx"]), "sigma_yy_Pa": float(c["syy"]),
+            "sigma_zz_Pa": float(c["szz"]), "n": int(c["grains"]),
+        }
+    if found := MARKERS["shear_done"].find_all(lines):
+        out["final_n"] = int(found[-1]["grains"])
     for key in ("inserted", "consolidated", "final_n"):
         if key not in out:
             raise ParseError(f"{screen}: the deck's {key.upper()} line is missing (run incomplete?)")
@@ -450,9 +445,7 @@ def read_history(plan: CellPlan, run_dir: Path) -> pd.DataFrame:
     log (not used here) carries the doubled setup rows. A repeated step would be such a
     setup row and is dropped.
     """
-    hist = read_fix_print(run_dir / HISTORY_FILE)
-    if list(hist.columns) != list(HISTORY_COLUMNS):
-        raise ParseError(f"{run_dir / HISTORY_FILE}: columns {list(hist.columns)}, expected {list(HISTORY_COLUMNS)}")
+    hist = read_fix_print(run_dir / HISTORY_FILE, expect=HISTORY_COLUMNS)
     return hist.drop_duplicates("step", keep="first").reset_index(drop=True)
 
 

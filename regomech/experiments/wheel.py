@@ -41,6 +41,7 @@ from regomech.io.bindump import COLUMNS_SUFFIX
 from regomech.experiments.meshes import build_wheel_stl, check_mesh, load_user_stl, mesh_cache_dir
 from regomech.analysis.contact import inertial_number as shear_inertial_number
 from regomech.study.timestep import record_and_check_overlap
+from regomech.engine.markers import MARKERS
 from regomech.engine.render import RenderedDeck, render_template
 from regomech.util import save_figure_atomic, write_json_atomic, write_text_atomic
 
@@ -137,6 +138,7 @@ def plan_wheel(study: Study, bed: dict[str, Any], ranks: int, mesh_dir: Path | N
             "wheel_stl": "wheel.stl",
             "print_every": print_every,
             "timeseries_file": TIMESERIES_RAW,
+            "timeseries_columns": TIMESERIES_COLUMNS,
             "settle_steps": settle_steps,
             "dig_steps": dig_steps,
             "dump_file": DUMP_NAME,
@@ -387,17 +389,15 @@ def run(
 
 
 def _start_step(screen: Path) -> int:
-    for line in screen.read_text(errors="replace").splitlines():
-        if line.startswith("WHEEL_START step"):
-            return int(line.split()[2])
-    raise EngineError(f"{screen}: no WHEEL_START line; the deck did not start")
+    found = MARKERS["wheel_start"].first(screen)
+    if found is None:
+        raise EngineError(f"{screen}: no WHEEL_START line; the deck did not start")
+    return int(found["step"])
 
 
 def _grains_at_end(screen: Path) -> int | None:
-    for line in screen.read_text(errors="replace").splitlines():
-        if line.startswith("WHEEL_DONE"):
-            return int(line.split()[-1])
-    return None
+    found = MARKERS["wheel_done"].first(screen)
+    return int(found["grains"]) if found is not None else None
 
 
 def analyse(
@@ -410,7 +410,7 @@ def analyse(
     bed_dir: Path | None = None,
 ) -> dict[str, Any]:
     start = _start_step(run_dir / "screen.txt")
-    raw = read_fix_print(run_dir / TIMESERIES_RAW, columns=TIMESERIES_COLUMNS)
+    raw = read_fix_print(run_dir / TIMESERIES_RAW, expect=TIMESERIES_COLUMNS)
     ts = wheel_timeseries(
         raw,
         {

@@ -118,14 +118,20 @@ def _is_default_print_title(words: Sequence[str]) -> bool:
     return [w.lower() for w in words[:5]] == ["fix", "print", "output", "for", "fix"]
 
 
-def read_fix_print(path: PathLike, columns: Sequence[str] | None = None) -> pd.DataFrame:
+def read_fix_print(
+    path: PathLike, columns: Sequence[str] | None = None, expect: Sequence[str] | None = None
+) -> pd.DataFrame:
     """Read a ``fix print ... file`` output: whitespace-separated numbers, one line per print.
 
     With ``columns=None`` the names come from the first line when it is a ``#`` title (as set
     by the deck's ``title "# step zmax ke"``); the engine's default title carries no names,
-    so then ``columns`` must be given. A ``step`` column is returned as int64.
+    so then ``columns`` must be given. ``expect`` is the column list the deck was rendered with
+    (one definition, in the experiment's module): the file's title must name exactly these, so a
+    changed template cannot be read with mislabelled columns. A ``step`` column is returned as int64.
     """
     table = _Table(path)
+    if expect is not None and columns is not None:
+        raise ValueError("read_fix_print: give columns= (no title) or expect= (check the title), not both")
     if columns is None:
         if not table.comments:
             raise ParseError(f"{table.path}:1: no '#' title line with column names; pass columns=")
@@ -137,6 +143,11 @@ def read_fix_print(path: PathLike, columns: Sequence[str] | None = None) -> pd.D
                 "(or give the fix a title such as \"# step zmax\")"
             )
         names = dedupe(list(words))
+        if expect is not None and names != list(expect):
+            raise ParseError(
+                f"{table.path}:{lineno}: the title names columns {names}, but the deck was rendered with {list(expect)} "
+                "(a template and its experiment module disagree)"
+            )
     else:
         names = dedupe(list(columns))
     if table.n_rows and table.first_width != len(names):

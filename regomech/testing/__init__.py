@@ -1,1 +1,1 @@
-"""testing."""
+"""Helpers for tests and shipped synthetic datasets (not used by the pipeline)."""
