@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,27 +20,36 @@ from regomech.calibration.evaluator import RunOutput
 # ---------------------------------------------------------------- aligning model output
 def model_frame(run: RunOutput, measured: Measured) -> pd.DataFrame:
     """The model's output of ``run`` on the measurement's axes: columns ``group``, ``x`` and the
-    channels (wheel: time on the data's clock, dig phase only; triaxial: strain, per sigma3)."""
+    channels (wheel: time on the data's clock, dig phase only; triaxial: strain, per sigma3; slip
+    curve: one row per point, ``row`` its measured row, with each channel's steady ``_se``)."""
     if run.raw is None:
         raise EngineError(f"run {run.case_id} has no output")
-    raw = run.raw
-    if measured.kind == "wheel":
-        dt = float(run.summary.get("dt_s") or Study.model_validate(run.study).dt_s())
-        settle_s = float(get_dotted(run.study, "wheel.settle_s", 0.0))
-        t_spin = int(round(settle_s / dt)) * dt
-        ts = raw.sort_values("time_s")
-        sink = ts["sinkage_m"].to_numpy(dtype=float)
-        if measured.sinkage_zero == "spin_start":
-            sink = sink - float(np.interp(t_spin, ts["time_s"].to_numpy(), sink))
-        out = pd.DataFrame({
-            "group": 0.0,
-            "x": ts["time_s"].to_numpy(dtype=float) - t_spin + measured.spin_start_s,
-            "torque_Nm": ts["torque_Nm"].to_numpy(dtype=float),
-            "sinkage_m": sink,
-            "force_z_N": ts["force_z_N"].to_numpy(dtype=float),
-        })
-        phase = ts["phase"].astype(str).to_numpy()
-        return out[phase == "dig"].reset_index(drop=True)
+    align = MODEL_FRAMES.get(measured.kind)
+    if align is None:
+        raise ConfigError(f"no model output alignment for a {measured.kind!r} measurement")
+    return align(run, run.raw, measured)
+
+
+def _wheel_frame(run: RunOutput, raw: pd.DataFrame, measured: Measured) -> pd.DataFrame:
+    dt = float(run.summary.get("dt_s") or Study.model_validate(run.study).dt_s())
+    settle_s = float(get_dotted(run.study, "wheel.settle_s", 0.0))
+    t_spin = int(round(settle_s / dt)) * dt
+    ts = raw.sort_values("time_s")
+    sink = ts["sinkage_m"].to_numpy(dtype=float)
+    if measured.sinkage_zero == "spin_start":
+        sink = sink - float(np.interp(t_spin, ts["time_s"].to_numpy(), sink))
+    out = pd.DataFrame({
+        "group": 0.0,
+        "x": ts["time_s"].to_numpy(dtype=float) - t_spin + measured.spin_start_s,
+        "torque_Nm": ts["torque_Nm"].to_numpy(dtype=float),
+        "sinkage_m": sink,
+        "force_z_N": ts["force_z_N"].to_numpy(dtype=float),
+    })
+    phase = ts["phase"].astype(str).to_numpy()
+    return out[phase == "dig"].reset_index(drop=True)
+
+
+def _triaxial_frame(run: RunOutput, raw: pd.DataFrame, measured: Measured) -> pd.DataFrame:
     groups = np.array(measured.groups)
     rows = []
     for s3, g in raw.groupby("sigma3_Pa"):
@@ -58,7 +67,37 @@ def model_frame(run: RunOutput, measured: Measured) -> pd.DataFrame:
     return pd.concat(rows, ignore_index=True)
 
 
+def _points_frame(run: RunOutput, raw: pd.DataFrame, measured: Measured) -> pd.DataFrame:
+    return raw.copy()  # combined from the points' steady.json on the measured axes (regomech.calibration.points)
+
+
+#: per measurement kind: the model's output on the measurement's axes
+MODEL_FRAMES: dict[str, Callable[[RunOutput, pd.DataFrame, Measured], pd.DataFrame]] = {
+    "wheel": _wheel_frame, "triaxial": _triaxial_frame, "slip_curve": _points_frame,
+}
+
+
 # ---------------------------------------------------------------- comparison
+def _strain_window(m: Measured, group: float) -> tuple[np.ndarray, float, float, float]:
+    """Triaxial: the rows of one confining pressure, over their strain range."""
+    rows = np.flatnonzero(m.frame["sigma3_Pa"].to_numpy() == group)
+    x = m.frame[m.x_column].to_numpy()[rows]
+    return rows, float(x.min()), float(x.max()), m.compare.bin_strain
+
+
+def _time_window(m: Measured, group: float) -> tuple[np.ndarray, float, float, float]:
+    """Wheel: the rows from the spin start to the end (or compare.t_max_s)."""
+    t = m.frame[m.x_column].to_numpy()
+    t1 = float(t[-1]) if m.compare.t_max_s is None else min(float(t[-1]), m.compare.t_max_s)
+    return np.flatnonzero((t >= m.spin_start_s) & (t <= t1)), m.spin_start_s, t1, m.compare.bin_s
+
+
+#: per binned kind: the measured rows, axis range and bin width of one group
+BIN_WINDOWS: dict[str, Callable[[Measured, float], tuple[np.ndarray, float, float, float]]] = {
+    "wheel": _time_window, "triaxial": _strain_window,
+}
+
+
 @dataclass
 class _Series:
     channel: str
@@ -78,24 +117,27 @@ class Comparison:
 
     def __init__(self, measured: Measured) -> None:
         self.m = measured
+        self.series: list[_Series] = self._build_series(measured)
+        self.size = sum(len(x.meas) for x in self.series)
+        if self.size < 3:
+            raise ConfigError(f"{measured.data_path}: fewer than 3 comparison bins; use smaller compare bins or more data")
+        self.meas = np.concatenate([s.meas for s in self.series])
+        self.sigma2 = np.concatenate([s.sigma**2 for s in self.series])
+        self.model_var = np.zeros(self.size)
+        self.model_noise: dict[str, Any] = {"method": "none (no replicate run)", "per_channel": {}}
+
+    def _build_series(self, measured: Measured) -> list[_Series]:
+        """Binned series of a time or strain axis, one per (group, channel)."""
         df = measured.frame
         xcol = measured.x_column
-        self.series: list[_Series] = []
+        series: list[_Series] = []
         offset = 0
+        window = BIN_WINDOWS.get(measured.kind)
+        if window is None:
+            raise ConfigError(f"no binned comparison for a {measured.kind!r} measurement")
         for group in measured.groups:
-            if measured.kind == "triaxial":
-                rows = np.flatnonzero(df["sigma3_Pa"].to_numpy() == group)
-                width = measured.compare.bin_strain
-                x = df[xcol].to_numpy()[rows]
-                x0 = float(x.min())
-                x1 = float(x.max())
-            else:
-                t = df[xcol].to_numpy()
-                t1 = float(t[-1]) if measured.compare.t_max_s is None else min(float(t[-1]), measured.compare.t_max_s)
-                rows = np.flatnonzero((t >= measured.spin_start_s) & (t <= t1))
-                width = measured.compare.bin_s
-                x = t[rows]
-                x0, x1 = measured.spin_start_s, t1
+            rows, x0, x1, width = window(measured, group)
+            x = df[xcol].to_numpy()[rows]
             n_full = int(math.floor((x1 - x0) / width + 1e-9))
             extra = (x1 - x0) - n_full * width
             n_bins = max(1, n_full + (1 if extra >= 0.5 * width else 0))
@@ -119,15 +161,9 @@ class Comparison:
                 span = float(hi - lo)
                 if not span > 0:
                     span = float(np.max(np.abs(v))) if len(v) and np.max(np.abs(v)) > 0 else 1.0
-                self.series.append(_Series(c, float(group), rows, b, counts, centres, meas, sig, span, offset))
+                series.append(_Series(c, float(group), rows, b, counts, centres, meas, sig, span, offset))
                 offset += len(good)
-        self.size = offset
-        if self.size < 3:
-            raise ConfigError(f"{measured.data_path}: fewer than 3 comparison bins; use smaller compare bins or more data")
-        self.meas = np.concatenate([s.meas for s in self.series])
-        self.sigma2 = np.concatenate([s.sigma**2 for s in self.series])
-        self.model_var = np.zeros(self.size)
-        self.model_noise: dict[str, Any] = {"method": "none (no replicate run)", "per_channel": {}}
+        return series
 
     # -- model vectors
     def bins_of(self, frame: pd.DataFrame) -> np.ndarray:
@@ -190,6 +226,9 @@ class Comparison:
                            "rmse": float(np.sqrt(np.mean(rs**2))), "scale": s.scale})
         channels = {c: float(np.mean(v)) for c, v in per_channel.items()}
         return {"total": float(np.mean(list(channels.values()))), "channels": channels, "series": series, "ss": ss}
+
+    def set_run_noise(self, frame: pd.DataFrame) -> None:
+        """The model's own noise from one run's output (none for binned series; see PointComparison)."""
 
     def set_model_noise(self, y_ref: np.ndarray, y_rep: np.ndarray) -> None:
         """Model noise from a replicate (bed seed + 1): mean square bin difference per series."""

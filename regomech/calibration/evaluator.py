@@ -142,7 +142,7 @@ class Evaluator:
 
     def _read(self, cid: str, study: Study) -> RunOutput:
         cdir = self._case_dir(cid)
-        kind = "wheel" if "wheel" in study.steps else "triaxial"
+        kind = next(st for st in reversed(study.steps) if st != "fill")  # the test the case runs
         rec_path = cdir / "case.json"
         try:
             rec = json.loads(rec_path.read_text())

@@ -48,6 +48,16 @@ leg against one measurement (:mod:`regomech.calibration.measured`) and predicts 
    wheel calibration predicts the triaxial c and phi, a triaxial calibration the wheel's torque
    and sinkage; with ``other`` (a measurement of that test) its error is reported.
 
+Measurement kinds dispatch through tables, never "wheel or else triaxial": the model study
+(:data:`regomech.calibration.model.MODEL_COMPLETION`), the model's output on the measured axes
+(:data:`regomech.calibration.compare.MODEL_FRAMES`), the comparison
+(:func:`regomech.calibration.points.comparison_for`) and the other test (``OTHER_TEST``). A slip
+curve (``kind = "slip_curve"``) is point-wise: each model evaluation is one testbed case per
+measured (slip, slip angle) point on one shared bed (points above the ``testbed.slip`` cap are
+skipped and listed), compared per point on the channels present with sigma^2 = C_sigma^2 + the
+model's steady-state se^2; model points whose steady-state test failed are listed in the report
+(:mod:`regomech.calibration.points`). No other test is predicted from a slip curve.
+
 Every DEM run is a case of the executor (:mod:`regomech.execution`): a directory per hash of the
 resolved study under the cache, so a repeated evaluation costs nothing; batches run in parallel.
 """
@@ -56,7 +66,6 @@ from __future__ import annotations
 import copy
 import math
 import time
-import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,15 +75,17 @@ import numpy as np
 
 from regomech.study.load import read_study_dict, study_from_dict
 from regomech.calibration.effects import CATALOGUE, Effect, effects_for, get_effect
-from regomech.errors import ConfigError, EngineError, RegomechError
+from regomech.errors import ConfigError, EngineError
 from regomech.calibration.measured import Measured, load_measured
-from regomech.util import deep_merge, get_dotted, set_dotted, write_json_atomic, write_text_atomic
+from regomech.util import get_dotted, set_dotted, write_json_atomic, write_text_atomic
 from regomech.calibration.criteria import (
     DELTA_BIC_MAX, DESIGN_FRACTIONS, LOOP_DIR, MAX_ROUNDS, MIN_ERROR_DROP, SCREEN_FACTOR, Score, fmt_value, snap_to_grid,
 )
-from regomech.calibration.model import model_study_dict, soil_of
+from regomech.calibration.model import model_notes, model_points, model_study_dict, slip_points, soil_of
 from regomech.calibration.evaluator import Evaluator, RunOutput
 from regomech.calibration.compare import Comparison, model_frame
+from regomech.calibration.points import combine_points, comparison_for
+from regomech.calibration.predict import OTHER_TEST, predict_other
 from regomech.calibration.surrogate import (
     PSpec, Surrogate, build_increments, curvature_sigma, fit_bounded, param_value, surrogate_objective,
 )
@@ -106,7 +117,9 @@ class LoopRun:
         self.use_replicate = model_noise
         self.model = model_study_dict(base, measured)
         self.kind = measured.kind
-        self.comp = Comparison(measured)
+        self.comp = comparison_for(measured)
+        self.skipped_points = slip_points(measured)[1] if measured.kind == "slip_curve" else []
+        self.unsteady: list[dict[str, Any]] = []
         self.runs: list[RunOutput] = []
         self.vectors: dict[str, np.ndarray] = {}
         self.free = [PSpec(k, float(lo), float(hi), "free") for k, (lo, hi) in measured.free.items()]
@@ -120,6 +133,9 @@ class LoopRun:
             ok, why = e.applicable(self.kind, measured.conditions)
             if ok and e.name in measured.effects.exclude:
                 ok, why = False, "excluded by the sidecar ([effects] exclude)"
+            missing = [p.scale_channel for p in e.params if p.scale_channel and p.scale_channel not in measured.channels]
+            if ok and missing:
+                ok, why = False, f"the measurement has no {', '.join(missing)} (the channel it acts on)"
             if ok:
                 self.cands.append(e)
             else:
@@ -159,12 +175,34 @@ class LoopRun:
             d.setdefault("bed", {})["seed"] = int(get_dotted(d, "bed.seed", 12345)) + 1
         return d
 
+    def cases(
+        self, params: Mapping[str, float], role: str
+    ) -> tuple[dict[str, float], dict[str, Any], list[tuple[int, dict[str, Any]]] | None]:
+        """The DEM parameters, model study and (point-wise kinds) point studies of one evaluation."""
+        dem_params = {k: v for k, v in params.items() if ":" not in k or get_effect(k.split(":")[0]).needs_dem}
+        d = self.study_for(dem_params, role)
+        return dem_params, d, model_points(d, self.m)
+
     def run(self, requests: Sequence[tuple[dict[str, float], str]]) -> list[RunOutput]:
-        reqs = []
+        reqs: list[tuple[dict[str, float], dict[str, Any], str]] = []
+        spans = []
         for params, role in requests:
-            dem_params = {k: v for k, v in params.items() if ":" not in k or get_effect(k.split(":")[0]).needs_dem}
-            reqs.append((dem_params, self.study_for(dem_params, role), role))
-        outs = self.ev.evaluate(reqs)
+            dem_params, d, pts = self.cases(params, role)
+            spans.append((dem_params, d, role, pts, len(reqs)))
+            reqs += [(dem_params, sd, role) for _, sd in pts] if pts is not None else [(dem_params, d, role)]
+        subs = self.ev.evaluate(reqs)
+        outs = []
+        for dem_params, d, role, pts, i0 in spans:
+            if pts is None:
+                outs.append(subs[i0])
+                continue
+            o = combine_points(dem_params, role, d, [r for r, _ in pts], subs[i0:i0 + len(pts)], self.m, self.m.channels)
+            for u in o.summary.get("unsteady_points", []):
+                if not any(x["case_id"] == u["case_id"] for x in self.unsteady):
+                    self.unsteady.append({**u, "role": role})
+                    self.log(f"    model point slip {u['slip']:g}, slip angle {u['slip_angle_deg']:g} deg ({u['case_id']}, "
+                             f"{role}) is not steady: compared, and listed in the report")
+            outs.append(o)
         for o in outs:
             if o.ok and o.case_id not in self.vectors:
                 try:
@@ -270,6 +308,10 @@ class LoopRun:
         log(f"loop: {m.kind} measurement {m.name} ({len(m.frame)} rows, {self.comp.size} bins, channels "
             f"{', '.join(m.channels)}); free {', '.join(s.key for s in self.free) or 'none'}; candidates "
             f"{', '.join(e.name for e in self.cands) or 'none'}")
+        for note in model_notes(m):
+            log(f"note: {note}")
+        for sk in self.skipped_points:
+            log(f"  point skipped: slip {sk['slip']:g}, slip angle {sk['slip_angle_deg']:g} deg (line {sk['line']}): {sk['reason']}")
         reqs, designs = self.batch1_requests(ref)
         log(f"batch 1: reference, {len(self.free) * len(DESIGN_FRACTIONS)} design run(s) of the free parameters, "
             f"{'1 replicate, ' if self.use_replicate else ''}{sum(len(v) for v in designs.values())} candidate design run(s)")
@@ -277,6 +319,7 @@ class LoopRun:
         reference = outs[0]
         if not reference.ok:
             raise EngineError(f"the reference run of the baseline failed: {reference.reason}")
+        self.comp.set_run_noise(model_frame(reference, m))
         if self.use_replicate:
             rep = next(o for o in outs if o.role == "replicate")
             if rep.ok and rep.case_id in self.vectors:
@@ -335,7 +378,8 @@ class LoopRun:
         final = state
         unc = self._uncertainties(final)
         wall = time.monotonic() - t0
-        return {"baseline": baseline, "final": final, "rounds": rounds, "uncertainties": unc, "wall_s": wall}
+        return {"baseline": baseline, "final": final, "rounds": rounds, "uncertainties": unc, "wall_s": wall,
+                "notes": model_notes(m)}
 
     def _dem_effects(self, effects: Sequence[str]) -> set[str]:
         return {e for e in effects if get_effect(e).needs_dem}
@@ -437,66 +481,6 @@ class LoopRun:
                         "method": "chi2 curvature on the surrogate (Delta chi2 = 1)"} for s, v, sg in zip(usable, u, sig)}
 
 
-def predict_other(soil: Mapping[str, Any], other_kind: str, other_base: Mapping[str, Any], evaluator: Evaluator,
-                  other: Measured | None, log: Callable[[str], None]) -> dict[str, Any]:
-    """Run the other test with the calibrated soil; compare with its measurement if given."""
-    if other is not None:
-        d = model_study_dict(other_base, other)
-    else:
-        d = deep_merge(dict(other_base), {})
-        d.pop("sweep", None)
-        d["steps"] = ["fill", other_kind]
-        if other_kind == "wheel":
-            d.setdefault("wheel", {})["render"] = False
-    d = deep_merge(d, soil)
-    if "contact" in soil:
-        d["contact"] = copy.deepcopy(soil["contact"])
-    log(f"prediction: running the {other_kind} test with the calibrated soil")
-    try:
-        (run,) = evaluator.evaluate([({}, d, f"predict:{other_kind}")])
-    except ConfigError as err:
-        return {"kind": other_kind, "ok": False, "reason": str(err)}
-    out: dict[str, Any] = {"kind": other_kind, "ok": run.ok, "run": run.case_id, "soil": soil}
-    if not run.ok:
-        out["reason"] = run.reason
-        return out
-    s = run.summary
-    if other_kind == "triaxial":
-        out["predicted"] = {k: s.get(k) for k in ("friction_angle_peak_deg", "cohesion_peak_Pa",
-                                                   "friction_angle_critical_deg", "cohesion_critical_Pa")}
-    else:
-        out["predicted"] = {k: s.get(k) for k in ("steady_torque_mean_Nm", "final_sinkage_m", "sinkage_at_spin_start_m")}
-    if other is not None:
-        comp = Comparison(other)
-        y = comp.bins_of(model_frame(run, other))
-        out["error"] = comp.errors(y)
-        out["measured_file"] = str(other.sidecar_path)
-        out["measured"] = measured_figures(other)
-        out["_plot"] = (comp, y, run)
-    return out
-
-
-def measured_figures(m: Measured) -> dict[str, Any]:
-    """The measurement's own headline numbers (Mohr-Coulomb fit, or torque and sinkage)."""
-    if m.kind == "triaxial":
-        from regomech.analysis.mohr_coulomb import strength_summary
-
-        if len(m.groups) < 2:
-            return {}
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                s = strength_summary(m.frame)
-        except RegomechError as err:
-            return {"fit_error": str(err)}
-        return {"friction_angle_peak_deg": s["peak"]["friction_angle_deg"], "cohesion_peak_Pa": s["peak"]["cohesion_Pa"],
-                "friction_angle_critical_deg": s["critical"]["friction_angle_deg"], "cohesion_critical_Pa": s["critical"]["cohesion_Pa"]}
-    df = m.frame[m.frame["time_s"] >= m.spin_start_s]
-    t = df["time_s"].to_numpy()
-    late = df[t >= t[0] + 0.5 * (t[-1] - t[0])]
-    return {"steady_torque_mean_Nm": float(late["torque_Nm"].mean()), "final_sinkage_m": float(df["sinkage_m"].iloc[-10:].mean())}
-
-
 # ---------------------------------------------------------------- entry points
 def run_loop(
     measured: Measured,
@@ -523,6 +507,10 @@ def run_loop(
     from regomech.calibration.checks import check_loop_inputs
 
     check_loop_inputs(measured, model_study_dict(base, measured))  # before anything is written or run
+    other_kind = OTHER_TEST.get(measured.kind)
+    if other is not None and other.kind != other_kind:
+        raise ConfigError(f"{other.sidecar_path}: the other measurement of a {measured.kind} calibration must be a "
+                          f"{other_kind or 'test the loop predicts (none for this kind)'} test, got {other.kind}")
     out = Path(out_dir) / LOOP_DIR
     out.mkdir(parents=True, exist_ok=True)
     if candidates is not None:
@@ -535,13 +523,10 @@ def run_loop(
     baseline: LoopState = res["baseline"]
     final: LoopState = res["final"]
     prediction = None
-    if predict or other is not None:
-        other_kind = "triaxial" if measured.kind == "wheel" else "wheel"
-        if other is not None and other.kind != other_kind:
-            raise ConfigError(f"{other.sidecar_path}: the other measurement must be a {other_kind} test, got {other.kind}")
+    if other_kind is not None and (predict or other is not None):
         prediction = predict_other(soil_of(final.anchor.study), other_kind, other_base or base, ev, other, log)
     used = {k: ev.counts[k] - counts0[k] for k in counts0}
-    summary = summary_dict(lp, res, prediction, measured, study_source, used)
+    summary = summary_dict(lp, res, prediction, measured, study_source, used, out)
     write_json_atomic(out / "summary.json", summary)
     plots = write_plots(lp, baseline, final, res["rounds"], prediction, out)
     write_text_atomic(out / "report.md", report_markdown(summary, plots))
@@ -574,16 +559,24 @@ def plan_loop(
     reqs, _ = lp.batch1_requests(lp.reference_params())
     runs: list[dict[str, Any]] = []
     for params, role in reqs:
-        dem_params = {k: v for k, v in params.items() if ":" not in k or get_effect(k.split(":")[0]).needs_dem}
-        study = study_from_dict(lp.study_for(dem_params, role), source=f"loop run {role}")
-        runs.append({"role": role, "params": dem_params, "cost": estimate_cost(study, ranks)})
+        dem_params, d, pts = lp.cases(params, role)
+        for row, sd in pts if pts is not None else [(-1, d)]:
+            point = {} if row < 0 else {"point": {"slip": sd["testbed"]["slip"], "slip_angle_deg": sd["testbed"]["slip_angle_deg"]}}
+            try:
+                study = study_from_dict(sd, source=f"loop run {role}")
+            except ConfigError as err:  # the loop records such a run as failed; the plan says why
+                runs.append({"role": role, "params": dem_params, "cost": None, "invalid": str(err), **point})
+                continue
+            runs.append({"role": role, "params": dem_params, "cost": estimate_cost(study, ranks), **point})
     return {
         "kind": measured.kind,
+        "notes": model_notes(measured),
+        "skipped_points": lp.skipped_points,
         "free": {s.key: [s.lo, s.hi] for s in lp.free},
         "candidates": [e.name for e in lp.cands],
         "not_applicable": lp.not_applicable,
         "runs": runs,
-        "core_hours": sum(r["cost"].core_hours for r in runs),
+        "core_hours": sum(r["cost"].core_hours for r in runs if r["cost"] is not None),
     }
 
 

@@ -160,6 +160,7 @@ COLUMNS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 }
 DEFAULT_CHANNELS = {"wheel": ("torque_Nm", "sinkage_m"), "triaxial": ("deviator_stress_Pa", "volumetric_strain")}
 X_COLUMN = {"wheel": "time_s", "triaxial": "axial_strain", "slip_curve": "slip"}
+GROUP_COLUMN = {"triaxial": "sigma3_Pa", "slip_curve": "slip_angle_deg"}
 #: the testbed study fields a slip curve's rows give (not conditions)
 SLIP_FROM_DATA = ("testbed.slip", "testbed.slip_angle_deg")
 
@@ -260,6 +261,11 @@ class Measured:
     @property
     def x_column(self) -> str:
         return X_COLUMN[self.kind]
+
+    @property
+    def group_column(self) -> str | None:
+        """The column whose values are the groups (None: one group)."""
+        return GROUP_COLUMN.get(self.kind)
 
     @property
     def groups(self) -> list[float]:

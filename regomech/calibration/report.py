@@ -1,7 +1,8 @@
 """The loop's summary JSON, plots and Markdown report."""
 from __future__ import annotations
 
-from collections.abc import Mapping
+import os
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -35,8 +36,37 @@ def state_json(lp: LoopRun, st: LoopState) -> dict[str, Any]:
     }
 
 
+def relative(path: str | Path, base: Path) -> str:
+    """``path`` relative to ``base`` (the loop directory), so outputs hold no absolute paths."""
+    p = Path(path)
+    if not str(path) or not p.is_absolute():
+        return str(path)
+    return os.path.relpath(p, Path(base).absolute())
+
+
+def measured_json(m: Measured, base: Path) -> dict[str, Any]:
+    """The measurement's summary with its file paths relative to ``base``."""
+    d = m.summary()
+    d["sidecar"], d["data"] = relative(d["sidecar"], base), relative(d["data"], base)
+    return d
+
+
+#: the comparison's resolution per kind, as reported
+RESOLUTION: dict[str, Callable[[Measured], dict[str, Any]]] = {
+    "wheel": lambda m: {"bin_s": m.compare.bin_s},
+    "triaxial": lambda m: {"bin_strain": m.compare.bin_strain},
+    "slip_curve": lambda m: {"per_point": True},
+}
+X_LABEL = {"wheel": "time (s)", "triaxial": "axial strain (-)", "slip_curve": "slip (-)"}
+GROUP_LABEL = {"triaxial": "sigma3 {:g} Pa", "slip_curve": "slip angle {:g} deg"}
+
+
+def _group_label(kind: str, g: float) -> str:
+    return f" ({GROUP_LABEL[kind].format(g)})" if kind in GROUP_LABEL else ""
+
+
 def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | None, m: Measured, study_source: str,
-             used: Mapping[str, int]) -> dict[str, Any]:
+                 used: Mapping[str, int], out: Path) -> dict[str, Any]:
     baseline: LoopState = res["baseline"]
     final: LoopState = res["final"]
     unc = res["uncertainties"]
@@ -60,9 +90,11 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
     pred = None
     if prediction is not None:
         pred = {k: v for k, v in prediction.items() if not k.startswith("_")}
+        if "measured_file" in pred:
+            pred["measured_file"] = relative(pred["measured_file"], out)
     return {
-        "measured": m.summary(),
-        "study": study_source,
+        "measured": measured_json(m, out),
+        "study": relative(study_source, out),
         "kind": m.kind,
         "baseline_error": baseline.score.total,
         "final_error": final.score.total,
@@ -80,7 +112,7 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
         "model_noise": lp.comp.model_noise,
         "noise": {"sigma": m.noise, "source": m.noise_source},
         "comparison": {"bins": lp.comp.size, "normalisation": m.compare.normalisation,
-                       "bin_s" if m.kind == "wheel" else "bin_strain": m.compare.bin_s if m.kind == "wheel" else m.compare.bin_strain,
+                       **RESOLUTION.get(m.kind, lambda m: {})(m),
                        "channels": list(m.channels)},
         "thresholds": {"delta_bic_max": DELTA_BIC_MAX, "min_error_drop": MIN_ERROR_DROP, "screen_factor": SCREEN_FACTOR,
                        "criterion": f"added when delta BIC < {DELTA_BIC_MAX:g} and the total error drops by >= {MIN_ERROR_DROP:.0%}; "
@@ -93,7 +125,10 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
         "runs": [{"case_id": r.case_id, "role": r.role, "params": r.params, "ok": r.ok,
                   **({"reason": r.reason.splitlines()[0]} if not r.ok and r.reason else {}),
                   **({"bulk_density_kgm3": r.bed.get("bulk_density_kgm3")} if r.bed else {})} for r in lp.runs],
-        "cache": str(lp.ev.cache_dir),
+        "cache": relative(lp.ev.cache_dir, out),
+        "notes": res.get("notes", []),
+        "skipped_points": lp.skipped_points,
+        "unsteady_model_points": lp.unsteady,
         "backend": lp.ev.backend,
         "jobs": lp.ev.jobs,
         "wall_s": res["wall_s"],
@@ -127,25 +162,28 @@ def write_plots(lp: LoopRun, baseline: LoopState, final: LoopState, rounds: list
     files: dict[str, str] = {}
     chans = list(m.channels)
     groups = m.groups
-    xlabel = "time (s)" if m.kind == "wheel" else "axial strain (-)"
+    xlabel = X_LABEL.get(m.kind, m.x_column)
+    gcol = m.group_column
+    binned = m.kind == "wheel"  # one group, many samples: raw samples grey, bin means black
     before, after = _model_curve(lp, baseline), _model_curve(lp, final)
     # measured vs model
     fig = _figure(7.5, 2.6 * len(chans))
     axes = np.atleast_1d(fig.subplots(len(chans), 1, sharex=True))
     for ax, c in zip(axes, chans):
         for gi, g in enumerate(groups):
-            sel = m.frame["sigma3_Pa"] == g if m.kind == "triaxial" else np.ones(len(m.frame), bool)
+            sel = m.frame[gcol] == g if gcol is not None else np.ones(len(m.frame), bool)
             x = m.frame.loc[sel, m.x_column]
             col = f"C{gi}"
-            lab = f" (sigma3 {g:g} Pa)" if m.kind == "triaxial" else ""
-            ax.plot(x, m.frame.loc[sel, c], ".", ms=2, color="0.7" if m.kind == "wheel" else col, alpha=0.5,
-                    label="measured" + lab if gi == 0 or m.kind == "triaxial" else None)
-            s = next(s for s in comp.series if s.channel == c and s.group == g)
-            ax.plot(s.centres, s.meas, "o", ms=3.5, color="k" if m.kind == "wheel" else col,
-                    label="measured, bin means" if gi == 0 else None)
+            lab = _group_label(m.kind, g)
+            ax.plot(x, m.frame.loc[sel, c], ".", ms=2, color="0.7" if binned else col, alpha=0.5,
+                    label="measured" + lab if gi == 0 or not binned else None)
+            ser = next((s for s in comp.series if s.channel == c and s.group == g), None)
+            if ser is not None:
+                ax.plot(ser.centres, ser.meas, "o", ms=3.5, color="k" if binned else col,
+                        label="measured, compared" if gi == 0 else None)
             for frame, ls, name, cc in ((before, "--", "baseline", "C3"), (after, "-", "final", "C0")):
-                part = frame[frame["group"] == g]
-                ax.plot(part["x"], part[c], ls, lw=1.0, color=cc if m.kind == "wheel" else col,
+                part = frame[frame["group"] == g].sort_values("x")
+                ax.plot(part["x"], part[c], ls, lw=1.0, color=cc if binned else col,
                         label=f"model, {name}" if gi == 0 else None)
         ax.set_ylabel(_LABEL.get(c, c))
         ax.grid(alpha=0.3)
@@ -162,7 +200,7 @@ def write_plots(lp: LoopRun, baseline: LoopState, final: LoopState, rounds: list
         for s in [s for s in comp.series if s.channel == c]:
             rb = baseline.score.y[s.offset:s.offset + len(s.meas)] - s.meas
             ra = final.score.y[s.offset:s.offset + len(s.meas)] - s.meas
-            lab = f" sigma3 {s.group:g}" if m.kind == "triaxial" else ""
+            lab = _group_label(m.kind, s.group)
             ax.plot(s.centres, rb, "s--", ms=3, lw=0.8, color="C3", label="baseline" + lab)
             ax.plot(s.centres, ra, "o-", ms=3, lw=0.8, color="C0", label="final" + lab)
             band = np.sqrt(s.sigma**2 + comp.model_var[s.offset:s.offset + len(s.meas)])
@@ -213,7 +251,7 @@ def write_plots(lp: LoopRun, baseline: LoopState, final: LoopState, rounds: list
             ax.grid(alpha=0.3)
         axes[0].legend(fontsize=7)
         axes[0].set_title(f"prediction of {om.name} from the calibrated soil (no refit)", fontsize=9)
-        axes[-1].set_xlabel("time (s)" if om.kind == "wheel" else "axial strain (-)")
+        axes[-1].set_xlabel(X_LABEL.get(om.kind, om.x_column))
         save_figure_atomic(fig, out / "prediction.png", dpi=110)
         files["prediction"] = "prediction.png"
     return files
@@ -225,10 +263,19 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
     L.append(f"# Loop report: {m['name']} ({s['kind']})\n")
     L.append(f"Measurement `{m['sidecar']}` ({m['rows']} rows, channels {', '.join(m['channels'])}); study `{s['study']}`.\n")
     L.append(f"**Error (mean NRMSE over channels): {s['baseline_error']:.4g} before -> {s['final_error']:.4g} after** "
-             f"(ratio {s['error_ratio']:.2f}); effects added: "
+             f"(ratio {format(s['error_ratio'], '.2f') if s['error_ratio'] is not None else 'n/a'}); effects added: "
              f"{', '.join(e['name'] for e in s['effects_added']) or 'none'}; {s['dem_evaluations']} DEM evaluations: "
              f"{s['dem_runs']} run(s) by the engine, {s['dem_runs_cached']} from the cache, {s['dem_runs_failed']} failed; "
              f"{s['wall_s']:.0f} s.\n")
+    for note in s.get("notes", []):
+        L.append(f"Note: {note}.\n")
+    for sk in s.get("skipped_points", []):
+        L.append(f"Point skipped: slip {sk['slip']:g}, slip angle {sk['slip_angle_deg']:g} deg (line {sk['line']}): "
+                 f"{sk['reason']}.\n")
+    if s.get("unsteady_model_points"):
+        L.append("**Model points not steady** (compared with their steady-window mean and se, but their drift test "
+                 "failed): " + "; ".join(f"slip {u['slip']:g}, slip angle {u['slip_angle_deg']:g} deg ({u['role']}, "
+                                          f"{u['case_id']})" for u in s["unsteady_model_points"]) + ".\n")
     L.append("| channel | before | after |\n|---|---|---|")
     for c, v in s["channels_before"].items():
         L.append(f"| {c} | {v:.4g} | {s['channels_after'][c]:.4g} |")

@@ -79,10 +79,17 @@ def _dry_run(args: argparse.Namespace, candidates: list[str] | None) -> int:
     print(f"loop {measured.kind} measurement {measured.name}: inputs valid; free "
           + (", ".join(f"{k} [{lo:g}, {hi:g}]" for k, (lo, hi) in plan["free"].items()) or "none")
           + f"; candidates {', '.join(plan['candidates']) or 'none'}")
+    for note in plan["notes"]:
+        print(f"note: {note}")
+    for sk in plan["skipped_points"]:
+        print(f"point skipped: slip {sk['slip']:g}, slip angle {sk['slip_angle_deg']:g} deg (line {sk['line']}): {sk['reason']}")
     print(f"batch 1: {len(plan['runs'])} DEM run(s), about {plan['core_hours']:.3g} core-hours in all:")
     for i, run in enumerate(plan["runs"]):
         params = ", ".join(f"{k}={v:.4g}" for k, v in run["params"].items()) or "-"
-        print(f"  {i:3d}  {run['role']:24s} {params}  ({run['cost'].summary()})")
+        pt = run.get("point")
+        where = f" [slip {pt['slip']:g}, slip angle {pt['slip_angle_deg']:g} deg]" if pt else ""
+        cost = run["cost"].summary() if run["cost"] is not None else "invalid, would fail: " + run["invalid"].splitlines()[-1].strip()
+        print(f"  {i:3d}  {run['role']:24s} {params}{where}  ({cost})")
     print(f"later batches (confirmation fits, up to --max-rounds {args.max_rounds} effects, the prediction) "
           "depend on these results; nothing was run")
     return 0
