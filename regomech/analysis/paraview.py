@@ -12,7 +12,6 @@ reads and writes .vtu but not .vtp, and ParaView shows either the same way (grai
 """
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
@@ -21,6 +20,7 @@ import numpy as np
 
 from regomech.errors import ParseError
 from regomech.io import iter_dump_frames
+from regomech.util import write_json_atomic, write_text_atomic
 
 OUT_DIR = "paraview"
 PVD_NAME = "run.pvd"
@@ -87,7 +87,7 @@ def export_paraview(run_dir: str | Path, out_dir: str | Path | None = None) -> P
         lines.append(f'    <DataSet timestep="{t:.10g}" part="{part}" file={quoteattr(name)}/>')
     lines += ["  </Collection>", "</VTKFile>", ""]
     pvd = out / PVD_NAME
-    pvd.write_text("\n".join(lines))
-    (out / "frames.json").write_text(json.dumps(
-        {"frames": frames, "wheel_frames": sum(1 for e in entries if e[2] == 1), "dt_s": dt, "first_step": first_step}, indent=2))
+    write_text_atomic(pvd, "\n".join(lines))
+    write_json_atomic(out / "frames.json", {
+        "frames": frames, "wheel_frames": sum(1 for e in entries if e[2] == 1), "dt_s": dt, "first_step": first_step})
     return pvd

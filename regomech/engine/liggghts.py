@@ -37,6 +37,7 @@ from regomech.engine.settings import (
     engine_settings,
     user_config_path,
 )
+from regomech.util import write_json_atomic
 
 
 _SUPERVISOR = Path(__file__).with_name("supervise.py")
@@ -87,9 +88,7 @@ def _remember_version(key: str, version: str) -> None:
             known = {}
         known[key] = version
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(known, indent=1, sort_keys=True))
-        tmp.replace(path)
+        write_json_atomic(path, known)
     except OSError:
         pass
 
@@ -437,12 +436,9 @@ def _free_bytes(path: Path) -> int | None:
 
 
 def _write_provenance(path: Path, record: dict[str, Any]) -> None:
-    tmp = path.with_suffix(".json.tmp")
     try:
-        tmp.write_text(json.dumps(record, indent=2, sort_keys=True, default=str))
-        tmp.replace(path)
+        write_json_atomic(path, json.loads(json.dumps(record, sort_keys=True, default=str)))
     except OSError as err:
-        tmp.unlink(missing_ok=True)
         raise EngineError(f"cannot write {path}: {err.strerror}", run_dir=str(path.parent)) from None
 
 

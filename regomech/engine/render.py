@@ -20,6 +20,7 @@ import jinja2
 from regomech.engine.deck_values import FILTERS, DeckToken
 from regomech.engine.markers import MARKERS
 from regomech.errors import RenderError
+from regomech.util import write_text_atomic
 
 def template_dir() -> Path:
     """The deck templates: package data in an installed wheel (``regomech/liggghts_templates``),
@@ -73,11 +74,7 @@ class RenderedDeck:
 
     def write(self, directory: Path) -> Path:
         directory.mkdir(parents=True, exist_ok=True)
-        target = directory / self.name
-        tmp = target.with_suffix(target.suffix + ".tmp")
-        tmp.write_text(self.text)
-        tmp.replace(target)
-        return target
+        return write_text_atomic(directory / self.name, self.text)
 
 
 def render_template(

@@ -8,6 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from regomech.execution.slurm_options import SlurmOptions, SlurmOptionsError, check_int_option
+from regomech.util import write_text_atomic
 
 
 # --------------------------------------------------------------------------------------------
@@ -36,9 +37,7 @@ def write_task_list(commands: Sequence[str], path: Path) -> Path:
     if not checked:
         raise SlurmOptionsError("no commands: a job array needs at least one task")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(c + "\n" for c in checked), encoding="utf-8")
-    return path
+    return write_text_atomic(path, "".join(c + "\n" for c in checked))
 
 
 def _count_tasks(path: Path) -> int:

@@ -31,7 +31,7 @@ from regomech.execution.locks import LOCK_NAME, _mark, study_lock
 from regomech.execution.runner import prepare
 from regomech.execution.status import bed_done
 from regomech.study.sweep import Case, SweepPlan
-from regomech.util import write_json_atomic
+from regomech.util import write_json_atomic, write_text_atomic
 
 
 # ---------------------------------------------------------------- Slurm executor
@@ -128,7 +128,7 @@ def _submit(
         tasks = slurm.write_task_list(lines, sub / f"{name}.txt")
         script = sub / f"{name}.sbatch"
         text = slurm.render_array_script(tasks, settings.options(ntasks, _job_name(plan.base, what)), logs, sub)
-        script.write_text(text)
+        write_text_atomic(script, text)
         job = slurm.submit(script, dependency=dependency, dependency_type="afterok")
         outcome.job_ids.append(job)
         if on_event:

@@ -34,6 +34,7 @@ the spin rate when it is free) must not drift. Means carry a block-averaging sta
 """
 from __future__ import annotations
 
+import io
 import math
 import warnings
 from dataclasses import dataclass
@@ -153,9 +154,9 @@ def write_yawed_stl(src: Path, dst: Path, beta_rad: float) -> Path:
     pts = np.asarray(mesh.points, dtype=np.float64) @ yaw_matrix(beta_rad).T
     tri = mesh.cells_dict["triangle"]
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f".{dst.name}.tmp")
-    meshio.write(tmp, meshio.Mesh(points=pts, cells=[("triangle", tri)]), file_format="stl", binary=False)
-    tmp.replace(dst)
+    buf = io.StringIO()
+    meshio.write(buf, meshio.Mesh(points=pts, cells=[("triangle", tri)]), file_format="stl", binary=False)
+    write_text_atomic(dst, buf.getvalue())
     return dst
 
 
@@ -566,9 +567,7 @@ def analyse(study: Study, plan: TestbedPlan, run_dir: Path, bed: dict[str, Any],
     lost = int(bed.get("n_spheres", bed["n_grains"])) - int(n_end) if n_end is not None else None
     summary["n_grains"] = int(bed["n_grains"])
     summary["lost_grains"] = lost
-    tmp = run_dir / ".timeseries.csv.tmp"
-    ts.to_csv(tmp, index=False, float_format="%.10g")
-    tmp.replace(run_dir / "timeseries.csv")
+    write_text_atomic(run_dir / "timeseries.csv", ts.to_csv(index=False, float_format="%.10g"))
     plot_testbed(ts, summary, run_dir / "testbed.png")
     if study.testbed.render:
         try:

@@ -433,9 +433,7 @@ def analyse(
     )
     if bed_dir is not None:
         summary["wall_influence"] = wall_influence(bed_dir, run_dir, study)
-    tmp = run_dir / ".timeseries.csv.tmp"
-    ts.to_csv(tmp, index=False, float_format="%.10g")
-    tmp.replace(run_dir / "timeseries.csv")
+    write_text_atomic(run_dir / "timeseries.csv", ts.to_csv(index=False, float_format="%.10g"))
     plot_torque_sinkage(ts, run_dir / "torque_sinkage.png")
     if study.wheel.render:
         try:
