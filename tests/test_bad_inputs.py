@@ -232,6 +232,20 @@ STUDY_ROWS: list[Row] = [
         "testbed.drive_torque_Nm = 500 N m is out of range for this wheel: allowed -2.4 to 2.4 N m"),
     Row("tb-torque-huge", _TESTBED + 'drive = "torque"\ndrive_torque_Nm = 1e6\n', "testbed.drive_torque_Nm"),
     Row("tb-inertia-neg", _TESTBED + 'drive = "towed"\nwheel_inertia_kgm2 = -1.0\n', "testbed.wheel_inertia_kgm2"),
+    # per-pair cohesion between layers (bed.pair_cohesion)
+    Row("pair-unknown-layer", _LAYERS2.replace("0.01\n", "0.0125\n") + '[bed.pair_cohesion]\n"a-mud" = 0.0\n',
+        "bed.pair_cohesion.a-mud: 'mud' is not a layer of bed.layers (layers: a, b)"),
+    Row("pair-bad-key", _LAYERS2.replace("0.01\n", "0.0125\n") + '[bed.pair_cohesion]\n"a_b" = 0.0\n',
+        "bed.pair_cohesion: key 'a_b' must name two layers"),
+    Row("pair-no-layers", '[bed.pair_cohesion]\n"a-b" = 0.0\n', "bed.pair_cohesion needs bed.layers"),
+    Row("pair-negative", _LAYERS2.replace("0.01\n", "0.0125\n") + '[bed.pair_cohesion]\n"a-b" = -5.0\n',
+        "bed.pair_cohesion.a-b"),
+    Row("pair-above-own", _LAYERS2.replace("0.01\n", "0.0125\n") + '[bed.pair_cohesion]\n"a-b" = 1e4\n',
+        "bed.pair_cohesion.a-b = 1e+04 J/m3 exceeds both layers' own cohesion (a: 0, b: 0 J/m3): allowed range [0, 0] J/m3"),
+    Row("pair-same-layer-twice", _LAYERS2.replace("0.01\n", "0.0125\n").replace('name = "a"\n', 'name = "a"\ncontact = '
+        '{ cohesion_energy_density_Jm3 = 2e4 }\n') + '[bed.pair_cohesion]\n"a-a" = 1e4\n', "a layer's own cohesion is given once"),
+    Row("pair-too-strong", _LAYERS2.replace("0.01\n", "0.0125\n") + '[bed.pair_cohesion]\n"b-b" = 1e7\n',
+        "cohesion_energy_density_Jm3 = 1e+07 J/m3 is too strong"),
 ]
 
 

@@ -2,8 +2,9 @@
 
 Atom types: one per bed layer (1..n), then one for all walls, wheel and platens
 (n+1). Mixed soil-soil pairs take the arithmetic mean of the two layers'
-coefficients; soil-wall pairs use ``contact.wall_friction`` and no cohesion
-(adhesion to the wheel is not modelled).
+coefficients, except the cohesion of a pair listed in ``bed.pair_cohesion`` (e.g. a crust:
+``"crust-crust"`` 3e5 J/m3, ``"crust-soil"`` 0); soil-wall pairs use ``contact.wall_friction``
+and no cohesion (adhesion to the wheel is not modelled).
 """
 from __future__ import annotations
 
@@ -35,13 +36,18 @@ class MaterialTables:
         return self.n_types
 
 
-def _pair_table(values: list[float], wall_values: list[float], wall_wall: float) -> list[float]:
+def _pair_table(
+    values: list[float], wall_values: list[float], wall_wall: float,
+    pairs: dict[tuple[int, int], float] | None = None,
+) -> list[float]:
+    """Row-major n x n table (layers, then the wall type); ``pairs`` overrides soil-soil pairs (i, j)."""
     n = len(values) + 1
+    pairs = pairs or {}
     out: list[float] = []
     for i in range(n):
         for j in range(n):
             if i < n - 1 and j < n - 1:
-                out.append(0.5 * (values[i] + values[j]))
+                out.append(pairs.get((i, j), 0.5 * (values[i] + values[j])))
             elif i == n - 1 and j == n - 1:
                 out.append(wall_wall)
             else:
@@ -56,6 +62,8 @@ def material_tables(study: Study, friction_override: list[float] | None = None) 
     n = len(contacts) + 1
     mu = friction_override if friction_override is not None else [c.friction for c in contacts]
     base = study.contact
+    coh_pairs = cohesion_pairs(study)
+    cohesion = _pair_table([c.cohesion_energy_density_Jm3 for c in contacts], [0.0] * len(contacts), 0.0, coh_pairs)
     return MaterialTables(
         n_types=n,
         youngs_Pa=[base.youngs_modulus_Pa] * n,
@@ -68,11 +76,24 @@ def material_tables(study: Study, friction_override: list[float] | None = None) 
         rolling_damping=_pair_table(
             [base.rolling_viscous_damping] * len(contacts), [base.rolling_viscous_damping] * len(contacts), 0.0
         ),
-        cohesion_Jm3=_pair_table([c.cohesion_energy_density_Jm3 for c in contacts], [0.0] * len(contacts), 0.0),
+        cohesion_Jm3=cohesion,
         rolling_model=base.rolling_model,
         rolling_stiffness_coeff=base.rolling_stiffness_coeff,
-        cohesion=any(c.cohesion_energy_density_Jm3 > 0 for c in contacts),
+        cohesion=any(k > 0 for k in cohesion),
     )
+
+
+def cohesion_pairs(study: Study) -> dict[tuple[int, int], float]:
+    """``bed.pair_cohesion`` as 0-based (layer, layer) index pairs, both orders."""
+    names = [layer.name for layer in study.bed.layers]
+    out: dict[tuple[int, int], float] = {}
+    for i, a in enumerate(names):
+        for j, b in enumerate(names):
+            if i != j:
+                v = study.bed.pair_cohesion_of(a, b)
+                if v is not None:
+                    out[(i, j)] = v
+    return out
 
 
 def _is_prime(n: int) -> bool:

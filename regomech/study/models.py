@@ -27,7 +27,7 @@ from regomech.study.timestep import (
 )
 
 from regomech.study.base import FrozenModel
-from regomech.study.soil import Bed, Contact, Grains, check_cohesion
+from regomech.study.soil import Bed, Contact, Grains, check_cohesion, check_pair_cohesion
 from regomech.study.rigs import TestbedConfig, TimeScalingConfig, TriaxialConfig, WheelConfig, check_testbed_fits
 
 
@@ -170,6 +170,7 @@ class Study(FrozenModel):
     def _timestep_stable(self) -> "Study":
         for layer, contact in zip(self.bed.layers, self.layer_contacts()):
             check_cohesion(contact, f"bed.layers[{layer.name}].contact.cohesion_energy_density_Jm3")
+        check_pair_cohesion(self.bed, self.layer_contacts())
         from regomech.experiments import registry as experiments
 
         order = experiments.names()

@@ -2,10 +2,13 @@
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal, Union
+from collections.abc import Mapping, Sequence
+from typing import Annotated, Any, Literal, Union
 
 from pydantic import (
     Field,
+    SerializerFunctionWrapHandler,
+    model_serializer,
     model_validator,
 )
 
@@ -204,15 +207,19 @@ def check_cohesion(contact: "Contact", field: str) -> None:
     0.09 r by this estimate) gave dangerous neighbour builds and an unsettled bed, 3e5 J/m3
     (0.03 r) runs well; the limit sits between them.
     """
-    k = contact.cohesion_energy_density_Jm3
+    check_cohesion_value(contact.cohesion_energy_density_Jm3, contact.youngs_modulus_Pa, contact.poisson_ratio, field)
+
+
+def check_cohesion_value(k: float, youngs_Pa: float, poisson: float, field: str) -> None:
+    """:func:`check_cohesion` for one energy density ``k`` (a layer's or a pair's)."""
     if k <= 0.0:
         return
-    limit = max_cohesion_energy_density(contact.youngs_modulus_Pa, contact.poisson_ratio)
+    limit = max_cohesion_energy_density(youngs_Pa, poisson)
     if k > limit:
         raise ValueError(
             f"{field} = {k:.4g} J/m3 is too strong for grains of youngs_modulus_Pa = "
-            f"{contact.youngs_modulus_Pa:.4g}: cohesion alone would hold contacts at an overlap of "
-            f"{cohesive_overlap_ratio(k, contact.youngs_modulus_Pa, contact.poisson_ratio):.2f} radii "
+            f"{youngs_Pa:.4g}: cohesion alone would hold contacts at an overlap of "
+            f"{cohesive_overlap_ratio(k, youngs_Pa, poisson):.2f} radii "
             f"(allowed up to {MAX_COHESIVE_OVERLAP}); allowed range [0, {limit:.4g}] J/m3 at this "
             "stiffness (stiffer grains allow more)"
         )
@@ -259,6 +266,56 @@ class Layer(FrozenModel):
         return self
 
 
+def pair_key(a: str, b: str) -> str:
+    """The ``bed.pair_cohesion`` key of two layers: ``"a-b"`` (layer names hold no '-')."""
+    return f"{a}-{b}"
+
+
+def _split_pair(key: str, names: Sequence[str]) -> tuple[str, str]:
+    parts = key.split("-")
+    if len(parts) != 2 or not all(parts):
+        raise ValueError(f"bed.pair_cohesion: key {key!r} must name two layers as \"<layer>-<layer>\" (e.g. \"crust-soil\")")
+    unknown = [p for p in parts if p not in names]
+    if unknown:
+        raise ValueError(
+            f"bed.pair_cohesion.{key}: {', '.join(repr(u) for u in unknown)} is not a layer of bed.layers "
+            f"(layers: {', '.join(names) or 'none'})"
+        )
+    return parts[0], parts[1]
+
+
+def _fold_same_layer_pairs(data: Any) -> Any:
+    """Move ``"a-a"`` entries of ``bed.pair_cohesion`` into layer ``a``'s own contact cohesion (so the
+    time-step and overlap estimates, which read the layers' contacts, see them). A different value
+    given both ways is refused."""
+    if not isinstance(data, dict) or not isinstance(data.get("pair_cohesion"), Mapping):
+        return data
+    pairs = dict(data["pair_cohesion"])
+    layers = list(data.get("layers") or ())
+    names = [ly.name if isinstance(ly, Layer) else (ly.get("name") if isinstance(ly, Mapping) else None) for ly in layers]
+    for key in [k for k in pairs if isinstance(k, str) and k.count("-") == 1 and k.split("-")[0] == k.split("-")[1]]:
+        name = key.split("-")[0]
+        if name not in names:
+            continue  # refused with the other keys by the Bed validator
+        i = names.index(name)
+        value = pairs.pop(key)
+        ly = layers[i]
+        if isinstance(ly, Layer):
+            given = ly.contact.cohesion_energy_density_Jm3
+            contact = ly.contact.model_dump(exclude_none=True)
+        else:
+            contact = dict(ly.get("contact") or {})
+            given = contact.get("cohesion_energy_density_Jm3")
+        if given is not None and given != value:
+            raise ValueError(
+                f"bed.pair_cohesion.{key} = {value} but bed.layers[{name}].contact.cohesion_energy_density_Jm3 = "
+                f"{given}: a layer's own cohesion is given once (either place)"
+            )
+        contact["cohesion_energy_density_Jm3"] = value
+        layers[i] = ly.model_copy(update={"contact": ContactOverride(**contact)}) if isinstance(ly, Layer) else {**ly, "contact": contact}
+    return {**data, "pair_cohesion": pairs, "layers": layers} if layers else {**data, "pair_cohesion": pairs}
+
+
 class Compaction(FrozenModel):
     """Calibrated pouring: a granular bed's packing is set by the friction its grains have
     while they are poured and settle (frictionless grains pour near random close packing,
@@ -296,6 +353,13 @@ class Bed(FrozenModel):
     target_porosity: Num | None = Field(None, gt=0.2, lt=0.9)
     compaction: Compaction = Compaction()
     layers: tuple[Layer, ...] = ()
+    pair_cohesion: dict[str, Annotated[Num, Field(ge=0.0, le=1e8)]] = Field(
+        default_factory=dict,
+        description="SJKR cohesion energy density (J/m3) between two layers, keyed \"<layer>-<layer>\" (either "
+        "order); an unlisted pair of different layers takes the mean of their own; a \"a-a\" key is layer a's own "
+        "cohesion (bed.layers[a].contact.cohesion_energy_density_Jm3). A pair may not exceed the larger of its two "
+        "layers' own (the time-step and overlap estimates use the layers' largest)",
+    )
     settle_ke_ratio: Num = Field(
         1e-5,
         gt=0.0,
@@ -303,6 +367,40 @@ class Bed(FrozenModel):
         description="settled when kinetic energy per grain < ratio x (m g d) of a mean grain",
     )
     settle_max_s: Num = Field(3.0, gt=0.0, le=1000.0, description="give up settling after this time")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _same_layer_pairs(cls, data: Any) -> Any:
+        return _fold_same_layer_pairs(data)
+
+    @model_validator(mode="after")
+    def _pairs(self) -> "Bed":
+        if self.pair_cohesion and not self.layers:
+            raise ValueError("bed.pair_cohesion needs bed.layers (it sets the cohesion between two layers)")
+        names = [layer.name for layer in self.layers]
+        seen: dict[frozenset[str], str] = {}
+        for key in self.pair_cohesion:
+            a, b = _split_pair(key, names)
+            both = frozenset((a, b))
+            if both in seen:
+                raise ValueError(f"bed.pair_cohesion: {seen[both]!r} and {key!r} name the same pair of layers")
+            seen[both] = key
+        return self
+
+    @model_serializer(mode="wrap")
+    def _omit_empty_pairs(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        """Dumps leave ``pair_cohesion`` out when empty, so studies written before it keep their case IDs."""
+        data: dict[str, Any] = handler(self)
+        if not data.get("pair_cohesion"):
+            data.pop("pair_cohesion", None)
+        return data
+
+    def pair_cohesion_of(self, a: str, b: str) -> float | None:
+        """The declared cohesion between layers ``a`` and ``b`` (either order), or None (the mean rule)."""
+        for key in (pair_key(a, b), pair_key(b, a)):
+            if key in self.pair_cohesion:
+                return float(self.pair_cohesion[key])
+        return None
 
     @model_validator(mode="after")
     def _consistent(self) -> "Bed":
@@ -339,3 +437,21 @@ class Bed(FrozenModel):
         return self.box_height_m if self.box_height_m is not None else 3.0 * self.fill_height_m
 
 
+
+
+def check_pair_cohesion(bed: Bed, contacts: Sequence[Contact]) -> None:
+    """Each declared ``bed.pair_cohesion`` value against the grains' stiffness (:func:`check_cohesion`)
+    and against the larger of its two layers' own cohesion; ``contacts`` are the layers' resolved contacts.
+    Called by the Study's validation (the layers inherit the study's contact)."""
+    names = [layer.name for layer in bed.layers]
+    for key, k in bed.pair_cohesion.items():
+        a, b = _split_pair(key, names)
+        ca, cb = contacts[names.index(a)], contacts[names.index(b)]
+        check_cohesion_value(float(k), ca.youngs_modulus_Pa, ca.poisson_ratio, f"bed.pair_cohesion.{key}")
+        own = max(ca.cohesion_energy_density_Jm3, cb.cohesion_energy_density_Jm3)
+        if float(k) > own * (1 + 1e-12):
+            raise ValueError(
+                f"bed.pair_cohesion.{key} = {float(k):.4g} J/m3 exceeds both layers' own cohesion ({a}: "
+                f"{ca.cohesion_energy_density_Jm3:.4g}, {b}: {cb.cohesion_energy_density_Jm3:.4g} J/m3): allowed range "
+                f"[0, {own:.4g}] J/m3 (raise a layer's own cohesion first)"
+            )
