@@ -65,7 +65,7 @@ def test_catalogue_has_the_effects_each_off_in_the_baseline() -> None:
     assert not fx.get_effect("rig_friction_torque").needs_dem
     assert not fx.get_effect("rig_friction_torque").soil
     assert [e.name for e in fx.effects_for("triaxial")] == ["cohesion", "rolling_resistance", "bed_compaction"]
-    assert len(fx.effects_for("wheel")) == 6
+    assert len(fx.effects_for("wheel")) == 9
 
 
 def test_effects_render_as_valid_studies() -> None:

@@ -1,86 +1,64 @@
 """Catalogue of model extensions ("effects") the measurement loop can add to a baseline model.
 
-Every effect is OFF in the baseline, named, documented, and carries its parameters with
-bounds. It acts in one of two ways:
+Every effect is named, documented, declares the measurement kinds it acts on (``wheel``,
+``triaxial``, ``slip_curve``; :data:`MEASUREMENT_KINDS`) with the reason it does not act on the
+others, and carries its parameters with bounds and design magnitudes (``Param.design``: the
+fractions of the way from the start value toward a bound at which the loop runs its design
+points). It acts in one of two ways:
 
 - through the deck templates: :meth:`Effect.study` changes fields of a study dict that the
-  existing templates already render (contact coefficients, grain shape, bed layers, pouring
-  friction); a DEM run is needed to see its consequence;
-- on the model's output: :meth:`Effect.output` transforms the model's channels (an
-  apparatus effect outside the soil, e.g. a friction torque in the rig's drive train that the
-  motor also has to overcome); no DEM rerun is needed. Output transforms must be affine per
-  sample so they commute with the loop's bin averaging.
+  templates render (contact coefficients, grain shape, bed layers and their pair cohesion,
+  pouring friction); a DEM run is needed to see its consequence;
+- on the model's output: :meth:`Effect.output` transforms the model's channels (an apparatus
+  effect outside the soil: a drive friction torque, a sensor offset, a load that varies with
+  slip); no DEM rerun is needed. Output transforms are affine per sample (a per-sample factor
+  and offset), so they commute with the loop's bin averaging.
 
-Adding an effect is one :class:`Effect` entry in :data:`CATALOGUE`.
+**Priors, not switches.** A parameter starts from the value the study declares (its
+``start_field``, e.g. ``contact.rolling_friction``), or the study's default where nothing is
+declared: "rolling friction 0.1" makes 0.1 the start of ``rolling_resistance``, and the effect
+stays a candidate. A declaration removes a candidate only where a prior fixes it (``sd = 0``,
+:mod:`regomech.calibration.priors`), a tie makes it follow another field, or it conflicts with
+how the effect is built (``excluded_by``: e.g. a declared target bulk density fixes the packing).
 
-Effects (``applies to``):
-
-``cohesion`` (wheel, triaxial)
-    SJKR cohesion energy density ``contact.cohesion_energy_density_Jm3`` (J/m3): a cohesive
-    (e.g. cemented or moist) soil. OFF = 0.
-``rolling_resistance`` (wheel, triaxial)
-    Rolling friction ``contact.rolling_friction`` (EPSD2 model): the usual DEM proxy of grain
-    angularity, which spheres lack. OFF = 0 (and ``rolling_model = "off"``).
-``elongated_grains`` (wheel)
-    Grains as rigid two-sphere clumps (``grains.shape = {kind = "multisphere", n_spheres = 2}``)
-    with aspect ratio ``aspect_ratio`` (length / width). Interlocking of elongated grains.
-    OFF = 1 (spheres). Fill and wheel decks integrate clumps with ``fix multisphere`` (clumps stay
-    rigid through a dig); the triaxial cell refuses them for now, so it is a wheel-only candidate.
-``bed_compaction`` (wheel, triaxial)
-    The soil's packing, set the way the fill sets it: by the friction grains have while they are
-    poured and settle (lower = denser; see README "Compaction"). Wheel: ``bed.fill_friction``;
-    triaxial: ``triaxial.consolidation_friction``. Parameter ``pour_friction``; OFF = pouring with
-    the contact friction. Every run's measured bulk density (``fill/bed.json``) is reported with
-    it. Fitting the pouring friction directly (one fill per run) rather than a target density
-    (several calibration fills per run) keeps the loop at one fill per DEM run.
-``dense_layer_at_depth`` (wheel)
-    A dense sublayer (``bed.layers``: a bottom layer poured at ``dense_fill_friction``, default 0,
-    i.e. near random close packing) whose top lies ``depth_m`` below the surface, under the
-    study's loose soil: a hard substrate or compacted horizon the wheel runs into.
-    OFF = no sublayer (depth = the whole bed).
-``rig_friction_torque`` (wheel; apparatus)
-    A constant drive / bearing friction torque ``T_rig_Nm`` that the rig's motor torque sensor
-    reads on top of the soil's torque. Output effect: the model torque channel gets ``+ T_rig``.
-    Bounds scale with the measured torque (``0 .. 0.8 x`` its 99th percentile of ``|torque|``).
+Adding an effect is one :class:`Effect` entry in :data:`CATALOGUE`; the catalogue's entries and
+their kinds are listed in the README ("Effect catalogue"). :func:`considered` gives every effect
+with whether it applies to a set of measurement kinds and why (the report's list).
 """
 from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import pandas as pd
 
 from regomech.errors import ConfigError
-from regomech.util import get_dotted, set_dotted
+from regomech.util import get_dotted
+from regomech.calibration.effect_transforms import (
+    DENSE_LAYER_FILL_FRICTION, LOAD_SINKAGE_EXPONENT, MEASUREMENT_KINDS, StudyDict, apply_cohesion, apply_compaction,
+    apply_crust, apply_dense_layer, apply_elongated, apply_rolling, apply_wall_friction, aspect_start,
+    depth_off, dp_offset_output, pour_off, rig_output, rolling_start, sinkage_offset_output, slip_load_output,
+    soil_cohesion, start, kind_of, study_default,
+)
 
-__all__ = ["Param", "Effect", "CATALOGUE", "get_effect", "effects_for", "kind_of"]
-
-StudyDict = dict[str, Any]
-
-
-def kind_of(study_dict: Mapping[str, Any]) -> str:
-    """The experiment kind a study dict runs: 'wheel' or 'triaxial' (from its steps)."""
-    steps = list(study_dict.get("steps") or ())
-    if "wheel" in steps:
-        return "wheel"
-    if "triaxial" in steps:
-        return "triaxial"
-    raise ConfigError(f"study steps {steps} run neither a wheel dig nor a triaxial test")
-
+__all__ = [
+    "MEASUREMENT_KINDS", "Param", "Effect", "CATALOGUE", "get_effect", "effects_for", "kind_of", "considered",
+    "study_default",
+]
 
 @dataclass(frozen=True)
 class Param:
     """One parameter of an effect.
 
-    ``lo``/``hi`` are the bounds of the fit; ``off`` the value that switches the effect off (a
-    number, or a callable of the study dict, e.g. "the contact friction"). ``design`` are the
-    fractions of the way from ``off`` to the bound farthest from it at which the loop runs its
-    two design points (see ``toward``). ``scale_channel``: the bounds are multiples of the 99th percentile of
-    ``|measured channel|`` (for effects in the units of a measured channel); ``scale_field``:
-    they are multiples of a study field (e.g. a depth as a fraction of the bed height).
+    ``lo``/``hi`` are the bounds of the fit; ``off`` the start value (the baseline's: the value
+    declared in the study, read by a callable of the study dict, or a number). ``start_field`` is the
+    study field the parameter is (its prior, :mod:`regomech.calibration.priors`, is that field's).
+    ``design``: the design magnitudes, fractions of the way from the start toward the bound
+    ``toward`` names. ``scale_channel``: the bounds are multiples of the 99th percentile of
+    ``|measured channel|``; ``scale_field``: multiples of a study field (e.g. the bed height).
     """
 
     name: str
@@ -93,6 +71,7 @@ class Param:
     scale_channel: str | None = None
     scale_field: str | None = None
     toward: str = "far"  # "lo" | "hi" | "far": which bound the design points head for
+    start_field: str | None = None
 
     def design_values(self, off: float, lo: float, hi: float) -> list[float]:
         """The design points: ``design`` fractions of the way from ``off`` toward a bound."""
@@ -105,18 +84,22 @@ class Param:
         return [off + f * (end - off) for f in self.design]
 
     def off_value(self, study_dict: Mapping[str, Any]) -> float:
+        """The start value: declared in the study (or its default), else ``off``."""
         return float(self.off(study_dict)) if callable(self.off) else float(self.off)
 
 
 @dataclass(frozen=True)
 class Effect:
-    """A named model extension, OFF in the baseline.
+    """A named model extension, at its start value in the baseline.
 
     ``apply(study_dict, values) -> study_dict`` changes study fields the deck templates render
     (a DEM rerun is needed); ``apply_output(frame, values) -> frame`` transforms model channels
-    (no rerun). ``kinds`` lists the experiments it applies to; ``soil`` says whether it is a
-    property of the soil (carried over to the other test by the loop) or of the apparatus.
-    ``settings`` are fixed values the fit does not touch (documented defaults).
+    (no rerun). ``kinds`` lists the measurement kinds it acts on, ``not_for`` why it does not act
+    on another kind. ``soil``: a property of the soil (shared across measurements) or of one
+    measurement's apparatus. ``excluded_by``: study fields whose declaration conflicts with how the
+    effect is built (not a candidate then). ``settings`` are fixed values the fit does not touch.
+    ``joint_design``: the parameters act only together (a crust needs a thickness and a cohesion),
+    so :meth:`design_points` varies them together.
     """
 
     name: str
@@ -126,24 +109,62 @@ class Effect:
     apply: Callable[[StudyDict, Mapping[str, float]], StudyDict] | None = None
     apply_output: Callable[[pd.DataFrame, Mapping[str, float]], pd.DataFrame] | None = None
     soil: bool = True
-    declared_by: tuple[str, ...] = ()  # study fields whose declaration in the conditions makes it inapplicable
+    excluded_by: tuple[str, ...] = ()
+    not_for: Mapping[str, str] = field(default_factory=dict)
     settings: Mapping[str, Any] = field(default_factory=dict)
+    joint_design: bool = False
+
+    def __post_init__(self) -> None:
+        bad = [k for k in self.kinds if k not in MEASUREMENT_KINDS]
+        if bad:
+            raise ValueError(f"effect {self.name}: unknown measurement kinds {bad} (known: {MEASUREMENT_KINDS})")
 
     @property
     def needs_dem(self) -> bool:
         return self.apply is not None
 
+    @property
+    def declared_by(self) -> tuple[str, ...]:
+        """The study fields the effect's parameters are (their declared values are its start)."""
+        return tuple(p.start_field for p in self.params if p.start_field)
+
     def key(self, param: str) -> str:
         """Name of a parameter in the loop's parameter vectors: ``effect:param``."""
         return f"{self.name}:{param}"
 
-    def applicable(self, kind: str, conditions: Mapping[str, Any]) -> tuple[bool, str]:
-        """Whether the effect can be a candidate for this experiment, and why not."""
+    def param(self, name: str) -> Param:
+        for p in self.params:
+            if p.name == name:
+                return p
+        raise ConfigError(f"effect {self.name} has no parameter {name!r} (it has: {', '.join(p.name for p in self.params)})")
+
+    def why_not_for(self, kind: str) -> str:
+        """Why the effect does not act on ``kind`` data ('' if it does)."""
+        if kind in self.kinds:
+            return ""
+        why = self.not_for.get(kind, "")
+        return f"does not act on {kind} data (acts on: {', '.join(self.kinds)})" + (f": {why}" if why else "")
+
+    def applicable(
+        self, kind: str, conditions: Mapping[str, Any], fixed: Collection[str] = (),
+        tied: Mapping[str, str] | None = None,
+    ) -> tuple[bool, str]:
+        """Whether the effect can be a candidate for a ``kind`` measurement, and why not.
+
+        A value ``conditions`` declares for one of its parameters is its start, not a reason to
+        drop it. It is dropped when a parameter's field is in ``fixed`` (a prior with sd 0), is
+        tied to another field (``tied``: field -> the field it follows), or ``conditions`` declare
+        a field in ``excluded_by``."""
         if kind not in self.kinds:
-            return False, f"does not apply to a {kind} test (applies to: {', '.join(self.kinds)})"
-        for dotted in self.declared_by:
+            return False, self.why_not_for(kind)
+        for dotted in self.excluded_by:
             if get_dotted(conditions, dotted) is not None:
-                return False, f"the measurement declares {dotted} (a known condition, not a candidate)"
+                return False, f"the measurement declares {dotted}, which fixes what this effect would change"
+        for p in self.params:
+            if p.start_field and p.start_field in fixed:
+                return False, f"{p.start_field} is fixed by its prior (sd = 0): not a candidate"
+            if p.start_field and tied and p.start_field in tied:
+                return False, f"{p.start_field} is tied to {tied[p.start_field]} ([ties]): it follows that field"
         return True, ""
 
     def bounds(
@@ -160,12 +181,33 @@ class Effect:
         if param.scale_field is not None:
             f = get_dotted(study_dict or {}, param.scale_field)
             if f is None:
+                f = study_default(param.scale_field)
+            if f is None:
                 raise ConfigError(f"effect {self.name}: the study has no {param.scale_field} to scale its bounds")
             lo, hi = lo * float(f), hi * float(f)
         return float(lo), float(hi)
 
     def off_values(self, study_dict: Mapping[str, Any]) -> dict[str, float]:
         return {p.name: p.off_value(study_dict) for p in self.params}
+
+    def design_points(
+        self, study_dict: Mapping[str, Any], channel_scale: Mapping[str, float] | None = None,
+    ) -> list[dict[str, float]]:
+        """The effect's design runs, each a full ``{param: value}``: one parameter at a time from the
+        start (a star), or, for a ``joint_design`` effect, all parameters at their k-th design
+        magnitude together plus, per parameter, its last magnitude with the others at their first."""
+        start = self.off_values(study_dict)
+        values = {p.name: p.design_values(start[p.name], *self.bounds(p, channel_scale, study_dict)) for p in self.params}
+        if not self.joint_design:
+            return [{**start, p.name: v} for p in self.params for v in values[p.name]]
+        n = min(len(v) for v in values.values())
+        points = [{p.name: values[p.name][k] for p in self.params} for k in range(n)]
+        for p in self.params:
+            pt = {q.name: values[q.name][0] for q in self.params}
+            pt[p.name] = values[p.name][-1]
+            if pt not in points:
+                points.append(pt)
+        return points
 
     def study(self, study_dict: Mapping[str, Any], values: Mapping[str, float]) -> StudyDict:
         """A deep copy of ``study_dict`` with the effect applied (unchanged for output effects)."""
@@ -181,86 +223,9 @@ class Effect:
         return self.apply_output(frame.copy(), values)
 
 
-# ---------------------------------------------------------------- the catalogue
-def _apply_cohesion(d: StudyDict, v: Mapping[str, float]) -> StudyDict:
-    set_dotted(d, "contact.cohesion_energy_density_Jm3", float(v["energy_density_Jm3"]))
-    return d
-
-
-def _apply_rolling(d: StudyDict, v: Mapping[str, float]) -> StudyDict:
-    mu_r = float(v["rolling_friction"])
-    model = get_dotted(d, "contact.rolling_model", "epsd2")
-    if mu_r > 0 and model == "off":
-        set_dotted(d, "contact.rolling_model", "epsd2")
-    set_dotted(d, "contact.rolling_friction", mu_r)
-    return d
-
-
-def _apply_elongated(d: StudyDict, v: Mapping[str, float]) -> StudyDict:
-    a = float(v["aspect_ratio"])
-    if a <= 1.0 + 1e-9:
-        set_dotted(d, "grains.shape", {"kind": "sphere"})
-    else:
-        set_dotted(d, "grains.shape", {"kind": "multisphere", "n_spheres": 2, "aspect_ratio": max(1.05, min(a, 2.0))})
-    return d
-
-
-def _pour_field(d: Mapping[str, Any]) -> str:
-    return "bed.fill_friction" if kind_of(d) == "wheel" else "triaxial.consolidation_friction"
-
-
-def _pour_off(d: Mapping[str, Any]) -> float:
-    v = get_dotted(d, _pour_field(d))
-    return float(v) if v is not None else float(get_dotted(d, "contact.friction", 0.5))
-
-
-def _apply_compaction(d: StudyDict, v: Mapping[str, float]) -> StudyDict:
-    mu = float(v["pour_friction"])
-    if abs(mu - _pour_off(d)) <= 1e-12:
-        return d  # off: poured with the contact friction, as the baseline
-    if kind_of(d) == "wheel":
-        bed = d.setdefault("bed", {})
-        bed.pop("target_bulk_density_kgm3", None)
-        bed.pop("target_porosity", None)
-        if bed.get("layers"):
-            for layer in bed["layers"]:
-                if layer.get("target_bulk_density_kgm3") is None:
-                    layer["fill_friction"] = mu
-        else:
-            bed["fill_friction"] = mu
-    else:
-        set_dotted(d, "triaxial.consolidation_friction", mu)
-    return d
-
-
-def _depth_off(d: Mapping[str, Any]) -> float:
-    return float(get_dotted(d, "bed.fill_height_m", 0.1))
-
-
-def _apply_dense_layer(d: StudyDict, v: Mapping[str, float]) -> StudyDict:
-    bed = d.setdefault("bed", {})
-    h = float(bed.get("fill_height_m", 0.1))
-    depth = float(v["depth_m"])
-    if depth >= h * (1 - 1e-6):
-        return d
-    depth = max(depth, 0.05 * h)
-    top: dict[str, Any] = {"name": "soil", "thickness_m": depth}
-    if bed.get("fill_friction") is not None:
-        top["fill_friction"] = bed.pop("fill_friction")
-    if bed.get("target_bulk_density_kgm3") is not None:
-        top["target_bulk_density_kgm3"] = bed.pop("target_bulk_density_kgm3")
-    dense = {"name": "dense", "thickness_m": h - depth, "fill_friction": float(DENSE_LAYER_FILL_FRICTION)}
-    bed["layers"] = [dense, top]
-    return d
-
-
-def _rig_output(frame: pd.DataFrame, v: Mapping[str, float]) -> pd.DataFrame:
-    if "torque_Nm" in frame.columns:
-        frame["torque_Nm"] = frame["torque_Nm"] + float(v["T_rig_Nm"])
-    return frame
-
-
-DENSE_LAYER_FILL_FRICTION = 0.0
+_NO_CELL_LAYERS = "the triaxial cell drops bed layers (one soil type; regomech.experiments.triaxial)"
+_NO_CELL_WALL_FRICTION = "the triaxial cell's walls are frictionless by design (regomech.experiments.triaxial)"
+_NOT_THIS_RIG = "a sensor of another rig"
 
 CATALOGUE: dict[str, Effect] = {
     e.name: e
@@ -268,64 +233,122 @@ CATALOGUE: dict[str, Effect] = {
         Effect(
             name="cohesion",
             description="SJKR cohesion between grains (cemented or moist soil): contact.cohesion_energy_density_Jm3",
-            kinds=("wheel", "triaxial"),
-            params=(Param("energy_density_Jm3", "J/m3", 0.0, 4.0e5, 0.0, "SJKR cohesion energy density",
-                           design=(0.35, 0.8)),),  # 5e5 J/m3 on 5 MPa grains no longer settles in the fill
-            # (config.check_cohesion refuses it: above 4.5e5 J/m3 at 5 MPa)
-            apply=_apply_cohesion,
-            declared_by=("contact.cohesion_energy_density_Jm3",),
+            kinds=("wheel", "triaxial", "slip_curve"),
+            params=(Param("energy_density_Jm3", "J/m3", 0.0, 4.0e5, start("contact.cohesion_energy_density_Jm3"),
+                          "SJKR cohesion energy density", design=(0.35, 0.8),
+                          start_field="contact.cohesion_energy_density_Jm3"),),
+            # 5e5 J/m3 on 5 MPa grains no longer settles in the fill (check_cohesion refuses it above 4.5e5)
+            apply=apply_cohesion,
         ),
         Effect(
             name="rolling_resistance",
             description="rolling friction between grains (EPSD2), the DEM proxy of grain angularity: contact.rolling_friction",
-            kinds=("wheel", "triaxial"),
-            params=(Param("rolling_friction", "-", 0.0, 0.5, 0.0, "coefficient of rolling friction"),),
-            apply=_apply_rolling,
-            declared_by=("contact.rolling_friction",),
+            kinds=("wheel", "triaxial", "slip_curve"),
+            params=(Param("rolling_friction", "-", 0.0, 0.5, rolling_start, "coefficient of rolling friction",
+                          start_field="contact.rolling_friction"),),
+            apply=apply_rolling,
         ),
         Effect(
             name="elongated_grains",
             description="elongated grains as rigid two-sphere clumps with an aspect ratio: grains.shape multisphere",
-            kinds=("wheel",),  # the triaxial cell refuses clumps for now (regomech.experiments.triaxial); add it back then
-            params=(Param("aspect_ratio", "-", 1.1, 1.8, 1.0, "clump length / width", design=(0.5, 0.9)),),
-            apply=_apply_elongated,
-            declared_by=("grains.shape",),
+            kinds=("wheel", "slip_curve"),
+            params=(Param("aspect_ratio", "-", 1.1, 1.8, aspect_start, "clump length / width", design=(0.5, 0.9),
+                          start_field="grains.shape.aspect_ratio"),),
+            apply=apply_elongated,
+            not_for={"triaxial": "the triaxial cell refuses clumps for now (regomech.experiments.triaxial)"},
         ),
         Effect(
             name="bed_compaction",
-            description="denser packing of the soil, by its pouring friction: bed.fill_friction (wheel) or "
+            description="denser packing of the soil, by its pouring friction: bed.fill_friction (wheel, slip curve) or "
             "triaxial.consolidation_friction (triaxial); lower = denser",
-            kinds=("wheel", "triaxial"),
+            kinds=("wheel", "triaxial", "slip_curve"),
             params=(
-                Param("pour_friction", "-", 0.0, 1.0, _pour_off, "friction while the soil is poured and settles",
+                Param("pour_friction", "-", 0.0, 1.0, pour_off, "friction while the soil is poured and settles",
                       design=(0.5, 1.0), toward="lo"),
             ),
-            apply=_apply_compaction,
-            declared_by=("bed.target_bulk_density_kgm3", "bed.target_porosity", "bed.fill_friction",
+            apply=apply_compaction,
+            excluded_by=("bed.target_bulk_density_kgm3", "bed.target_porosity", "bed.fill_friction",
                          "bed.layers", "triaxial.consolidation_friction"),
         ),
         Effect(
             name="dense_layer_at_depth",
             description="a dense sublayer (poured at friction 0) whose top lies depth_m below the surface: bed.layers",
-            kinds=("wheel",),
+            kinds=("wheel", "slip_curve"),
             params=(
-                Param("depth_m", "m", 0.2, 0.85, _depth_off, "depth of the top of the dense layer below the surface",
+                Param("depth_m", "m", 0.2, 0.85, depth_off, "depth of the top of the dense layer below the surface",
                       design=(0.4, 0.7), scale_field="bed.fill_height_m", toward="lo"),
             ),
-            apply=_apply_dense_layer,
-            declared_by=("bed.layers", "bed.target_bulk_density_kgm3", "bed.target_porosity"),
+            apply=apply_dense_layer,
+            excluded_by=("bed.layers", "bed.target_bulk_density_kgm3", "bed.target_porosity"),
             settings={"dense_fill_friction": DENSE_LAYER_FILL_FRICTION},
+            not_for={"triaxial": _NO_CELL_LAYERS},
+        ),
+        Effect(
+            name="crust",
+            description="a cohesive crust: the top thickness_m of the bed with cohesion within it only (bed.layers "
+            "'crust' and bed.pair_cohesion: crust-soil the weaker own cohesion)",
+            kinds=("wheel", "slip_curve"),
+            params=(
+                Param("thickness_m", "m", 0.1, 0.6, 0.0, "thickness of the crust", design=(0.4, 0.8),
+                      scale_field="bed.fill_height_m", toward="hi"),
+                Param("cohesion_energy_density_Jm3", "J/m3", 0.0, 4.0e5, soil_cohesion,
+                      "SJKR cohesion within the crust", design=(0.35, 0.8)),
+            ),
+            apply=apply_crust,
+            joint_design=True,
+            not_for={"triaxial": _NO_CELL_LAYERS},
+        ),
+        Effect(
+            name="wall_friction",
+            description="the wheel's and the box walls' friction with the grains as its own parameter: contact.wall_friction",
+            kinds=("wheel", "slip_curve"),
+            params=(Param("friction", "-", 0.0, 1.2, start("contact.wall_friction", 0.5), "grain-wall and grain-wheel friction",
+                          design=(0.5, 1.0), start_field="contact.wall_friction"),),
+            apply=apply_wall_friction,
+            not_for={"triaxial": _NO_CELL_WALL_FRICTION},
         ),
         Effect(
             name="rig_friction_torque",
             description="apparatus: a constant drive/bearing friction torque read by the motor torque sensor "
             "on top of the soil torque (model torque + T_rig; no DEM rerun)",
-            kinds=("wheel",),
+            kinds=("wheel", "slip_curve"),
             params=(
                 Param("T_rig_Nm", "N m", 0.0, 0.8, 0.0, "friction torque of the rig's drive", scale_channel="torque_Nm"),
             ),
-            apply_output=_rig_output,
+            apply_output=rig_output,
             soil=False,
+            not_for={"triaxial": "a triaxial cell has no drive torque"},
+        ),
+        Effect(
+            name="drawbar_pull_offset",
+            description="apparatus: a constant offset of the drawbar-pull sensor (model drawbar pull + offset)",
+            kinds=("slip_curve",),
+            params=(Param("offset_N", "N", -0.2, 0.2, 0.0, "drawbar-pull sensor offset", design=(0.5, 1.0),
+                          scale_channel="drawbar_pull_N"),),
+            apply_output=dp_offset_output,
+            soil=False,
+            not_for={"wheel": "a wheel dig on an arm measures no drawbar pull", "triaxial": _NOT_THIS_RIG},
+        ),
+        Effect(
+            name="sinkage_offset",
+            description="apparatus: a constant offset of the sinkage zero (model sinkage + offset)",
+            kinds=("wheel", "slip_curve"),
+            params=(Param("offset_m", "m", -0.3, 0.3, 0.0, "sinkage zero offset", design=(0.5, 1.0),
+                          scale_channel="sinkage_m"),),
+            apply_output=sinkage_offset_output,
+            soil=False,
+            not_for={"triaxial": "a triaxial test has no sinkage"},
+        ),
+        Effect(
+            name="slip_dependent_load",
+            description="apparatus: a normal load linear in slip, W(i) = W (1 + load_slope i); forces and torque "
+            "scale with the load, sinkage as load^(2/3)",
+            kinds=("slip_curve",),
+            params=(Param("load_slope", "1/slip", -0.5, 0.5, 0.0, "relative load change per unit slip", design=(0.5, 1.0)),),
+            apply_output=slip_load_output,
+            soil=False,
+            settings={"sinkage_exponent": LOAD_SINKAGE_EXPONENT},
+            not_for={"wheel": "a wheel dig has no slip axis", "triaxial": _NOT_THIS_RIG},
         ),
     )
 }
@@ -339,5 +362,39 @@ def get_effect(name: str) -> Effect:
 
 
 def effects_for(kind: str) -> list[Effect]:
-    """Every catalogue effect that applies to a kind of experiment, in catalogue order."""
+    """Every catalogue effect that acts on a kind of measurement, in catalogue order."""
     return [e for e in CATALOGUE.values() if kind in e.kinds]
+
+
+def considered(
+    kinds: Iterable[str], conditions: Mapping[str, Any] | None = None, fixed: Collection[str] = (),
+    tied: Mapping[str, str] | None = None, exclude: Collection[str] = (),
+) -> list[tuple[Effect, bool, str]]:
+    """Every catalogue effect with whether it is a candidate for measurements of ``kinds`` and why.
+
+    An effect applies when it acts on at least one of the kinds and nothing drops it there
+    (:meth:`Effect.applicable` with ``conditions``, the prior-fixed fields ``fixed`` and the ties
+    ``tied``; ``exclude``: names the user excluded). The reason of an applicable effect names the
+    kinds it acts on; of another, why not (per kind, joined by '; ')."""
+    kinds = list(dict.fromkeys(kinds))
+    bad = [k for k in kinds if k not in MEASUREMENT_KINDS]
+    if bad:
+        raise ConfigError(f"unknown measurement kinds {bad} (known: {', '.join(MEASUREMENT_KINDS)})")
+    out: list[tuple[Effect, bool, str]] = []
+    for e in CATALOGUE.values():
+        if e.name in exclude:
+            out.append((e, False, "excluded by the user ([effects] exclude)"))
+            continue
+        acts: list[str] = []
+        why: list[str] = []
+        for k in kinds:
+            ok, reason = e.applicable(k, conditions or {}, fixed, tied)
+            if ok:
+                acts.append(k)
+            else:
+                why.append(reason)
+        if acts:
+            out.append((e, True, f"acts on {', '.join(acts)} data"))
+        else:
+            out.append((e, False, "; ".join(dict.fromkeys(why)) or "no measurement kinds given"))
+    return out
