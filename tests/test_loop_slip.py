@@ -18,7 +18,8 @@ import pandas as pd
 import pytest
 
 from regomech.calibration.evaluator import RunOutput
-from regomech.calibration.loop import plan_loop, run_loop
+from regomech.calibration.loop import run_loop
+from regomech.calibration.plan import plan_loop
 from regomech.calibration.measured import load_measured
 from regomech.experiments.fill import fill_key
 from regomech.study.load import read_study_dict, study_from_dict

@@ -58,6 +58,12 @@ skipped and listed), compared per point on the channels present with sigma^2 = C
 model's steady-state se^2; model points whose steady-state test failed are listed in the report
 (:mod:`regomech.calibration.points`). No other test is predicted from a slip curve.
 
+Several measurements (``run_loop([A, B], [base_A, base_B])``, ``regomech loop --measured A.toml
+--measured B.toml``) make one joint loop (:mod:`regomech.calibration.joint`): soil parameters
+shared, apparatus effects per measurement, chi2 summed, BIC with the total number of bins; the
+report gives each measurement's error before and after and its share of each parameter's Fisher
+information. With one measurement everything is as before.
+
 Every DEM run is a case of the executor (:mod:`regomech.execution`): a directory per hash of the
 resolved study under the cache, so a repeated evaluation costs nothing; batches run in parallel.
 """
@@ -69,12 +75,13 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
+import pandas as pd
 
-from regomech.study.load import read_study_dict, study_from_dict
-from regomech.calibration.effects import CATALOGUE, Effect, effects_for, get_effect
+from regomech.study.load import read_study_dict
+from regomech.calibration.effects import CATALOGUE, Effect, get_effect
 from regomech.errors import ConfigError, EngineError
 from regomech.calibration.measured import Measured, load_measured
 from regomech.util import get_dotted, set_dotted, write_json_atomic, write_text_atomic
@@ -85,16 +92,21 @@ from regomech.calibration.model import model_notes, model_points, model_study_di
 from regomech.calibration.evaluator import Evaluator, RunOutput
 from regomech.calibration.compare import Comparison, model_frame
 from regomech.calibration.points import combine_points, comparison_for
+from regomech.calibration.joint import JointComparison, Leg, combine_legs, merge_free, select_candidates
 from regomech.calibration.predict import OTHER_TEST, predict_other
 from regomech.calibration.surrogate import (
-    PSpec, Surrogate, build_increments, curvature_sigma, fit_bounded, param_value, surrogate_objective,
+    PSpec, Surrogate, build_increments, fit_bounded, param_value, surrogate_objective,
 )
 from regomech.calibration.report import report_markdown, summary_dict, write_plots
+from regomech.calibration.uncertainty import uncertainties
 
 __all__ = ["DELTA_BIC_MAX", "MIN_ERROR_DROP", "Comparison", "Evaluator", "RunOutput", "model_study_dict", "run_loop", "loop_from_files"]
 
 
 # ---------------------------------------------------------------- the loop
+LegCases = tuple[dict[str, Any], list[tuple[int, dict[str, Any]]] | None]
+
+
 @dataclass
 class LoopState:
     effects: tuple[str, ...]  # added effects, in order
@@ -107,106 +119,118 @@ class LoopState:
 
 
 class LoopRun:
-    def __init__(self, measured: Measured, base: Mapping[str, Any], evaluator: Evaluator,
-                 candidates: Sequence[str] | None, log: Callable[[str], None],
-                 max_rounds: int, model_noise: bool) -> None:
-        self.m = measured
+    def __init__(self, measured: Measured | Sequence[Measured], base: Mapping[str, Any] | Sequence[Mapping[str, Any]],
+                 evaluator: Evaluator, candidates: Sequence[str] | None, log: Callable[[str], None],
+                 max_rounds: int, model_noise: bool, sources: Sequence[str] = ()) -> None:
+        ms = [measured] if isinstance(measured, Measured) else list(measured)
+        bases = [base] * len(ms) if isinstance(base, Mapping) else list(base)
+        self.legs = [Leg(m, b, model_study_dict(b, m), comparison_for(m), src)
+                     for m, b, src in zip(ms, bases, list(sources) + [""] * len(ms))]
+        self.m = ms[0]
+        self.joint = len(ms) > 1
         self.ev = evaluator
         self.log = log
         self.max_rounds = max_rounds
         self.use_replicate = model_noise
-        self.model = model_study_dict(base, measured)
-        self.kind = measured.kind
-        self.comp = comparison_for(measured)
-        self.skipped_points = slip_points(measured)[1] if measured.kind == "slip_curve" else []
+        self.model = self.legs[0].model
+        self.kind = "+".join(m.kind for m in ms)
+        self.comp: Comparison = JointComparison(self.legs) if self.joint else self.legs[0].comp
+        self.skipped_points = [{**sk, "measurement": m.name} if self.joint else sk
+                               for m in ms if m.kind == "slip_curve" for sk in slip_points(m)[1]]
         self.unsteady: list[dict[str, Any]] = []
+        self.leg_runs: dict[str, list[RunOutput]] = {}
         self.runs: list[RunOutput] = []
         self.vectors: dict[str, np.ndarray] = {}
-        self.free = [PSpec(k, float(lo), float(hi), "free") for k, (lo, hi) in measured.free.items()]
-        self.scale = measured.channel_scale()
-        self.not_applicable: list[dict[str, str]] = []
-        self.cands: list[Effect] = []
-        pool = effects_for(self.kind) if candidates is None else [get_effect(c) for c in candidates]
-        for e in (CATALOGUE.values() if candidates is None else pool):
-            if candidates is not None and e.name not in candidates:
-                continue
-            ok, why = e.applicable(self.kind, measured.conditions)
-            if ok and e.name in measured.effects.exclude:
-                ok, why = False, "excluded by the sidecar ([effects] exclude)"
-            missing = [p.scale_channel for p in e.params if p.scale_channel and p.scale_channel not in measured.channels]
-            if ok and missing:
-                ok, why = False, f"the measurement has no {', '.join(missing)} (the channel it acts on)"
-            if ok:
-                self.cands.append(e)
-            else:
-                self.not_applicable.append({"name": e.name, "reason": why})
-        for key in measured.effects.bounds:
-            eff = key.split(":", 1)[0]
-            if eff not in CATALOGUE:
-                raise ConfigError(f"{measured.sidecar_path}: [effects] bounds names unknown effect {eff!r}")
+        free, self.free_legs = merge_free(self.legs)
+        self.free = [PSpec(k, float(lo), float(hi), "free") for k, (lo, hi) in free.items()]
+        pool = list(CATALOGUE.values()) if candidates is None else [get_effect(c) for c in candidates]
+        self.cands, self.not_applicable = select_candidates(self.legs, pool)
+        self._effects = {e.name: e for e in self.cands}
+
+    def notes(self) -> list[str]:
+        return [(f"{leg.name}: " if self.joint else "") + n for leg in self.legs for n in model_notes(leg.m)]
+
+    def effect(self, name: str) -> Effect:
+        """A catalogue effect, or a measurement's own apparatus effect (``<effect>@<measurement>``)."""
+        return self._effects.get(name) or get_effect(name)
+
+    def leg_of(self, e: Effect) -> Leg:
+        """The leg an effect's bounds come from: its own (apparatus), else the first it applies to."""
+        name = getattr(e, "leg", "")
+        return next((leg for leg in self.legs if leg.name == name or (not name and leg.m.kind in e.kinds)), self.legs[0])
 
     # -- parameters
     def effect_specs(self, e: Effect, study_dict: Mapping[str, Any]) -> list[PSpec]:
         out = []
+        leg = self.leg_of(e)
+        if self.joint:  # bounds scaled by a study field: the leg's own model study
+            study_dict = leg.model
         for p in e.params:
-            lo, hi = e.bounds(p, self.scale, study_dict)
-            over = self.m.effects.bounds.get(e.key(p.name))
+            lo, hi = e.bounds(p, leg.m.channel_scale(), study_dict)
+            over = leg.m.effects.bounds.get(f"{getattr(e, 'base_name', '') or e.name}:{p.name}")
             if over is not None:
                 lo, hi = float(over[0]), float(over[1])
             out.append(PSpec(e.key(p.name), lo, hi, "output" if not e.needs_dem else "dem", e.name, p.name, p.unit))
         return out
 
-    def study_for(self, params: Mapping[str, float], role: str = "") -> dict[str, Any]:
-
-        d = copy.deepcopy(self.model)
+    def study_for(self, params: Mapping[str, float], role: str = "", leg: int = 0) -> dict[str, Any]:
+        """The model study of leg ``leg`` (the measurement, with one) at ``params``."""
+        d = copy.deepcopy(self.legs[leg].model)
+        kind = self.legs[leg].m.kind
         for s in self.free:
-            if s.key in params:
+            if s.key in params and leg in self.free_legs[s.key]:
                 set_dotted(d, s.key, float(params[s.key]))
         by_eff: dict[str, dict[str, float]] = {}
         for k, v in params.items():
             if ":" in k:
                 eff, par = k.split(":", 1)
-                if get_effect(eff).needs_dem:
+                if self.effect(eff).needs_dem:
                     by_eff.setdefault(eff, {})[par] = float(v)
         for name in CATALOGUE:  # catalogue order, so a study is the same whatever the order of addition
-            if name in by_eff:
+            if name in by_eff and kind in get_effect(name).kinds:
                 d = get_effect(name).study(d, by_eff[name])
         if role == "replicate":
             d.setdefault("bed", {})["seed"] = int(get_dotted(d, "bed.seed", 12345)) + 1
         return d
 
-    def cases(
-        self, params: Mapping[str, float], role: str
-    ) -> tuple[dict[str, float], dict[str, Any], list[tuple[int, dict[str, Any]]] | None]:
-        """The DEM parameters, model study and (point-wise kinds) point studies of one evaluation."""
-        dem_params = {k: v for k, v in params.items() if ":" not in k or get_effect(k.split(":")[0]).needs_dem}
-        d = self.study_for(dem_params, role)
-        return dem_params, d, model_points(d, self.m)
+    def cases(self, params: Mapping[str, float], role: str) -> tuple[dict[str, float], list[LegCases]]:
+        """The DEM parameters, and per leg its model study and (point-wise kinds) point studies."""
+        dem_params = {k: v for k, v in params.items() if ":" not in k or self.effect(k.split(":")[0]).needs_dem}
+        legs = []
+        for i, leg in enumerate(self.legs):
+            d = self.study_for(dem_params, role, i)
+            legs.append((d, model_points(d, leg.m)))
+        return dem_params, legs
 
     def run(self, requests: Sequence[tuple[dict[str, float], str]]) -> list[RunOutput]:
         reqs: list[tuple[dict[str, float], dict[str, Any], str]] = []
         spans = []
         for params, role in requests:
-            dem_params, d, pts = self.cases(params, role)
-            spans.append((dem_params, d, role, pts, len(reqs)))
-            reqs += [(dem_params, sd, role) for _, sd in pts] if pts is not None else [(dem_params, d, role)]
+            dem_params, legs = self.cases(params, role)
+            parts = []
+            for d, pts in legs:
+                parts.append((d, pts, len(reqs)))
+                reqs += [(dem_params, sd, role) for _, sd in pts] if pts is not None else [(dem_params, d, role)]
+            spans.append((dem_params, role, parts))
         subs = self.ev.evaluate(reqs)
         outs = []
-        for dem_params, d, role, pts, i0 in spans:
-            if pts is None:
-                outs.append(subs[i0])
-                continue
-            o = combine_points(dem_params, role, d, [r for r, _ in pts], subs[i0:i0 + len(pts)], self.m, self.m.channels)
-            for u in o.summary.get("unsteady_points", []):
-                if not any(x["case_id"] == u["case_id"] for x in self.unsteady):
-                    self.unsteady.append({**u, "role": role})
-                    self.log(f"    model point slip {u['slip']:g}, slip angle {u['slip_angle_deg']:g} deg ({u['case_id']}, "
-                             f"{role}) is not steady: compared, and listed in the report")
+        for dem_params, role, parts in spans:
+            leg_outs = []
+            for leg, (d, pts, i0) in zip(self.legs, parts):
+                if pts is None:
+                    leg_outs.append(subs[i0])
+                    continue
+                o = combine_points(dem_params, role, d, [r for r, _ in pts], subs[i0:i0 + len(pts)], leg.m, leg.m.channels)
+                self._note_unsteady(o, role, leg.name)
+                leg_outs.append(o)
+            o = combine_legs(dem_params, role, leg_outs) if self.joint else leg_outs[0]
+            if self.joint:
+                self.leg_runs[o.case_id] = leg_outs
             outs.append(o)
         for o in outs:
             if o.ok and o.case_id not in self.vectors:
                 try:
-                    self.vectors[o.case_id] = self.comp.bins_of(model_frame(o, self.m))
+                    self.vectors[o.case_id] = self.bins(o)
                 except (EngineError, KeyError, ValueError) as err:
                     o.ok, o.reason = False, f"output not comparable: {err}"
             if not o.ok:
@@ -214,17 +238,36 @@ class LoopRun:
             self.runs.append(o)
         return outs
 
+    def _note_unsteady(self, o: RunOutput, role: str, leg: str) -> None:
+        for u in o.summary.get("unsteady_points", []):
+            if not any(x["case_id"] == u["case_id"] for x in self.unsteady):
+                self.unsteady.append({**u, "role": role, **({"measurement": leg} if self.joint else {})})
+                self.log(f"    model point slip {u['slip']:g}, slip angle {u['slip_angle_deg']:g} deg ({u['case_id']}, "
+                         f"{role}) is not steady: compared, and listed in the report")
+
+    def leg_outputs(self, run: RunOutput) -> list[RunOutput]:
+        """One RunOutput per leg of an evaluation."""
+        return self.leg_runs.get(run.case_id, [run])
+
+    def frames(self, run: RunOutput) -> list[pd.DataFrame]:
+        """The model's output of each leg on its measurement's axes."""
+        return [model_frame(o, leg.m) for o, leg in zip(self.leg_outputs(run), self.legs)]
+
+    def bins(self, run: RunOutput) -> np.ndarray:
+        frames = self.frames(run)
+        return self.comp.bins_of_legs(frames) if isinstance(self.comp, JointComparison) else self.comp.bins_of(frames[0])
+
     # -- scoring
     def score(self, run: RunOutput, output_effects: Sequence[str], k: int) -> Score:
         y = self.vectors[run.case_id]
-        specs = [s for e in output_effects for s in self.effect_specs(get_effect(e), run.study)]
+        specs = [s for e in output_effects for s in self.effect_specs(self.effect(e), run.study)]
         fitted: dict[str, dict[str, float]] = {}
         if specs:
-            f = surrogate_objective(self.comp, None, y, specs, {}, [])
+            f = surrogate_objective(self.comp, None, y, specs, {}, [], self.effect)
             u, _ = fit_bounded(f, [(s.lo, s.hi) for s in specs])
             for s, v in zip(specs, u):
                 fitted.setdefault(s.effect or "", {})[s.param or ""] = float(v)
-        yo = self.comp.apply_outputs(y, [(get_effect(e), v) for e, v in fitted.items()])
+        yo = self.comp.apply_outputs(y, [(self.effect(e), v) for e, v in fitted.items()])
         return Score(run, self.comp.chi2(yo), k, self.comp.size, self.comp.errors(yo), fitted, yo)
 
     def family(self, dem_effects: set[str]) -> list[RunOutput]:
@@ -240,7 +283,7 @@ class LoopRun:
     ) -> tuple[dict[str, float], float, list[PSpec], Callable[[np.ndarray], float], np.ndarray]:
         specs: list[PSpec] = list(self.free)
         for e in effects:
-            specs += self.effect_specs(get_effect(e), anchor.study)
+            specs += self.effect_specs(self.effect(e), anchor.study)
         dem_keys = [s.key for s in specs if s.role != "output"]
         inc = build_increments(self.runs, self.vectors, dem_keys, anchor)
         fit_specs = []
@@ -257,7 +300,7 @@ class LoopRun:
                 fit_specs.append(PSpec(s.key, lo, hi, s.role, s.effect, s.param, s.unit))
         sur = Surrogate(anchor, self.vectors[anchor.case_id], inc)
         fixed = {s.key: param_value(anchor.params, s.key, anchor.study) for s in specs if s.role != "output"}
-        f = surrogate_objective(self.comp, sur, None, fit_specs, fixed, [])
+        f = surrogate_objective(self.comp, sur, None, fit_specs, fixed, [], self.effect)
         x0 = [start.get(s.key, fixed.get(s.key, 0.5 * (s.lo + s.hi))) for s in fit_specs]
         u, val = fit_bounded(f, [(s.lo, s.hi) for s in fit_specs], x0)
         p = dict(fixed)
@@ -266,7 +309,7 @@ class LoopRun:
         return p, val, fit_specs, f, u
 
     def confirm_request(self, p: Mapping[str, float], effects: Sequence[str]) -> dict[str, float]:
-        req = {k: v for k, v in p.items() if ":" not in k or (k.split(":")[0] in effects and get_effect(k.split(":")[0]).needs_dem)}
+        req = {k: v for k, v in p.items() if ":" not in k or (k.split(":")[0] in effects and self.effect(k.split(":")[0]).needs_dem)}
         return req
 
     # -- the procedure
@@ -286,11 +329,11 @@ class LoopRun:
                 reqs.append(({**ref, s.key: snap_to_grid(s.lo + frac * (s.hi - s.lo), s.lo, s.hi)}, "baseline-design"))
         if self.use_replicate:
             reqs.append((dict(ref), "replicate"))
-        ref_study = self.study_for(ref)
         designs: dict[str, list[dict[str, float]]] = {}
         for e in self.cands:
             if not e.needs_dem:
                 continue
+            ref_study = self.study_for(ref, leg=self.legs.index(self.leg_of(e)))
             for ps in self.effect_specs(e, ref_study):
                 p = next(pp for pp in e.params if pp.name == ps.param)
                 off = p.off_value(ref_study)
@@ -302,13 +345,13 @@ class LoopRun:
 
     def execute(self) -> dict[str, Any]:
         t0 = time.monotonic()
-        m = self.m
         log = self.log
         ref = self.reference_params()
-        log(f"loop: {m.kind} measurement {m.name} ({len(m.frame)} rows, {self.comp.size} bins, channels "
-            f"{', '.join(m.channels)}); free {', '.join(s.key for s in self.free) or 'none'}; candidates "
+        log("loop: " + "; ".join(f"{leg.m.kind} measurement {leg.name} ({len(leg.m.frame)} rows, {leg.comp.size} bins, "
+                                 f"channels {', '.join(leg.m.channels)})" for leg in self.legs)
+            + f"{' (joint likelihood)' if self.joint else ''}; free {', '.join(s.key for s in self.free) or 'none'}; candidates "
             f"{', '.join(e.name for e in self.cands) or 'none'}")
-        for note in model_notes(m):
+        for note in self.notes():
             log(f"note: {note}")
         for sk in self.skipped_points:
             log(f"  point skipped: slip {sk['slip']:g}, slip angle {sk['slip_angle_deg']:g} deg (line {sk['line']}): {sk['reason']}")
@@ -319,7 +362,11 @@ class LoopRun:
         reference = outs[0]
         if not reference.ok:
             raise EngineError(f"the reference run of the baseline failed: {reference.reason}")
-        self.comp.set_run_noise(model_frame(reference, m))
+        frames = self.frames(reference)
+        if isinstance(self.comp, JointComparison):
+            self.comp.set_leg_noise(frames)
+        else:
+            self.comp.set_run_noise(frames[0])
         if self.use_replicate:
             rep = next(o for o in outs if o.role == "replicate")
             if rep.ok and rep.case_id in self.vectors:
@@ -376,19 +423,19 @@ class LoopRun:
             remaining = [e for e in remaining if e.name != chosen["name"]]
             log(f"round {rnd}: added {chosen['name']} -> error {sc.total:.4g}")
         final = state
-        unc = self._uncertainties(final)
+        unc = uncertainties(self, final)
         wall = time.monotonic() - t0
         return {"baseline": baseline, "final": final, "rounds": rounds, "uncertainties": unc, "wall_s": wall,
-                "notes": model_notes(m)}
+                "notes": self.notes()}
 
     def _dem_effects(self, effects: Sequence[str]) -> set[str]:
-        return {e for e in effects if get_effect(e).needs_dem}
+        return {e for e in effects if self.effect(e).needs_dem}
 
     def _output_effects(self, effects: Sequence[str]) -> list[str]:
-        return [e for e in effects if not get_effect(e).needs_dem]
+        return [e for e in effects if not self.effect(e).needs_dem]
 
     def _k(self, effects: Sequence[str]) -> int:
-        return len(self.free) + sum(len(get_effect(e).params) for e in effects)
+        return len(self.free) + sum(len(self.effect(e).params) for e in effects)
 
     def _evaluate_candidate(self, state: LoopState, e: Effect, fit: Mapping[str, Any]) -> dict[str, Any]:
         effects = (*state.effects, e.name)
@@ -441,7 +488,7 @@ class LoopRun:
             drop = 1.0 - err["total"] / cur.total if cur.total > 0 else 0.0
             fits[e.name] = {**fits.get(e.name, {}), "predicted": pred}
             if (bic_pred - cur.bic) < SCREEN_FACTOR * DELTA_BIC_MAX and drop >= SCREEN_FACTOR * MIN_ERROR_DROP:
-                reqs.append((self.confirm_request(p, [x for x in effects if get_effect(x).needs_dem]), f"screen:{e.name}"))
+                reqs.append((self.confirm_request(p, [x for x in effects if self.effect(x).needs_dem]), f"screen:{e.name}"))
             else:
                 fits[e.name]["screen"] = (f"surrogate predicts error {err['total']:.4g} (drop {drop:+.0%}), "
                                           f"delta BIC {bic_pred - cur.bic:+.1f}: below the screening thresholds")
@@ -451,40 +498,41 @@ class LoopRun:
 
     def _predict(self, anchor: RunOutput, effects: Sequence[str], p: Mapping[str, float]) -> np.ndarray:
         keys = [s.key for s in self.free] + [
-            s.key for e in effects for s in self.effect_specs(get_effect(e), anchor.study) if s.role == "dem"
+            s.key for e in effects for s in self.effect_specs(self.effect(e), anchor.study) if s.role == "dem"
         ]
         inc = build_increments(self.runs, self.vectors, keys, anchor)
         y = Surrogate(anchor, self.vectors[anchor.case_id], inc)(p)
         outs = []
         for e in effects:
-            eff = get_effect(e)
+            eff = self.effect(e)
             if not eff.needs_dem:
                 outs.append((eff, {pp.name: p.get(eff.key(pp.name), pp.off_value(anchor.study)) for pp in eff.params}))
         return self.comp.apply_outputs(y, outs)
 
-    def _uncertainties(self, state: LoopState) -> dict[str, Any]:
-        effects = list(state.effects)
-        specs: list[PSpec] = list(self.free)
-        for e in effects:
-            specs += self.effect_specs(get_effect(e), state.anchor.study)
-        keys = [s.key for s in specs if s.role != "output"]
-        inc = build_increments(self.runs, self.vectors, keys, state.anchor)
-        usable = [s for s in specs if s.role == "output" or s.key in inc]
-        if not usable:
-            return {}
-        sur = Surrogate(state.anchor, self.vectors[state.anchor.case_id], inc)
-        fixed = {k: state.params[k] for k in keys if k in state.params}
-        f = surrogate_objective(self.comp, sur, None, usable, fixed, [])
-        u = np.array([state.params.get(s.key, param_value(state.anchor.params, s.key, state.anchor.study)) for s in usable])
-        sig = curvature_sigma(f, u, [(s.lo, s.hi) for s in usable])
-        return {s.key: {"value": float(v), "sigma": sg, "bounds": [s.lo, s.hi], "unit": s.unit,
-                        "method": "chi2 curvature on the surrogate (Delta chi2 = 1)"} for s, v, sg in zip(usable, u, sig)}
-
 
 # ---------------------------------------------------------------- entry points
+def _as_lists(measured: Measured | Sequence[Measured], base: Mapping[str, Any] | Sequence[Mapping[str, Any]]
+              ) -> tuple[list[Measured], list[Mapping[str, Any]]]:
+    ms = [measured] if isinstance(measured, Measured) else list(measured)
+    bases = [base] * len(ms) if isinstance(base, Mapping) else list(base)
+    if not ms or len(bases) != len(ms):
+        raise ConfigError(f"the loop needs one base study per measurement (got {len(ms)} measurement(s), {len(bases)} "
+                          "base stud(ies))")
+    return ms, bases
+
+
+def _check(ms: Sequence[Measured], bases: Sequence[Mapping[str, Any]], candidates: Sequence[str] | None) -> None:
+    from regomech.calibration.checks import check_loop_inputs
+
+    for m, b in zip(ms, bases):
+        check_loop_inputs(m, model_study_dict(b, m))
+    for c in candidates or ():
+        get_effect(c)
+
+
 def run_loop(
-    measured: Measured,
-    base: Mapping[str, Any],
+    measured: Measured | Sequence[Measured],
+    base: Mapping[str, Any] | Sequence[Mapping[str, Any]],
     out_dir: Path,
     *,
     evaluator: Evaluator | None = None,
@@ -496,37 +544,35 @@ def run_loop(
     model_noise: bool = True,
     jobs: int | None = None,
     log: Callable[[str], None] | None = None,
-    study_source: str = "",
+    study_source: str | Sequence[str] = "",
 ) -> dict[str, Any]:
     """Calibrate, attribute and report; write ``out_dir/loop/{summary.json, report.md, *.png}``.
 
-    ``candidates`` restricts the effects considered (default: every catalogue effect that applies
-    to the test). Returns the summary (as written).
+    ``measured`` is one measurement or several (a joint loop, :mod:`regomech.calibration.joint`),
+    with one ``base`` study each (or one for all). ``candidates`` restricts the effects considered
+    (default: every catalogue effect that applies). Returns the summary (as written).
     """
     log = log or (lambda msg: None)
-    from regomech.calibration.checks import check_loop_inputs
-
-    check_loop_inputs(measured, model_study_dict(base, measured))  # before anything is written or run
-    other_kind = OTHER_TEST.get(measured.kind)
+    ms, bases = _as_lists(measured, base)
+    sources = [study_source] * len(ms) if isinstance(study_source, str) else list(study_source)
+    _check(ms, bases, candidates)  # before anything is written or run
+    other_kind = OTHER_TEST.get(ms[0].kind) if len(ms) == 1 else None
     if other is not None and other.kind != other_kind:
-        raise ConfigError(f"{other.sidecar_path}: the other measurement of a {measured.kind} calibration must be a "
-                          f"{other_kind or 'test the loop predicts (none for this kind)'} test, got {other.kind}")
+        raise ConfigError(f"{other.sidecar_path}: the other measurement of a {ms[0].kind} calibration must be a "
+                          f"{other_kind or 'test the loop predicts (none for this kind or a joint loop)'} test, got {other.kind}")
     out = Path(out_dir) / LOOP_DIR
     out.mkdir(parents=True, exist_ok=True)
-    if candidates is not None:
-        for c in candidates:
-            get_effect(c)
     ev = evaluator or Evaluator(out / "runs", jobs=jobs, log=log)
     counts0 = dict(ev.counts)
-    lp = LoopRun(measured, base, ev, candidates, log, max_rounds, model_noise)
+    lp = LoopRun(ms, bases, ev, candidates, log, max_rounds, model_noise, sources)
     res = lp.execute()
     baseline: LoopState = res["baseline"]
     final: LoopState = res["final"]
     prediction = None
     if other_kind is not None and (predict or other is not None):
-        prediction = predict_other(soil_of(final.anchor.study), other_kind, other_base or base, ev, other, log)
+        prediction = predict_other(soil_of(final.anchor.study), other_kind, other_base or bases[0], ev, other, log)
     used = {k: ev.counts[k] - counts0[k] for k in counts0}
-    summary = summary_dict(lp, res, prediction, measured, study_source, used, out)
+    summary = summary_dict(lp, res, prediction, ms[0], sources[0], used, out)
     write_json_atomic(out / "summary.json", summary)
     plots = write_plots(lp, baseline, final, res["rounds"], prediction, out)
     write_text_atomic(out / "report.md", report_markdown(summary, plots))
@@ -536,57 +582,29 @@ def run_loop(
     return summary
 
 
-def plan_loop(
-    measured: Measured,
-    base: Mapping[str, Any],
-    *,
-    candidates: Sequence[str] | None = None,
-    model_noise: bool = True,
-    ranks: int = 1,
-) -> dict[str, Any]:
-    """What ``regomech loop --dry-run`` shows: every input checked (sidecar, study, ``[free]``
-    bounds, unit slips), and the first batch of DEM runs with each run's estimated cost. Runs
-    nothing and writes nothing. Later batches depend on the first one's results."""
-    from regomech.experiments.cost import estimate_cost
-    from regomech.calibration.checks import check_loop_inputs
-
-    check_loop_inputs(measured, model_study_dict(base, measured))
-    if candidates is not None:
-        for c in candidates:
-            get_effect(c)
-    # no evaluator: the dry run only builds requests, it never runs one
-    lp = LoopRun(measured, base, cast(Evaluator, None), candidates, lambda msg: None, MAX_ROUNDS, model_noise)
-    reqs, _ = lp.batch1_requests(lp.reference_params())
-    runs: list[dict[str, Any]] = []
-    for params, role in reqs:
-        dem_params, d, pts = lp.cases(params, role)
-        for row, sd in pts if pts is not None else [(-1, d)]:
-            point = {} if row < 0 else {"point": {"slip": sd["testbed"]["slip"], "slip_angle_deg": sd["testbed"]["slip_angle_deg"]}}
-            try:
-                study = study_from_dict(sd, source=f"loop run {role}")
-            except ConfigError as err:  # the loop records such a run as failed; the plan says why
-                runs.append({"role": role, "params": dem_params, "cost": None, "invalid": str(err), **point})
-                continue
-            runs.append({"role": role, "params": dem_params, "cost": estimate_cost(study, ranks), **point})
-    return {
-        "kind": measured.kind,
-        "notes": model_notes(measured),
-        "skipped_points": lp.skipped_points,
-        "free": {s.key: [s.lo, s.hi] for s in lp.free},
-        "candidates": [e.name for e in lp.cands],
-        "not_applicable": lp.not_applicable,
-        "runs": runs,
-        "core_hours": sum(r["cost"].core_hours for r in runs if r["cost"] is not None),
-    }
+def load_inputs(measured_paths: Sequence[Path], study_path: Path | None
+                ) -> tuple[list[Measured], list[dict[str, Any]], list[str]]:
+    """Measurements and their base studies: a sidecar's own ``study`` key (relative to it), else
+    ``study_path``; ConfigError naming a sidecar that has neither."""
+    ms, bases, sources = [], [], []
+    for p in measured_paths:
+        m = load_measured(p)
+        sp = m.study_path or study_path
+        if sp is None:
+            raise ConfigError(f"{m.sidecar_path}: no base study: give study = \"...\" in the sidecar (relative to it) "
+                              "or --study")
+        ms.append(m)
+        bases.append(read_study_dict(sp))
+        sources.append(str(sp))
+    return ms, bases, sources
 
 
-def loop_from_files(measured_path: Path, study_path: Path, out_dir: Path, *, other_path: Path | None = None,
-                    other_study_path: Path | None = None, **kw: Any) -> dict[str, Any]:
-    """:func:`run_loop` from a sidecar and a study file (and optionally the other test's sidecar/study)."""
-    measured = load_measured(measured_path)
-    base = read_study_dict(study_path)
+def loop_from_files(measured_path: Path | Sequence[Path], study_path: Path | None, out_dir: Path, *,
+                    other_path: Path | None = None, other_study_path: Path | None = None, **kw: Any) -> dict[str, Any]:
+    """:func:`run_loop` from sidecars and study files (and optionally the other test's sidecar/study)."""
+    paths = [measured_path] if isinstance(measured_path, Path) else list(measured_path)
+    ms, bases, sources = load_inputs(paths, study_path)
     other = load_measured(other_path) if other_path is not None else None
     other_base = read_study_dict(other_study_path) if other_study_path is not None else None
-    return run_loop(measured, base, out_dir, other=other, other_base=other_base, study_source=str(study_path), **kw)
-
-
+    return run_loop(ms if len(ms) > 1 else ms[0], bases if len(ms) > 1 else bases[0], out_dir, other=other,
+                    other_base=other_base, study_source=sources if len(ms) > 1 else sources[0], **kw)

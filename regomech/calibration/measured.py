@@ -37,6 +37,8 @@ The sidecar (``NAME.toml``)
 
     kind = "wheel"                      # or "triaxial", "slip_curve"
     data = "wheel_rig.csv"              # relative to the sidecar
+    study = "base_wheel.toml"           # optional: the loop's base study for this measurement,
+                                        # relative to the sidecar (else regomech loop --study)
     description = "MER wheel, JSC-1A, dig in place"
     spin_start_s = 0.1                  # wheel: when the spin starts on the data's clock (default 0)
     sinkage_zero = "contact"            # wheel: sinkage is zero at first contact ("contact", as the
@@ -196,6 +198,7 @@ class EffectOptions(_M):
 class Sidecar(_M):
     kind: Kind
     data: str = Field(..., min_length=1)
+    study: str | None = Field(None, min_length=1, description="base study of the loop, relative to the sidecar")
     name: str | None = Field(None, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
     description: str = ""
     spin_start_s: float = Field(0.0, ge=0.0, description="wheel: spin start on the data's clock")
@@ -257,6 +260,7 @@ class Measured:
     noise_spec: dict[str, NoiseSpec] = field(default_factory=dict)  # as declared
     slip: SlipChannels | None = None  # slip curve: what the file holds
     states: tuple[ScalarState, ...] = ()  # scalar states as data ([states])
+    study_path: Path | None = None  # the sidecar's own base study (``study = "..."``), resolved
 
     @property
     def x_column(self) -> str:
@@ -414,7 +418,7 @@ def _read_sidecar(sp: Path) -> Sidecar:
             loc = ".".join(str(x) for x in e["loc"]) or "<sidecar>"
             msg = e["msg"].removeprefix("Value error, ")
             if e["type"] == "extra_forbidden":
-                msg = ("unknown key (allowed: kind, data, name, description, spin_start_s, sinkage_zero, "
+                msg = ("unknown key (allowed: kind, data, study, name, description, spin_start_s, sinkage_zero, "
                        "conditions, noise, free, compare, effects, states)")
             if loc.startswith("noise.") and e["type"] != "value_error":
                 # one line per key, not one per member of the union
@@ -486,7 +490,18 @@ def load_measured(path: str | Path) -> Measured:
         noise_source=source, free=dict(side.free), channels=channels, spin_start_s=side.spin_start_s,
         sinkage_zero=side.sinkage_zero, compare=side.compare, effects=side.effects,
         noise_spec={c: specs[c] for c in channels if c in specs}, slip=slip, states=states,
+        study_path=_study_path(sp, side.study),
     )
+
+
+def _study_path(sp: Path, study: str | None) -> Path | None:
+    """The sidecar's ``study`` resolved against its directory; ConfigError if it is not a file."""
+    if study is None:
+        return None
+    p = Path(study) if Path(study).is_absolute() else (sp.parent / study).resolve()
+    if not p.is_file():
+        raise ConfigError(f"{sp}: study = {study!r}: no such file {p}")
+    return p
 
 
 def _check_declared_pressures(side: Sidecar, frame: pd.DataFrame, lines: np.ndarray, data_path: Path) -> None:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -51,6 +52,19 @@ def measured_json(m: Measured, base: Path) -> dict[str, Any]:
     return d
 
 
+def measurements_json(lp: LoopRun, baseline: LoopState, final: LoopState, out: Path) -> list[dict[str, Any]]:
+    """Each measurement of the loop: its files and its own error before and after."""
+    rows = []
+    for leg in lp.legs:
+        b = baseline.score.errors.get("legs", {}).get(leg.name, baseline.score.errors)
+        a = final.score.errors.get("legs", {}).get(leg.name, final.score.errors)
+        rows.append({"name": leg.name, "kind": leg.m.kind, "sidecar": relative(leg.m.sidecar_path, out),
+                     "study": relative(leg.study_source, out), "bins": leg.comp.size,
+                     "error_before": b["total"], "error_after": a["total"],
+                     "channels_before": b["channels"], "channels_after": a["channels"]})
+    return rows
+
+
 #: the comparison's resolution per kind, as reported
 RESOLUTION: dict[str, Callable[[Measured], dict[str, Any]]] = {
     "wheel": lambda m: {"bin_s": m.compare.bin_s},
@@ -93,6 +107,8 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
         if "measured_file" in pred:
             pred["measured_file"] = relative(pred["measured_file"], out)
     return {
+        "measurements": measurements_json(lp, baseline, final, out),
+        "constrained_by": {k: u["constrained_by"] for k, u in unc.items() if "constrained_by" in u},
         "measured": measured_json(m, out),
         "study": relative(study_source, out),
         "kind": m.kind,
@@ -148,24 +164,56 @@ _LABEL = {"torque_Nm": "torque (N m)", "sinkage_m": "sinkage (m)", "force_z_N": 
           "deviator_stress_Pa": "deviator stress (Pa)", "volumetric_strain": "volumetric strain (-)"}
 
 
-def _model_curve(lp: LoopRun, st: LoopState) -> pd.DataFrame:
-    frame = model_frame(st.anchor, lp.m)
-    for e, vals in st.score.outputs.items():
+def _model_curve(v: _View) -> pd.DataFrame:
+    frame = model_frame(v.anchor, v.m)
+    for e, vals in v.outputs.items():
         frame = get_effect(e).output(frame, vals)
     return frame
 
 
+@dataclass
+class _View:
+    """One measurement's part of a loop state (a joint loop plots each measurement on its own)."""
+
+    m: Measured
+    comp: Any
+    anchor: Any
+    y: np.ndarray
+    outputs: dict[str, dict[str, float]]
+    effects: tuple[str, ...]
+
+
+def _views(lp: LoopRun, st: LoopState) -> list[_View]:
+    if not lp.joint:
+        return [_View(lp.m, lp.comp, st.anchor, st.score.y, st.score.outputs, st.effects)]
+    out = []
+    for i, (leg, run) in enumerate(zip(lp.legs, lp.leg_outputs(st.anchor))):
+        outs = {e.split("@")[0]: v for e, v in st.score.outputs.items() if e.endswith("@" + leg.name)}
+        out.append(_View(leg.m, leg.comp, run, lp.comp.part(i, st.score.y), outs, st.effects))  # type: ignore[attr-defined]
+    return out
+
+
 def write_plots(lp: LoopRun, baseline: LoopState, final: LoopState, rounds: list[dict[str, Any]],
                 prediction: dict[str, Any] | None, out: Path) -> dict[str, str]:
-    m = lp.m
-    comp = lp.comp
+    files: dict[str, str] = {}
+    for vb, vf in zip(_views(lp, baseline), _views(lp, final)):
+        suffix = f"_{vb.m.name}" if lp.joint else ""
+        for key, name in _fit_plots(vb, vf, out, suffix).items():
+            files[key + suffix] = name
+    files.update(_other_plots(baseline, final, rounds, prediction, out))
+    return files
+
+
+def _fit_plots(baseline: _View, final: _View, out: Path, suffix: str) -> dict[str, str]:
+    m = baseline.m
+    comp = baseline.comp
     files: dict[str, str] = {}
     chans = list(m.channels)
     groups = m.groups
     xlabel = X_LABEL.get(m.kind, m.x_column)
     gcol = m.group_column
     binned = m.kind == "wheel"  # one group, many samples: raw samples grey, bin means black
-    before, after = _model_curve(lp, baseline), _model_curve(lp, final)
+    before, after = _model_curve(baseline), _model_curve(final)
     # measured vs model
     fig = _figure(7.5, 2.6 * len(chans))
     axes = np.atleast_1d(fig.subplots(len(chans), 1, sharex=True))
@@ -191,15 +239,15 @@ def write_plots(lp: LoopRun, baseline: LoopState, final: LoopState, rounds: list
     axes[-1].set_xlabel(xlabel)
     added = ", ".join(final.effects) or "no effect added"
     axes[0].set_title(f"{m.name}: measured and model, before (baseline) and after ({added})", fontsize=9)
-    save_figure_atomic(fig, out / "fit_before_after.png", dpi=110)
-    files["fit"] = "fit_before_after.png"
+    save_figure_atomic(fig, out / f"fit_before_after{suffix}.png", dpi=110)
+    files["fit"] = f"fit_before_after{suffix}.png"
     # residuals
     fig = _figure(7.5, 2.4 * len(chans))
     axes = np.atleast_1d(fig.subplots(len(chans), 1, sharex=True))
     for ax, c in zip(axes, chans):
         for s in [s for s in comp.series if s.channel == c]:
-            rb = baseline.score.y[s.offset:s.offset + len(s.meas)] - s.meas
-            ra = final.score.y[s.offset:s.offset + len(s.meas)] - s.meas
+            rb = baseline.y[s.offset:s.offset + len(s.meas)] - s.meas
+            ra = final.y[s.offset:s.offset + len(s.meas)] - s.meas
             lab = _group_label(m.kind, s.group)
             ax.plot(s.centres, rb, "s--", ms=3, lw=0.8, color="C3", label="baseline" + lab)
             ax.plot(s.centres, ra, "o-", ms=3, lw=0.8, color="C0", label="final" + lab)
@@ -211,8 +259,14 @@ def write_plots(lp: LoopRun, baseline: LoopState, final: LoopState, rounds: list
     axes[0].legend(fontsize=7, ncol=2)
     axes[0].set_title("residuals (model - measured, bin means); grey: 1 sigma (noise + model noise)", fontsize=9)
     axes[-1].set_xlabel(xlabel)
-    save_figure_atomic(fig, out / "residuals_before_after.png", dpi=110)
-    files["residuals"] = "residuals_before_after.png"
+    save_figure_atomic(fig, out / f"residuals_before_after{suffix}.png", dpi=110)
+    files["residuals"] = f"residuals_before_after{suffix}.png"
+    return files
+
+
+def _other_plots(baseline: LoopState, final: LoopState, rounds: list[dict[str, Any]],
+                 prediction: dict[str, Any] | None, out: Path) -> dict[str, str]:
+    files: dict[str, str] = {}
     # candidates
     rows = [(r["round"], c) for r in rounds for c in r["candidates"]]
     fig = _figure(7.5, 0.9 + 0.32 * max(1, len(rows)))
@@ -261,7 +315,8 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
     m = s["measured"]
     L: list[str] = []
     L.append(f"# Loop report: {m['name']} ({s['kind']})\n")
-    L.append(f"Measurement `{m['sidecar']}` ({m['rows']} rows, channels {', '.join(m['channels'])}); study `{s['study']}`.\n")
+    if len(s["measurements"]) == 1:
+        L.append(f"Measurement `{m['sidecar']}` ({m['rows']} rows, channels {', '.join(m['channels'])}); study `{s['study']}`.\n")
     L.append(f"**Error (mean NRMSE over channels): {s['baseline_error']:.4g} before -> {s['final_error']:.4g} after** "
              f"(ratio {format(s['error_ratio'], '.2f') if s['error_ratio'] is not None else 'n/a'}); effects added: "
              f"{', '.join(e['name'] for e in s['effects_added']) or 'none'}; {s['dem_evaluations']} DEM evaluations: "
@@ -276,6 +331,14 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
         L.append("**Model points not steady** (compared with their steady-window mean and se, but their drift test "
                  "failed): " + "; ".join(f"slip {u['slip']:g}, slip angle {u['slip_angle_deg']:g} deg ({u['role']}, "
                                           f"{u['case_id']})" for u in s["unsteady_model_points"]) + ".\n")
+    if len(s["measurements"]) > 1:
+        L.append("Joint likelihood: chi2 summed over the measurements, BIC with the total number of bins "
+                 f"({s['comparison']['bins']}).\n")
+        L.append("| measurement | kind | study | bins | error before | error after |\n|---|---|---|---|---|---|")
+        for r in s["measurements"]:
+            L.append(f"| {r['name']} (`{r['sidecar']}`) | {r['kind']} | `{r['study']}` | {r['bins']} | "
+                     f"{r['error_before']:.4g} | {r['error_after']:.4g} |")
+        L.append("")
     L.append("| channel | before | after |\n|---|---|---|")
     for c, v in s["channels_before"].items():
         L.append(f"| {c} | {v:.4g} | {s['channels_after'][c]:.4g} |")
@@ -287,6 +350,13 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
     for e in s["effects_added"]:
         for p, v in e["parameters"].items():
             L.append(f"| {e['name']}:{p} ({v['unit']}) | {fmt_value(v['value'])} | {fmt_value(v['sigma'])} | {v['bounds']} | off |")
+    if s.get("constrained_by"):
+        names = [r["name"] for r in s["measurements"]]
+        L.append("\nWhich measurement constrained which parameter (share of the Fisher information, "
+                 "sum (dy/dp)^2 / sigma^2 from the surrogate at the final parameters):\n")
+        L.append("| parameter | " + " | ".join(names) + " |\n|---|" + "---|" * len(names))
+        for k, share in s["constrained_by"].items():
+            L.append(f"| {k} | " + " | ".join(f"{share.get(n, 0.0):.0%}" for n in names) + " |")
     L.append("\nUncertainties: chi2 curvature on the surrogate (Delta chi2 = 1); None = not identified (flat). They are "
              "statistical: the surrogate is smooth where DEM runs scatter, so a weakly identified parameter (a flat "
              "error) can be further off than its sigma says.\n")
@@ -326,6 +396,7 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
     L.append("## Plots\n")
     for key, title in (("fit", "Measured and model, before and after"), ("residuals", "Residuals before and after"),
                        ("candidates", "Candidate ranking"), ("prediction", "Prediction of the other test")):
-        if key in plots:
-            L.append(f"### {title}\n\n![{title}]({plots[key]})\n")
+        for k in sorted(x for x in plots if x == key or x.startswith(key + "_")):
+            t = title + (f" ({k[len(key) + 1:]})" if k != key else "")
+            L.append(f"### {t}\n\n![{t}]({plots[k]})\n")
     return "\n".join(L) + "\n"

@@ -131,7 +131,8 @@ def differing_params(a: RunOutput, b: RunOutput) -> set[str]:
 
 # ---------------------------------------------------------------- fitting
 def surrogate_objective(comp: Comparison, sur: Surrogate | None, y_fixed: np.ndarray | None, specs: Sequence[PSpec],
-               fixed: Mapping[str, float], outputs_fixed: Sequence[tuple[Effect, dict[str, float]]]) -> Callable[[np.ndarray], float]:
+               fixed: Mapping[str, float], outputs_fixed: Sequence[tuple[Effect, dict[str, float]]],
+               resolve: Callable[[str], Effect] = get_effect) -> Callable[[np.ndarray], float]:
     out_specs = [s for s in specs if s.role == "output"]
 
     def f(u: np.ndarray) -> float:
@@ -144,7 +145,7 @@ def surrogate_objective(comp: Comparison, sur: Surrogate | None, y_fixed: np.nda
         for s in out_specs:
             by_eff.setdefault(s.effect or "", {})[s.param or ""] = p[s.key]
         for eff, vals in by_eff.items():
-            outs.append((get_effect(eff), vals))
+            outs.append((resolve(eff), vals))
         return comp.chi2(comp.apply_outputs(y, outs))
 
     return f

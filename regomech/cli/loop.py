@@ -2,6 +2,12 @@
 
     regomech loop MEASURED.toml --study STUDY.toml --out DIR [--other OTHER.toml] [--other-study S.toml]
                   [--candidates a,b,...] [--jobs N] [--cache DIR] [--max-rounds N] [--no-predict] [-q]
+    regomech loop --measured A.toml --measured B.toml [--study DEFAULT.toml] --out DIR ...
+
+Several measurements make one joint loop (regomech.calibration.joint): soil parameters shared,
+apparatus effects per measurement, chi2 summed. Each measurement's base study is its sidecar's
+``study = "..."`` key (relative to the sidecar), else ``--study``; one with neither is refused
+before anything runs.
 
 Writes ``DIR/loop/summary.json``, ``DIR/loop/report.md`` and its plots; DEM runs are cached under
 ``DIR/loop/runs`` (or ``--cache``). See :mod:`regomech.calibration.loop` for the algorithm and
@@ -30,12 +36,13 @@ def cmd_loop(args: argparse.Namespace) -> int:
         candidates = [c.strip() for c in args.candidates.split(",") if c.strip()]
     if args.dry_run:
         return _dry_run(args, candidates)
+    paths = _measured_paths(args)
     _check_inputs(args)  # [free] bounds and unit slips, before the run cache is made or a DEM run starts
     out = Path(args.out)
     cache = Path(args.cache) if args.cache else out / "loop" / "runs"
     ev = Evaluator(cache, jobs=args.jobs, log=log)
     summary = loop_from_files(
-        Path(args.measured), Path(args.study), out, other_path=args.other, other_study_path=args.other_study,
+        paths if len(paths) > 1 else paths[0], args.study, out, other_path=args.other, other_study_path=args.other_study,
         evaluator=ev, candidates=candidates, max_rounds=args.max_rounds, predict=not args.no_predict, log=log,
     )
     if not args.quiet:
@@ -54,30 +61,44 @@ def cmd_loop(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_inputs(args: argparse.Namespace) -> None:
-    from regomech.study.load import read_study_dict
-    from regomech.calibration.model import model_study_dict
-    from regomech.calibration.checks import check_loop_inputs
-    from regomech.calibration.measured import load_measured
+def _measured_paths(args: argparse.Namespace) -> list[Path]:
+    from regomech.errors import ConfigError
 
-    measured = load_measured(args.measured)
-    check_loop_inputs(measured, model_study_dict(read_study_dict(args.study), measured))
+    paths = ([args.measured_pos] if args.measured_pos else []) + list(args.measured or [])
+    if not paths:
+        raise ConfigError("regomech loop: give a measurement (MEASURED.toml, or --measured A.toml [--measured B.toml ...])")
+    return paths
+
+
+def _check_inputs(args: argparse.Namespace) -> None:
+    from regomech.calibration.joint import Leg, merge_free
+    from regomech.calibration.loop import _check, load_inputs
+    from regomech.calibration.points import comparison_for
+
+    ms, bases, _ = load_inputs(_measured_paths(args), args.study)
+    _check(ms, bases, None)
+    if len(ms) > 1:
+        merge_free([Leg(m, b, {}, comparison_for(m)) for m, b in zip(ms, bases)])
 
 
 def _dry_run(args: argparse.Namespace, candidates: list[str] | None) -> int:
     """Validate everything and print the first batch of DEM runs with their cost; run nothing."""
     from regomech.study.load import read_study_dict
-    from regomech.calibration.loop import plan_loop
+    from regomech.calibration.loop import load_inputs
+    from regomech.calibration.plan import plan_loop
     from regomech.calibration.measured import load_measured
 
-    measured = load_measured(args.measured)
-    plan = plan_loop(measured, read_study_dict(args.study), candidates=candidates)
+    ms, bases, sources = load_inputs(_measured_paths(args), args.study)
+    plan = plan_loop(ms if len(ms) > 1 else ms[0], bases if len(ms) > 1 else bases[0], candidates=candidates)
     if args.other is not None:
         load_measured(args.other)
     if args.other_study is not None:
         read_study_dict(args.other_study)
-    print(f"loop {measured.kind} measurement {measured.name}: inputs valid; free "
-          + (", ".join(f"{k} [{lo:g}, {hi:g}]" for k, (lo, hi) in plan["free"].items()) or "none")
+    what = "; ".join(f"{m.kind} measurement {m.name} (study {src})" for m, src in zip(ms, sources))
+    shared = {k: v for k, v in plan["shared"].items() if len(v) > 1}
+    print(f"loop {what}: inputs valid; free "
+          + (", ".join(f"{k} [{lo:g}, {hi:g}]" + (" shared" if k in shared else "") for k, (lo, hi) in plan["free"].items())
+             or "none")
           + f"; candidates {', '.join(plan['candidates']) or 'none'}")
     for note in plan["notes"]:
         print(f"note: {note}")
@@ -88,6 +109,7 @@ def _dry_run(args: argparse.Namespace, candidates: list[str] | None) -> int:
         params = ", ".join(f"{k}={v:.4g}" for k, v in run["params"].items()) or "-"
         pt = run.get("point")
         where = f" [slip {pt['slip']:g}, slip angle {pt['slip_angle_deg']:g} deg]" if pt else ""
+        where = (f" <{run['measurement']}>" if run.get("measurement") else "") + where
         cost = run["cost"].summary() if run["cost"] is not None else "invalid, would fail: " + run["invalid"].splitlines()[-1].strip()
         print(f"  {i:3d}  {run['role']:24s} {params}{where}  ({cost})")
     print(f"later batches (confirmation fits, up to --max-rounds {args.max_rounds} effects, the prediction) "
@@ -104,8 +126,12 @@ def add_subcommands(subparsers: Any) -> None:
         "residual to the catalogue's effects (" + ", ".join(CATALOGUE) + "), add those that are "
         "significant, predict the other test, and write DIR/loop/{summary.json,report.md}.",
     )
-    p.add_argument("measured", type=Path, help="measured-data sidecar TOML (see regomech.calibration.measured)")
-    p.add_argument("--study", required=True, type=Path, help="base study TOML (numerics, bed seed, defaults)")
+    p.add_argument("measured_pos", nargs="?", type=Path, default=None, metavar="MEASURED",
+                   help="measured-data sidecar TOML (see regomech.calibration.measured)")
+    p.add_argument("--measured", action="append", type=Path, default=None, metavar="SIDECAR",
+                   help="a measurement of a joint loop (repeat: soil shared, apparatus per measurement)")
+    p.add_argument("--study", type=Path, default=None,
+                   help="base study TOML (numerics, bed seed, defaults) of measurements whose sidecar has no study key")
     p.add_argument("--out", required=True, type=Path, help="output directory")
     p.add_argument("--other", type=Path, default=None, help="a measurement of the other test (wheel <-> triaxial)")
     p.add_argument("--other-study", type=Path, default=None, help="base study of the other test (default: --study)")

@@ -1,0 +1,231 @@
+"""Several measurements, one model: the legs of a joint loop and their joint comparison.
+
+Each measurement (a *leg*) keeps its own base study, conditions and comparison. The model's
+parameters are split as follows:
+
+- ``[free]`` fields are study fields; a field free in several measurements is **one** shared
+  parameter (bounds: the intersection of the declared ones) and must be a soil field
+  (``contact.*``, ``grains.*``, ``bed.*``); any other field belongs to the one measurement that
+  frees it (a rig field free in two sidecars is refused: say which rig it belongs to).
+- soil effects (DEM reruns; ``Effect.soil``) are shared: one value, applied to every leg whose
+  kind the effect acts on;
+- apparatus effects (``soil = False``: rig torque, sensor offsets) belong to one measurement:
+  each applicable leg gets its own candidate ``<effect>@<measurement name>``, acting on that
+  leg's output only.
+
+The likelihood is joint: chi2 is the sum of the legs' chi2, BIC = chi2 + k ln n with n the
+total number of bins (points). A leg's error is its own mean NRMSE over channels; the joint
+total error is the mean of the legs' errors. Which measurement constrained which parameter is
+each leg's share of the Fisher information sum_i (dy_i/dp)^2 / sigma_i^2 at the final
+parameters, with dy/dp from the surrogate (:func:`constraint_shares`).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+
+from regomech.calibration.compare import Comparison, _Series
+from regomech.calibration.effects import CATALOGUE, Effect
+from regomech.calibration.evaluator import RunOutput
+from regomech.calibration.measured import Measured
+from regomech.errors import ConfigError
+
+__all__ = ["Leg", "LegEffect", "JointComparison", "SOIL_PREFIXES", "merge_free", "leg_effect", "combine_legs",
+           "constraint_shares"]
+
+#: study fields that are properties of the soil, shared between the measurements of a joint loop
+SOIL_PREFIXES = ("contact.", "grains.", "bed.")
+LEG_SEP = "@"
+
+
+@dataclass
+class Leg:
+    """One measurement of a joint loop: the data, its base study, model study and comparison."""
+
+    m: Measured
+    base: Mapping[str, Any]
+    model: dict[str, Any]
+    comp: Comparison
+    study_source: str = ""
+
+    @property
+    def name(self) -> str:
+        return self.m.name
+
+
+@dataclass(frozen=True)
+class LegEffect(Effect):
+    """An apparatus effect of one measurement (``name`` = ``<effect>@<leg>``)."""
+
+    leg: str = ""
+    base_name: str = ""
+
+
+def leg_effect(e: Effect, leg: str) -> LegEffect:
+    """The apparatus effect ``e`` of the measurement ``leg``."""
+    kw = {f.name: getattr(e, f.name) for f in fields(e)}
+    kw["name"] = f"{e.name}{LEG_SEP}{leg}"
+    return LegEffect(**kw, leg=leg, base_name=e.name)
+
+
+def merge_free(legs: Sequence[Leg]) -> tuple[dict[str, tuple[float, float]], dict[str, list[int]]]:
+    """The joint ``[free]`` parameters (key -> bounds) and the legs each one acts on; ConfigError
+    for disjoint bounds or a non-soil field free in two measurements."""
+    bounds: dict[str, tuple[float, float]] = {}
+    where: dict[str, list[int]] = {}
+    for i, leg in enumerate(legs):
+        for k, (lo, hi) in leg.m.free.items():
+            if k in bounds:
+                if not k.startswith(SOIL_PREFIXES):
+                    raise ConfigError(
+                        f"{leg.m.sidecar_path}: free.{k} is also free in {legs[where[k][0]].m.sidecar_path.name}: only a "
+                        f"soil field ({', '.join(p + '*' for p in SOIL_PREFIXES)}) is shared between measurements; free a "
+                        "rig field in the one measurement it belongs to")
+                lo0, hi0 = bounds[k]
+                lo, hi = max(lo, lo0), min(hi, hi0)
+                if not lo < hi:
+                    raise ConfigError(f"{leg.m.sidecar_path}: free.{k} = [{leg.m.free[k][0]:g}, {leg.m.free[k][1]:g}] does "
+                                      f"not overlap the bounds [{lo0:g}, {hi0:g}] of the other measurement(s)")
+            bounds[k] = (float(lo), float(hi))
+            where.setdefault(k, []).append(i)
+    names = [leg.name for leg in legs]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ConfigError(f"measurements of a joint loop need distinct names (the sidecar's name or file stem): {dup}")
+    return bounds, where
+
+
+class JointComparison(Comparison):
+    """The legs' comparisons end to end: one bin vector, chi2 summed, errors per leg."""
+
+    def __init__(self, legs: Sequence[Leg]) -> None:  # noqa: D107 - no call to Comparison.__init__: no own bins
+        self.legs = list(legs)
+        self.m = legs[0].m
+        self.offsets: list[int] = []
+        self.series: list[_Series] = []
+        off = 0
+        for leg in self.legs:
+            self.offsets.append(off)
+            self.series += [replace(s, offset=s.offset + off) for s in leg.comp.series]
+            off += leg.comp.size
+        self.size = off
+        self.meas = np.concatenate([leg.comp.meas for leg in self.legs])
+        self.sigma2 = np.concatenate([leg.comp.sigma2 for leg in self.legs])
+        self.model_var = np.zeros(self.size)
+        self.model_noise: dict[str, Any] = {}
+        self._refresh()
+
+    def part(self, i: int, y: np.ndarray) -> np.ndarray:
+        """Leg ``i``'s slice of a joint vector."""
+        return y[self.offsets[i]:self.offsets[i] + self.legs[i].comp.size]
+
+    def _refresh(self) -> None:
+        self.model_var = np.concatenate([leg.comp.model_var for leg in self.legs])
+        self.model_noise = {"method": "per measurement", "per_channel": {
+            f"{leg.name}/{c}": v for leg in self.legs for c, v in leg.comp.model_noise.get("per_channel", {}).items()},
+            "legs": {leg.name: leg.comp.model_noise for leg in self.legs}}
+
+    def bins_of_legs(self, frames: Sequence[Any]) -> np.ndarray:
+        return np.concatenate([leg.comp.bins_of(f) for leg, f in zip(self.legs, frames)])
+
+    def apply_outputs(self, y: np.ndarray, outputs: Sequence[tuple[Effect, dict[str, float]]]) -> np.ndarray:
+        if not outputs:
+            return y
+        parts = []
+        for i, leg in enumerate(self.legs):
+            mine = [(e, v) for e, v in outputs if not isinstance(e, LegEffect) or e.leg == leg.name]
+            parts.append(leg.comp.apply_outputs(self.part(i, y), mine))
+        return np.concatenate(parts)
+
+    def chi2(self, y: np.ndarray) -> float:
+        return float(sum(leg.comp.chi2(self.part(i, y)) for i, leg in enumerate(self.legs)))
+
+    def errors(self, y: np.ndarray) -> dict[str, Any]:
+        per = {leg.name: leg.comp.errors(self.part(i, y)) for i, leg in enumerate(self.legs)}
+        series = [{**s, "measurement": n} for n, e in per.items() for s in e["series"]]
+        channels = {f"{n}/{c}": v for n, e in per.items() for c, v in e["channels"].items()}
+        return {"total": float(np.mean([e["total"] for e in per.values()])), "channels": channels, "series": series,
+                "ss": float(sum(e["ss"] for e in per.values())),
+                "legs": {n: {"total": e["total"], "channels": e["channels"]} for n, e in per.items()}}
+
+    def set_leg_noise(self, frames: Sequence[Any]) -> None:
+        for leg, f in zip(self.legs, frames):
+            leg.comp.set_run_noise(f)
+        self._refresh()
+
+    def set_model_noise(self, y_ref: np.ndarray, y_rep: np.ndarray) -> None:
+        for i, leg in enumerate(self.legs):
+            leg.comp.set_model_noise(self.part(i, y_ref), self.part(i, y_rep))
+        self._refresh()
+
+
+def combine_legs(params: Mapping[str, float], role: str, outs: Sequence[RunOutput]) -> RunOutput:
+    """One joint evaluation from one RunOutput per leg (``summary['legs']`` their case IDs)."""
+    ids = [o.case_id for o in outs]
+    cid = "j-" + hashlib.sha256(json.dumps(ids).encode()).hexdigest()[:12]
+    failed = [f"{o.case_id}: {o.reason.splitlines()[0] if o.reason else 'failed'}" for o in outs if not o.ok]
+    return RunOutput(cid, dict(params), outs[0].study, role, not failed, "; ".join(failed), all(o.cached for o in outs),
+                     None, {"legs": ids}, outs[0].bed, None)
+
+
+def constraint_shares(comp: JointComparison, yfun: Callable[[np.ndarray], np.ndarray], keys: Sequence[str],
+                      u: np.ndarray, bounds: Sequence[tuple[float, float]]) -> dict[str, dict[str, float]]:
+    """Each leg's share of the Fisher information of each parameter at ``u``: sum over the leg's bins
+    of (dy/dp)^2 / (sigma^2 + model var), dy/dp by central differences of ``yfun`` (1 % of the range)."""
+    var = comp.sigma2 + comp.model_var
+    out: dict[str, dict[str, float]] = {}
+    for k, key in enumerate(keys):
+        lo, hi = bounds[k]
+        h = 0.01 * (hi - lo)
+        a, b = u.copy(), u.copy()
+        a[k], b[k] = max(lo, u[k] - h), min(hi, u[k] + h)
+        if not b[k] > a[k]:
+            continue
+        dy = (yfun(b) - yfun(a)) / (b[k] - a[k])
+        info = [float(np.sum(comp.part(i, dy) ** 2 / comp.part(i, var))) for i in range(len(comp.legs))]
+        total = sum(info)
+        out[key] = {leg.name: (v / total if total > 0 else 0.0) for leg, v in zip(comp.legs, info)}
+    return out
+
+
+def _why_not(e: Effect, m: Measured) -> str:
+    """Why ``e`` is not a candidate for ``m`` ('' when it is)."""
+    ok, why = e.applicable(m.kind, m.conditions)
+    if ok and e.name in m.effects.exclude:
+        ok, why = False, "excluded by the sidecar ([effects] exclude)"
+    missing = [p.scale_channel for p in e.params if p.scale_channel and p.scale_channel not in m.channels]
+    if ok and missing:
+        ok, why = False, f"the measurement has no {', '.join(missing)} (the channel it acts on)"
+    return "" if ok else why
+
+
+def select_candidates(legs: Sequence[Leg], pool: Sequence[Effect]) -> tuple[list[Effect], list[dict[str, str]]]:
+    """The candidate effects of the loop and those left out (with why). One leg: each effect that
+    applies to it. Several: a soil effect once, when it applies to one leg at least; an apparatus
+    effect once per leg it applies to (:func:`leg_effect`)."""
+    cands: list[Effect] = []
+    left: list[dict[str, str]] = []
+    for e in pool:
+        whys = [_why_not(e, leg.m) for leg in legs]
+        if len(legs) == 1:
+            (cands.append(e) if not whys[0] else left.append({"name": e.name, "reason": whys[0]}))
+        elif e.soil:
+            if any(not w for w in whys):
+                cands.append(e)
+            else:
+                left.append({"name": e.name, "reason": "; ".join(f"{leg.name}: {w}" for leg, w in zip(legs, whys))})
+        else:
+            for leg, w in zip(legs, whys):
+                (cands.append(leg_effect(e, leg.name)) if not w
+                 else left.append({"name": f"{e.name}{LEG_SEP}{leg.name}", "reason": w}))
+    for leg in legs:
+        for key in leg.m.effects.bounds:
+            eff = key.split(":", 1)[0]
+            if eff not in CATALOGUE:
+                raise ConfigError(f"{leg.m.sidecar_path}: [effects] bounds names unknown effect {eff!r}")
+    return cands, left

@@ -1,0 +1,60 @@
+"""``regomech loop --dry-run``: the loop's inputs checked and its first batch of DEM runs costed."""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any, cast
+
+from regomech.calibration.criteria import MAX_ROUNDS
+from regomech.calibration.evaluator import Evaluator
+from regomech.calibration.loop import LoopRun, _as_lists, _check
+from regomech.calibration.measured import Measured
+from regomech.errors import ConfigError
+from regomech.study.load import study_from_dict
+
+__all__ = ["plan_loop"]
+
+
+def plan_loop(
+    measured: Measured | Sequence[Measured],
+    base: Mapping[str, Any] | Sequence[Mapping[str, Any]],
+    *,
+    candidates: Sequence[str] | None = None,
+    model_noise: bool = True,
+    ranks: int = 1,
+) -> dict[str, Any]:
+    """What ``regomech loop --dry-run`` shows: every input checked (sidecars, studies, ``[free]``
+    bounds, unit slips), and the first batch of DEM runs with each run's estimated cost. Runs
+    nothing and writes nothing. Later batches depend on the first one's results."""
+    from regomech.experiments.cost import estimate_cost
+
+    ms, bases = _as_lists(measured, base)
+    _check(ms, bases, candidates)
+    # no evaluator: the dry run only builds requests, it never runs one
+    lp = LoopRun(ms, bases, cast(Evaluator, None), candidates, lambda msg: None, MAX_ROUNDS, model_noise)
+    reqs, _ = lp.batch1_requests(lp.reference_params())
+    runs: list[dict[str, Any]] = []
+    for params, role in reqs:
+        dem_params, legs = lp.cases(params, role)
+        for leg, (d, pts) in zip(lp.legs, legs):
+            for row, sd in pts if pts is not None else [(-1, d)]:
+                extra: dict[str, Any] = {"measurement": leg.name} if lp.joint else {}
+                if row >= 0:
+                    extra["point"] = {"slip": sd["testbed"]["slip"], "slip_angle_deg": sd["testbed"]["slip_angle_deg"]}
+                try:
+                    study = study_from_dict(sd, source=f"loop run {role}")
+                except ConfigError as err:  # the loop records such a run as failed; the plan says why
+                    runs.append({"role": role, "params": dem_params, "cost": None, "invalid": str(err), **extra})
+                    continue
+                runs.append({"role": role, "params": dem_params, "cost": estimate_cost(study, ranks), **extra})
+    return {
+        "kind": lp.kind,
+        "measurements": [leg.name for leg in lp.legs],
+        "notes": lp.notes(),
+        "skipped_points": lp.skipped_points,
+        "free": {s.key: [s.lo, s.hi] for s in lp.free},
+        "shared": {s.key: [lp.legs[i].name for i in lp.free_legs[s.key]] for s in lp.free},
+        "candidates": [e.name for e in lp.cands],
+        "not_applicable": lp.not_applicable,
+        "runs": runs,
+        "core_hours": sum(r["cost"].core_hours for r in runs if r["cost"] is not None),
+    }
