@@ -182,26 +182,38 @@ def test_rig_friction_torque_is_attributed_to_the_rig(rig: dict[str, Any]) -> No
     assert sig is not None and 0 < sig < 0.5 * t
 
 
+def _round1(s: dict[str, Any]) -> dict[str, Any]:
+    return s["rounds"][0]
+
+
+def _confounded_or_added(s: dict[str, Any], effect: str, rivals: tuple[str, ...]) -> bool:
+    """The loop's answer for an injected ``effect`` that ``rivals`` may mimic: True when round 1
+    says confounded (it names ``effect`` and a rival, adds neither of them); False when it added
+    ``effect`` itself, with no rival within the margin. Naming a rival alone fails."""
+    conf = _round1(s).get("confounded")
+    if conf:
+        assert effect in conf["effects"] and set(conf["effects"]) & set(rivals), conf
+        assert "confounded" in conf["message"] and not set(_added(s)) & {effect, *rivals}
+        return True
+    added = _added(s)
+    assert added and added[0] == effect, f"named {added} for an injected {effect}"
+    return False
+
+
 @pytest.mark.engine
 @pytest.mark.slow
-@pytest.mark.xfail(
-    reason="since issue #11's time step (and the datasets regenerated with it) the loop adds no effect for the "
-    "injected compaction on this small dig: compaction, rolling resistance and cohesion are confounded here "
-    "(issue #15: joint wheel + triaxial likelihood, confounding said out loud)", strict=False,
-)
-def test_compaction_is_attributed_to_the_soil_not_the_rig(compaction: dict[str, Any]) -> None:
-    """A denser bed sinks less. On this small dig, bed compaction and rolling resistance both lower the
-    sinkage and differ in torque (compaction lowers it) by about the DEM scatter, so either may be named
-    (see the report of issue 6); what must hold is that the soil, not the rig, gets the blame and that
-    the sinkage is then reproduced."""
-    added = _added(compaction)
-    assert added and added[0] in ("bed_compaction", "rolling_resistance")
-    assert "rig_friction_torque" not in added
+def test_compaction_is_attributed_to_the_soil_or_said_confounded(compaction: dict[str, Any]) -> None:
+    """A denser bed sinks less. On this small dig bed compaction and rolling resistance (and cohesion)
+    both lower the sinkage and differ in torque by about the DEM scatter. The loop either names bed
+    compaction, with the right pour friction, or says "confounded" naming it and a rival and adds
+    neither; it never blames the rig, and never names a rival alone."""
+    assert "rig_friction_torque" not in _added(compaction)
+    if _confounded_or_added(compaction, "bed_compaction", ("rolling_resistance", "cohesion")):
+        return
     assert compaction["channels_after"]["sinkage_m"] <= 0.3 * compaction["channels_before"]["sinkage_m"]
     assert compaction["final_error"] <= 0.6 * compaction["baseline_error"]
-    if added[0] == "bed_compaction":
-        mu = truth("wheel_compaction")["effects"]["bed_compaction"]["pour_friction"]
-        assert _value(compaction, "bed_compaction", "pour_friction") == pytest.approx(mu, abs=POUR_FRICTION_ABS_TOL)
+    mu = truth("wheel_compaction")["effects"]["bed_compaction"]["pour_friction"]
+    assert _value(compaction, "bed_compaction", "pour_friction") == pytest.approx(mu, abs=POUR_FRICTION_ABS_TOL)
     # the bed it ends with is at least as dense as the baseline's (each run's fill reports its density;
     # 0.5 % is the fill's own scatter between pours)
     assert compaction["final"]["bed"]["bulk_density_kgm3"] >= 0.995 * compaction["baseline"]["bed"]["bulk_density_kgm3"]
@@ -213,23 +225,22 @@ def test_compaction_is_attributed_to_the_soil_not_the_rig(compaction: dict[str, 
     ("fixture", "dataset", "effect", "parameter", "tolerance"),
     [
         ("triax", "triax_rolling", "rolling_resistance", "rolling_friction", {"abs": ROLLING_FRICTION_ABS_TOL}),
-        pytest.param(
-            "triax_cohesion", "triax_cohesion", "cohesion", "energy_density_Jm3", {"rel": COHESION_REL_TOL},
-            marks=pytest.mark.xfail(
-                reason="at issue #11's time step, on the regenerated dataset, the loop names rolling resistance for "
-                "the injected cohesion (both strengthen the cell at 2 and 6 kPa); the strength-that-falls-with-"
-                "sigma3 signature rule and confounding are issue #15", strict=False,
-            ),
-        ),
+        ("triax_cohesion", "triax_cohesion", "cohesion", "energy_density_Jm3", {"rel": COHESION_REL_TOL}),
     ],
 )
 def test_triaxial_effect_is_found(
     request: pytest.FixtureRequest, fixture: str, dataset: str, effect: str, parameter: str,
     tolerance: dict[str, float],
 ) -> None:
+    """The injected effect is named, or -- cohesion and rolling resistance both strengthen the cell at 2
+    and 6 kPa -- the round says "confounded" naming it and its rival and adds neither; never the rival alone."""
     summary = request.getfixturevalue(fixture)
     injected = truth(dataset)["effects"][effect][parameter]
-    assert _added(summary)[0] == effect
+    rivals = tuple(c for c in TRIAX_CANDIDATES if c != effect)
+    if effect == "rolling_resistance":  # named outright since issue #11: no confounding accepted
+        assert _added(summary)[0] == effect
+    elif _confounded_or_added(summary, effect, rivals):
+        return
     assert _value(summary, effect, parameter) == pytest.approx(injected, **tolerance)
     assert summary["final_error"] <= 0.5 * summary["baseline_error"]
 

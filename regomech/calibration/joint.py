@@ -124,6 +124,11 @@ class JointComparison(Comparison):
         """Leg ``i``'s slice of a joint vector."""
         return y[self.offsets[i]:self.offsets[i] + self.legs[i].comp.size]
 
+    def leg_at(self, offset: int) -> str:
+        """The measurement a joint bin belongs to."""
+        i = max(j for j, o in enumerate(self.offsets) if o <= offset)
+        return self.legs[i].name
+
     def _refresh(self) -> None:
         self.model_var = np.concatenate([leg.comp.model_var for leg in self.legs])
         self.model_noise = {"method": "per measurement", "per_channel": {

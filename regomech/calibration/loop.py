@@ -99,6 +99,7 @@ from regomech.calibration.surrogate import (
 )
 from regomech.calibration.report import report_markdown, summary_dict, write_plots
 from regomech.calibration.uncertainty import uncertainties
+from regomech.calibration.attribution import decide, evaluate_candidate
 
 __all__ = ["DELTA_BIC_MAX", "MIN_ERROR_DROP", "Comparison", "Evaluator", "RunOutput", "model_study_dict", "run_loop", "loop_from_files"]
 
@@ -402,12 +403,13 @@ class LoopRun:
             if rnd > 1:
                 self._screen_and_confirm(state, remaining, fits)
             for e in remaining:
-                results.append(self._evaluate_candidate(state, e, fits.get(e.name, {})))
-            sig = [r for r in results if r["significant"]]
-            chosen = min(sig, key=lambda r: r["bic"]) if sig else None
+                results.append(evaluate_candidate(self, state, e, fits.get(e.name, {})))
+            chosen, confounded = decide(results, self.effect, self.comp, [leg.m.kind for leg in self.legs])
             rounds.append({"round": rnd, "current_error": state.score.total, "current_bic": state.score.bic,
                            "candidates": [{k: v for k, v in r.items() if k != "_score"} for r in results],
-                           "added": chosen["name"] if chosen else None})
+                           "added": chosen["name"] if chosen else None, "confounded": confounded})
+            if confounded:
+                log(f"  round {rnd}: {confounded['message']}")
             for r in sorted(results, key=lambda r: r.get("error", math.inf)):
                 log(f"  round {rnd}: {r['name']:22s} " + (
                     f"error {r['error']:.4g} (drop {r['error_drop']:+.0%}), dBIC {r['delta_bic']:+.1f}, explains "
@@ -436,40 +438,6 @@ class LoopRun:
 
     def _k(self, effects: Sequence[str]) -> int:
         return len(self.free) + sum(len(self.effect(e).params) for e in effects)
-
-    def _evaluate_candidate(self, state: LoopState, e: Effect, fit: Mapping[str, Any]) -> dict[str, Any]:
-        effects = (*state.effects, e.name)
-        fam = self.family(self._dem_effects(effects))
-        base = {"name": e.name, "kind": "apparatus" if not e.soil else "soil", "needs_dem": e.needs_dem,
-                "description": e.description}
-        failed = [r for r in self.runs if not r.ok and r.role in (f"design:{e.name}", f"confirm:{e.name}", f"screen:{e.name}")]
-        if not fam:
-            why = failed[0].reason.splitlines()[0] if failed else "no run"
-            status = "failed" if failed else "screened out"
-            out = {**base, "status": status, "significant": False, "reason": why if failed else fit.get("screen", ""),
-                   "dem_runs": len(failed)}
-            if fit.get("predicted") is not None:
-                out.update(fit["predicted"])
-            return out
-        sc = self.best(fam, self._output_effects(effects), self._k(effects))
-        assert sc is not None
-        cur = state.score
-        d_bic = sc.bic - cur.bic
-        drop = 1.0 - sc.total / cur.total if cur.total > 0 else 0.0
-        explained = 1.0 - sc.errors["ss"] / cur.errors["ss"] if cur.errors["ss"] > 0 else 0.0
-        significant = d_bic < DELTA_BIC_MAX and drop >= MIN_ERROR_DROP
-        values = {k.split(":", 1)[1]: v for k, v in sc.run.params.items() if k.startswith(e.name + ":")}
-        values.update(sc.outputs.get(e.name, {}))
-        status = "significant" if significant else (
-            "not significant: " + ("error drop below {:.0%}".format(MIN_ERROR_DROP) if d_bic < DELTA_BIC_MAX else
-                                   f"delta BIC {d_bic:+.1f} not below {DELTA_BIC_MAX:g}"))
-        runs_used = [r for r in self.runs if r.role in (f"design:{e.name}", f"confirm:{e.name}", f"screen:{e.name}")]
-        return {**base, "status": status, "significant": significant, "values": values,
-                "free": {s.key: sc.run.params.get(s.key) for s in self.free},
-                "error": sc.total, "channels": sc.errors["channels"], "chi2": sc.chi2, "bic": sc.bic, "aic": sc.aic,
-                "delta_bic": d_bic, "error_drop": drop, "explained_fraction": explained,
-                "run": sc.run.case_id, "dem_runs": len({r.case_id for r in runs_used}),
-                "bed": sc.run.bed, "_score": sc}
 
     def _screen_and_confirm(self, state: LoopState, remaining: Sequence[Effect], fits: dict[str, dict[str, Any]]) -> None:
         """Round >= 2: predict each remaining candidate on the surrogate around the new anchor; confirm

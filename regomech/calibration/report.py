@@ -13,7 +13,7 @@ import pandas as pd
 from regomech.calibration.effects import get_effect
 from regomech.calibration.measured import Measured
 from regomech.util import save_figure_atomic
-from regomech.calibration.criteria import DELTA_BIC_MAX, MIN_ERROR_DROP, SCREEN_FACTOR, fmt_value
+from regomech.calibration.criteria import CONFOUND_MARGIN_BIC, DELTA_BIC_MAX, MIN_ERROR_DROP, SCREEN_FACTOR, fmt_value
 from regomech.calibration.compare import model_frame
 
 if TYPE_CHECKING:  # the loop calls the report; the report only reads its state
@@ -109,6 +109,7 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
     return {
         "measurements": measurements_json(lp, baseline, final, out),
         "constrained_by": {k: u["constrained_by"] for k, u in unc.items() if "constrained_by" in u},
+        "confounded": [{"round": r["round"], **r["confounded"]} for r in res["rounds"] if r.get("confounded")],
         "measured": measured_json(m, out),
         "study": relative(study_source, out),
         "kind": m.kind,
@@ -131,7 +132,10 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
                        **RESOLUTION.get(m.kind, lambda m: {})(m),
                        "channels": list(m.channels)},
         "thresholds": {"delta_bic_max": DELTA_BIC_MAX, "min_error_drop": MIN_ERROR_DROP, "screen_factor": SCREEN_FACTOR,
-                       "criterion": f"added when delta BIC < {DELTA_BIC_MAX:g} and the total error drops by >= {MIN_ERROR_DROP:.0%}; "
+                       "confound_margin_bic": CONFOUND_MARGIN_BIC,
+                       "criterion": f"added when delta BIC < {DELTA_BIC_MAX:g} and the total error drops by >= {MIN_ERROR_DROP:.0%}, "
+                                    f"unless another significant candidate's BIC is within {CONFOUND_MARGIN_BIC:g} (confounded: "
+                                    "neither is added); "
                                     "BIC = chi2 + k ln n with sigma^2 = noise^2/n_bin + model noise^2"},
         "prediction": pred,
         "dem_runs": used["dem_runs"],
@@ -343,6 +347,8 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
     for c, v in s["channels_before"].items():
         L.append(f"| {c} | {v:.4g} | {s['channels_after'][c]:.4g} |")
     L.append("")
+    for c in s.get("confounded", []):
+        L.append(f"**Round {c['round']}, {c['message']}.**\n")
     L.append("## Calibrated parameters\n")
     L.append("| parameter | value | 1 sigma | bounds | baseline |\n|---|---|---|---|---|")
     for k, v in s["free_parameters"].items():
