@@ -578,8 +578,14 @@ class TestbedConfig(_Model):
         None, gt=0.0, le=1e4, description="moment of inertia about the axle when the spin is free (default: a "
         "uniform disc of the slide's mass and the rim radius, m r^2 / 2)"
     )
-    carriage_speed_ms: Num = Field(0.05, gt=0.0, le=5.0, description="carriage speed along +x")
-    travel_m: Num = Field(0.2, gt=0.0, le=50.0, description="carriage travel while driving")
+    carriage_speed_ms: Num = Field(
+        0.1, gt=0.0, le=5.0, description="carriage speed along +x (default 0.1 m/s, a DEM speed-up over a rig's "
+        "0.01-0.05 m/s: wheel inertial number about 0.008-0.013 at slips 0.2-0.5; bench/testbed_cost.py)"
+    )
+    travel_m: Num = Field(
+        0.15, gt=0.0, le=50.0, description="carriage travel while driving (default 0.15 m: the reference wheel is "
+        "steady from 0.05 m at slip 0.2 and from 0.075 m at slip 0.5; bench/testbed_cost.py)"
+    )
     start_gap_m: Num = Field(0.002, ge=0.0, le=0.5, description="gap between the lowest grouser and the bed surface at the start")
     wall_margin_diameters: Num = Field(
         3.0, ge=0.0, le=100.0, description="clearance from the end walls at start and end of travel, in largest grain diameters"
