@@ -620,6 +620,11 @@ class TestbedConfig(_Model):
             raise ValueError("testbed.settle_min_s must not exceed testbed.settle_max_s")
         if self.drive == "torque" and self.drive_torque_Nm is None:
             raise ValueError("testbed.drive = 'torque' needs testbed.drive_torque_Nm (the motor torque about the axle, N m)")
+        if self.drive != "slip" and "slip" in self.model_fields_set:
+            raise ValueError(
+                f"testbed.slip = {self.slip:g} is the commanded slip of testbed.drive = 'slip'; with drive = "
+                f"'{self.drive}' the spin is free and the slip is measured: remove testbed.slip"
+            )
         if self.drive != "torque" and self.drive_torque_Nm is not None:
             raise ValueError(
                 f"testbed.drive_torque_Nm = {self.drive_torque_Nm:g} N m is used only with testbed.drive = 'torque' "
@@ -630,8 +635,11 @@ class TestbedConfig(_Model):
     @model_serializer(mode="wrap")
     def _omit_default_drive(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         """Dumps leave the free-spin fields out at their defaults (prescribed slip), so a study
-        written before they existed keeps its case ID (regomech.identity hashes the dump)."""
+        written before they existed keeps its case ID (regomech.identity hashes the dump), and
+        leave ``slip`` out when the spin is free (it is then an outcome, and refused as an input)."""
         data: dict[str, Any] = handler(self)
+        if self.drive != "slip":
+            data.pop("slip", None)
         for name, default in (("drive", "slip"), ("drive_torque_Nm", None), ("wheel_inertia_kgm2", None)):
             if name in data and data[name] == default:
                 del data[name]

@@ -231,6 +231,8 @@ STUDY_ROWS: list[Row] = [
     Row("tb-torque-Nmm", _TESTBED + 'drive = "torque"\ndrive_torque_Nm = 500.0\n',
         "testbed.drive_torque_Nm = 500 N m is out of range for this wheel: allowed -2.4 to 2.4 N m"),
     Row("tb-torque-huge", _TESTBED + 'drive = "torque"\ndrive_torque_Nm = 1e6\n', "testbed.drive_torque_Nm"),
+    Row("tb-towed-with-slip", _TESTBED + 'drive = "towed"\nslip = 0.3\n',
+        "testbed.slip = 0.3 is the commanded slip of testbed.drive = 'slip'"),
     Row("tb-inertia-neg", _TESTBED + 'drive = "towed"\nwheel_inertia_kgm2 = -1.0\n', "testbed.wheel_inertia_kgm2"),
 ]
 

@@ -115,6 +115,9 @@ def test_free_spin_inputs_checked_at_validation() -> None:
         _study(drive="towed", wheel_inertia_kgm2=0.0)
     with pytest.raises(ConfigError, match="testbed.drive"):
         _study(drive="free")
+    # a free spin's slip is measured, not commanded: a slip given with it is refused
+    with pytest.raises(ConfigError, match="testbed.slip = 0.3 is the commanded slip of testbed.drive = 'slip'"):
+        _study(drive="towed", slip=0.3)
 
 
 def test_free_spin_fields_keep_prescribed_slip_case_ids() -> None:
@@ -126,6 +129,7 @@ def test_free_spin_fields_keep_prescribed_slip_case_ids() -> None:
     towed = _study(drive="towed")
     assert case_id(towed) != case_id(plain)
     assert study_from_dict(towed.model_dump(mode="json")).testbed.drive == "towed"
+    assert "slip" not in towed.model_dump(mode="json")["testbed"]
 
 
 def test_slip_curve_takes_measured_slip_of_free_spin_points() -> None:
