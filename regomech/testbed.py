@@ -21,6 +21,12 @@ commanded slip is omega = v cos(beta) / (r (1 - i)). steady.json records the sli
 on both radii: v from the travel of the mesh's reference point, omega from the final mesh's
 rotation against the initial one (the engine's own mesh, not the command).
 
+Free spin (``drive`` "towed" or "torque"). A second proxy atom of mass I / L^2 carries the
+spin: its x-velocity is L omega (lever L = SPIN_LEVER_M), pushed by ``fix addforce`` with
+(T_drive + T_soil) / L, so I domega/dt = T_drive + T_soil about the axle (T_soil: the soil's
+torque about +a through the centre; T_drive 0 when towed). The spin mover reads omega from it
+and starts at the free-rolling rate; the slip is measured (steady.json: ``slip_steady``).
+
 Protocol. The slide settles with carriage and spin off, in chunks, until the chunk-mean
 vertical force is within ``load_tolerance`` of W and the slide is at rest (chunk-mean and
 current speed below ``rest_speed_ms``); each chunk's figures are printed and kept in
