@@ -654,11 +654,16 @@ def slip_curve_table(results: pd.DataFrame) -> pd.DataFrame:
         "slip_measured": "testbed.slip_measured", "drawbar_pull_coefficient": "testbed.drawbar_pull_coefficient",
         "torque_coefficient": "testbed.torque_coefficient", "tractive_efficiency": "testbed.tractive_efficiency",
         "load_N": "testbed.load_N", "slip_radius_m": "testbed.slip_radius_m", "steady": "testbed.steady",
-        "drive": "testbed.drive", "drive_torque_Nm": "testbed.drive_torque_Nm", "slip_steady_se": "testbed.slip_steady_se",
+        "drive_torque_Nm": "testbed.drive_torque_Nm", "slip_steady_se": "testbed.slip_steady_se",
     }
     for name, col in extra.items():
         if col in done.columns:
             out[name] = done[col].to_numpy()
+    # the results table keeps numbers only: the drive follows from which slip the point has
+    commanded = (pd.to_numeric(done["testbed.slip_commanded"], errors="coerce").notna().to_numpy()
+                 if "testbed.slip_commanded" in done else np.zeros(len(done), dtype=bool))
+    torque = out.get("drive_torque_Nm", pd.Series(0.0, index=out.index)).fillna(0.0).to_numpy()
+    out["drive"] = np.where(commanded, "slip", np.where(torque != 0.0, "torque", "towed"))
     out.insert(0, "case_id", done["case_id"].to_numpy())
     return out.sort_values(["slip_angle_deg", "slip"]).reset_index(drop=True)
 

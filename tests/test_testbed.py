@@ -135,14 +135,16 @@ def test_free_spin_fields_keep_prescribed_slip_case_ids() -> None:
 def test_slip_curve_takes_measured_slip_of_free_spin_points() -> None:
     row = {f"testbed.{c}": 1.0 for c in tb_step.CHANNELS} | {f"testbed.{c}_se": 0.1 for c in tb_step.CHANNELS}
     results = pd.DataFrame([
-        {"case_id": "c-slip", **row, "testbed.slip_commanded": 0.2, "testbed.slip_angle_deg": 0.0, "testbed.drive": "slip"},
+        {"case_id": "c-slip", **row, "testbed.slip_commanded": 0.2, "testbed.slip_angle_deg": 0.0},
         {"case_id": "c-towed", **row, "testbed.slip_commanded": None, "testbed.slip_steady": -0.12,
-         "testbed.slip_angle_deg": 0.0, "testbed.drive": "towed"},
+         "testbed.slip_angle_deg": 0.0, "testbed.drive_torque_Nm": 0.0},
+        {"case_id": "c-torque", **row, "testbed.slip_commanded": None, "testbed.slip_steady": 0.3,
+         "testbed.slip_angle_deg": 0.0, "testbed.drive_torque_Nm": 0.1},
     ])
     curve = tb_step.slip_curve_table(results)
-    assert curve["case_id"].tolist() == ["c-towed", "c-slip"]
-    assert curve["slip"].tolist() == [-0.12, 0.2]
-    assert curve["drive"].tolist() == ["towed", "slip"]
+    assert curve["case_id"].tolist() == ["c-towed", "c-slip", "c-torque"]
+    assert curve["slip"].tolist() == [-0.12, 0.2, 0.3]
+    assert curve["drive"].tolist() == ["towed", "slip", "torque"]
 
 
 def test_steady_state_drift_test_on_synthetic_series() -> None:
