@@ -21,6 +21,12 @@ commanded slip is omega = v cos(beta) / (r (1 - i)). steady.json records the sli
 on both radii: v from the travel of the mesh's reference point, omega from the final mesh's
 rotation against the initial one (the engine's own mesh, not the command).
 
+Free spin (``drive`` "towed" or "torque"). A second proxy atom of mass I / L^2 carries the
+spin: its x-velocity is L omega (lever L = SPIN_LEVER_M), pushed by ``fix addforce`` with
+(T_drive + T_soil) / L, so I domega/dt = T_drive + T_soil about the axle (T_soil: the soil's
+torque about +a through the centre; T_drive 0 when towed). The spin mover reads omega from it
+and starts at the free-rolling rate; the slip is measured (steady.json: ``slip_steady``).
+
 Protocol. The slide settles with carriage and spin off, in chunks, until the chunk-mean
 vertical force is within ``load_tolerance`` of W and the slide is at rest (chunk-mean and
 current speed below ``rest_speed_ms``); each chunk's figures are printed and kept in
@@ -640,11 +646,16 @@ def slip_curve_table(results: pd.DataFrame) -> pd.DataFrame:
         "slip_measured": "testbed.slip_measured", "drawbar_pull_coefficient": "testbed.drawbar_pull_coefficient",
         "torque_coefficient": "testbed.torque_coefficient", "tractive_efficiency": "testbed.tractive_efficiency",
         "load_N": "testbed.load_N", "slip_radius_m": "testbed.slip_radius_m", "steady": "testbed.steady",
-        "drive": "testbed.drive", "drive_torque_Nm": "testbed.drive_torque_Nm", "slip_steady_se": "testbed.slip_steady_se",
+        "drive_torque_Nm": "testbed.drive_torque_Nm", "slip_steady_se": "testbed.slip_steady_se",
     }
     for name, col in extra.items():
         if col in done.columns:
             out[name] = done[col].to_numpy()
+    # the results table keeps numbers only: the drive follows from which slip the point has
+    commanded = (pd.to_numeric(done["testbed.slip_commanded"], errors="coerce").notna().to_numpy()
+                 if "testbed.slip_commanded" in done else np.zeros(len(done), dtype=bool))
+    torque = out.get("drive_torque_Nm", pd.Series(0.0, index=out.index)).fillna(0.0).to_numpy()
+    out["drive"] = np.where(commanded, "slip", np.where(torque != 0.0, "torque", "towed"))
     out.insert(0, "case_id", done["case_id"].to_numpy())
     return out.sort_values(["slip_angle_deg", "slip"]).reset_index(drop=True)
 

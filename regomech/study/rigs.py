@@ -143,8 +143,14 @@ class TestbedConfig(FrozenModel):
         None, gt=0.0, le=1e4, description="moment of inertia about the axle when the spin is free (default: a "
         "uniform disc of the slide's mass and the rim radius, m r^2 / 2)"
     )
-    carriage_speed_ms: Num = Field(0.05, gt=0.0, le=5.0, description="carriage speed along +x")
-    travel_m: Num = Field(0.2, gt=0.0, le=50.0, description="carriage travel while driving")
+    carriage_speed_ms: Num = Field(
+        0.1, gt=0.0, le=5.0, description="carriage speed along +x (default 0.1 m/s, a DEM speed-up over a rig's "
+        "0.01-0.05 m/s: wheel inertial number about 0.008-0.013 at slips 0.2-0.5; bench/testbed_cost.py)"
+    )
+    travel_m: Num = Field(
+        0.15, gt=0.0, le=50.0, description="carriage travel while driving (default 0.15 m: the reference wheel is "
+        "steady from 0.05 m at slip 0.2 and from 0.075 m at slip 0.5; bench/testbed_cost.py)"
+    )
     start_gap_m: Num = Field(0.002, ge=0.0, le=0.5, description="gap between the lowest grouser and the bed surface at the start")
     wall_margin_diameters: Num = Field(
         3.0, ge=0.0, le=100.0, description="clearance from the end walls at start and end of travel, in largest grain diameters"
@@ -179,6 +185,11 @@ class TestbedConfig(FrozenModel):
             raise ValueError("testbed.settle_min_s must not exceed testbed.settle_max_s")
         if self.drive == "torque" and self.drive_torque_Nm is None:
             raise ValueError("testbed.drive = 'torque' needs testbed.drive_torque_Nm (the motor torque about the axle, N m)")
+        if self.drive != "slip" and "slip" in self.model_fields_set:
+            raise ValueError(
+                f"testbed.slip = {self.slip:g} is the commanded slip of testbed.drive = 'slip'; with drive = "
+                f"'{self.drive}' the spin is free and the slip is measured: remove testbed.slip"
+            )
         if self.drive != "torque" and self.drive_torque_Nm is not None:
             raise ValueError(
                 f"testbed.drive_torque_Nm = {self.drive_torque_Nm:g} N m is used only with testbed.drive = 'torque' "
@@ -189,8 +200,11 @@ class TestbedConfig(FrozenModel):
     @model_serializer(mode="wrap")
     def _omit_default_drive(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         """Dumps leave the free-spin fields out at their defaults (prescribed slip), so a study
-        written before they existed keeps its case ID (regomech.study.identity hashes the dump)."""
+        written before they existed keeps its case ID (regomech.study.identity hashes the dump), and
+        leave ``slip`` out when the spin is free (it is then an outcome, and refused as an input)."""
         data: dict[str, Any] = handler(self)
+        if self.drive != "slip":
+            data.pop("slip", None)
         for name, default in (("drive", "slip"), ("drive_torque_Nm", None), ("wheel_inertia_kgm2", None)):
             if name in data and data[name] == default:
                 del data[name]
