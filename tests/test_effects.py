@@ -66,6 +66,9 @@ def test_considered_lists_every_effect_with_a_reason() -> None:
     assert both["crust"] and both["cohesion"] and not both["drawbar_pull_offset"]
     slip = {e.name: ok for e, ok, _ in fx.considered(["slip_curve"], exclude=["crust"])}
     assert slip["drawbar_pull_offset"] and slip["slip_dependent_load"] and not slip["crust"]
+    no_dp = {e.name: (ok, why) for e, ok, why in fx.considered(["slip_curve"], channels=["sinkage_m", "torque_Nm"])}
+    assert not no_dp["drawbar_pull_offset"][0] and "no drawbar_pull_N channel" in no_dp["drawbar_pull_offset"][1]
+    assert no_dp["sinkage_offset"][0] and no_dp["rig_friction_torque"][0]
     with pytest.raises(ConfigError, match="unknown measurement kinds"):
         fx.considered(["dig"])
 

@@ -368,14 +368,15 @@ def effects_for(kind: str) -> list[Effect]:
 
 def considered(
     kinds: Iterable[str], conditions: Mapping[str, Any] | None = None, fixed: Collection[str] = (),
-    tied: Mapping[str, str] | None = None, exclude: Collection[str] = (),
+    tied: Mapping[str, str] | None = None, exclude: Collection[str] = (), channels: Collection[str] | None = None,
 ) -> list[tuple[Effect, bool, str]]:
     """Every catalogue effect with whether it is a candidate for measurements of ``kinds`` and why.
 
     An effect applies when it acts on at least one of the kinds and nothing drops it there
     (:meth:`Effect.applicable` with ``conditions``, the prior-fixed fields ``fixed`` and the ties
-    ``tied``; ``exclude``: names the user excluded). The reason of an applicable effect names the
-    kinds it acts on; of another, why not (per kind, joined by '; ')."""
+    ``tied``; ``exclude``: names the user excluded; ``channels``: the measured channels, where
+    given, for effects whose bounds scale with a channel). The reason of an applicable effect names
+    the kinds it acts on; of another, why not (per kind, joined by '; ')."""
     kinds = list(dict.fromkeys(kinds))
     bad = [k for k in kinds if k not in MEASUREMENT_KINDS]
     if bad:
@@ -384,6 +385,11 @@ def considered(
     for e in CATALOGUE.values():
         if e.name in exclude:
             out.append((e, False, "excluded by the user ([effects] exclude)"))
+            continue
+        missing = [p.scale_channel for p in e.params
+                   if channels is not None and p.scale_channel and p.scale_channel not in channels]
+        if missing:
+            out.append((e, False, f"the measurements have no {', '.join(missing)} channel (it acts on that channel)"))
             continue
         acts: list[str] = []
         why: list[str] = []
