@@ -26,10 +26,10 @@ from test_loop_slip import CURVE, DP_PER_FRICTION, STUDY, TRUE_FRICTION, Recorde
 REPO = Path(__file__).resolve().parent.parent
 
 
-def _curve(tmp: Path, name: str, beta: float, free: str, study: str | None) -> Path:
+def _curve(tmp: Path, name: str, beta: float, free: str, study: str | None, max_slip: float = 1.0) -> Path:
     ref = pd.read_csv(CURVE)
-    data = ref.loc[ref["slip_angle_deg"] == beta, ["slip", "slip_angle_deg", "drawbar_pull_N", "drawbar_pull_N_se",
-                                                   "sinkage_m", "sinkage_m_se"]].copy()
+    cols = ["slip", "slip_angle_deg", "drawbar_pull_N", "drawbar_pull_N_se", "sinkage_m", "sinkage_m_se"]
+    data = ref.loc[(ref["slip_angle_deg"] == beta) & (ref["slip"] <= max_slip), cols].copy()
     data["drawbar_pull_N"] += DP_PER_FRICTION * (TRUE_FRICTION - 0.5)
     data.to_csv(tmp / f"{name}.csv", index=False)
     key = f'study = "{study}"\n' if study else ""
@@ -41,7 +41,7 @@ def _curve(tmp: Path, name: str, beta: float, free: str, study: str | None) -> P
 @pytest.fixture()
 def pair(tmp_path: Path) -> list[Path]:
     shutil.copy(STUDY, tmp_path / "bed.toml")
-    return [_curve(tmp_path, "straight", 0.0, "[0.3, 0.8]", None), _curve(tmp_path, "yawed", 30.0, "[0.4, 0.9]", "bed.toml")]
+    return [_curve(tmp_path, "straight", 0.0, "[0.3, 0.8]", None), _curve(tmp_path, "yawed", 30.0, "[0.4, 0.9]", "bed.toml", max_slip=0.2)]
 
 
 def test_joint_loop_shares_the_soil_and_reports_each_measurement(pair: list[Path], tmp_path: Path) -> None:
@@ -52,9 +52,9 @@ def test_joint_loop_shares_the_soil_and_reports_each_measurement(pair: list[Path
     # one shared friction, within both measurements' bounds
     fr = s["free_parameters"]["contact.friction"]
     assert fr["bounds"] == [0.4, 0.8] and fr["value"] == pytest.approx(TRUE_FRICTION, abs=0.03)
-    # joint likelihood: 5 + 2 points x 2 channels; BIC with the total number of bins
-    assert s["comparison"]["bins"] == 14
-    assert s["final"]["bic"] == pytest.approx(s["final"]["chi2"] + s["final"]["k"] * math.log(14))
+    # joint likelihood: 5 + 3 points x 2 channels; BIC with the total number of bins
+    assert s["comparison"]["bins"] == 16
+    assert s["final"]["bic"] == pytest.approx(s["final"]["chi2"] + s["final"]["k"] * math.log(16))
     # each measurement's error before and after, and who constrained the friction
     rows = {r["name"]: r for r in s["measurements"]}
     assert set(rows) == {"straight", "yawed"} and rows["yawed"]["study"] == "../../bed.toml"
@@ -64,8 +64,8 @@ def test_joint_loop_shares_the_soil_and_reports_each_measurement(pair: list[Path
     report = (tmp_path / "out" / "loop" / "report.md").read_text()
     assert "| straight" in report and "Fisher information" in report
     assert (tmp_path / "out" / "loop" / "fit_before_after_yawed.png").is_file()
-    # the first batch ran both measurements' points (7 per evaluation)
-    assert len([sd for sd in ev.batches[0] if sd["contact"]["friction"] == 0.6 and sd["bed"]["seed"] == 1401]) == 7
+    # the first batch ran both measurements' points (8 per evaluation)
+    assert len([sd for sd in ev.batches[0] if sd["contact"]["friction"] == 0.6 and sd["bed"]["seed"] == 1401]) == 8
 
 
 def test_single_measurement_keeps_its_summary(pair: list[Path], tmp_path: Path) -> None:

@@ -90,12 +90,13 @@ def test_slip_curve_loop_calibrates_per_point(slip_measurement: Path, tmp_path: 
     first = ev.batches[0]
     assert all(sd["steps"] == ["fill", "testbed"] for sd in first)
     ref_points = [sd for sd in first if sd["contact"]["friction"] == 0.55 and sd["bed"]["seed"] == 1401]
-    assert len(ref_points) == 7 and max(sd["testbed"]["slip"] for sd in ref_points) == 0.75
+    n = len(pd.read_csv(CURVE))
+    assert len(ref_points) == n and max(sd["testbed"]["slip"] for sd in ref_points) == 0.75
     assert len({fill_key(study_from_dict(copy.deepcopy(sd))) for sd in ref_points}) == 1
     # the point above the cap is skipped and said so
     assert [p["slip"] for p in s["skipped_points"]] == [0.97] and "cap" in s["skipped_points"][0]["reason"]
-    # only the channels present are compared, per point: 7 points x 2 channels
-    assert s["comparison"]["bins"] == 14 and set(s["channels_after"]) == {"drawbar_pull_N", "sinkage_m"}
+    # only the channels present are compared, per point: n points x 2 channels
+    assert s["comparison"]["bins"] == 2 * n and set(s["channels_after"]) == {"drawbar_pull_N", "sinkage_m"}
     assert s["free_parameters"]["contact.friction"]["value"] == pytest.approx(TRUE_FRICTION, abs=0.03)
     assert s["final_error"] < 0.01  # the stand-in is linear in friction: the calibrated model meets the data
     ref = next(r for r in s["runs"] if r["role"] == "reference")
@@ -104,7 +105,9 @@ def test_slip_curve_loop_calibrates_per_point(slip_measurement: Path, tmp_path: 
     assert "steady-state" in s["model_noise"]["method"]
     # unsteady model points are listed, not silently used
     unsteady = {(u["slip"], u["slip_angle_deg"]) for u in s["unsteady_model_points"]}
-    assert unsteady == {(0.0, 0.0), (0.5, 0.0), (0.75, 0.0), (-0.5, 30.0)}
+    ref_curve = pd.read_csv(CURVE)
+    expect = {(float(r.slip), float(r.slip_angle_deg)) for r in ref_curve.itertuples() if not bool(r.steady)}
+    assert expect and unsteady == expect
     report = (out / "loop" / "report.md").read_text()
     assert "not steady" in report and "Point skipped" in report
     # relative paths only
@@ -127,9 +130,10 @@ def test_slip_curve_dry_run_lists_each_point(slip_measurement: Path) -> None:
     # an effect acting on a channel the curve lacks (torque) is not a candidate, and says why
     assert "rig_friction_torque" not in plan["candidates"]
     ref = [r for r in plan["runs"] if r["role"] == "reference"]
-    assert len(ref) == 7 and {r["point"]["slip_angle_deg"] for r in ref} == {0.0, 30.0}
-    assert len([r for r in plan["runs"] if r["role"] == "baseline-design"]) == 7 * 2
-    assert len(plan["runs"]) % 7 == 0 and plan["skipped_points"][0]["slip"] == 0.97
+    n = len(pd.read_csv(CURVE))
+    assert len(ref) == n and {r["point"]["slip_angle_deg"] for r in ref} == {0.0, 30.0}
+    assert len([r for r in plan["runs"] if r["role"] == "baseline-design"]) == n * 2
+    assert len(plan["runs"]) % n == 0 and plan["skipped_points"][0]["slip"] == 0.97
 
 
 def test_cli_dry_run_on_a_slip_curve(slip_measurement: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -140,3 +144,23 @@ def test_cli_dry_run_on_a_slip_curve(slip_measurement: Path, tmp_path: Path, cap
     out = capsys.readouterr().out
     assert rc == 0 and "point skipped: slip 0.97" in out and "[slip 0.75, slip angle 0 deg]" in out
     assert not (tmp_path / "o").exists()
+
+
+def test_a_flat_parameter_is_not_identifiable(slip_measurement: Path, tmp_path: Path) -> None:
+    """contact.restitution does not move the stand-in model: its profile is flat, so it is reported
+    'not identifiable from this data' with its range and no sigma; the friction keeps its sigma."""
+    slip_measurement.write_text(slip_measurement.read_text().replace(
+        '[free]\n"contact.friction" = [0.3, 0.8]\n', '[free]\n"contact.friction" = [0.3, 0.8]\n"contact.restitution" = [0.2, 0.5]\n'))
+    m = load_measured(slip_measurement)
+    s = run_loop(m, read_study_dict(STUDY), tmp_path / "out", evaluator=RecordedEvaluator(tmp_path / "c"),  # type: ignore[arg-type]
+                 predict=False, candidates=[])
+    rest = s["free_parameters"]["contact.restitution"]
+    assert rest["identifiable"] is False and rest["sigma"] is None and rest["range"] == [0.2, 0.5]
+    assert "not identifiable from this data" in rest["note"]
+    fr = s["free_parameters"]["contact.friction"]
+    assert fr["identifiable"] is True and fr["sigma"] is not None and fr["sigma"] > 0
+    lo, hi = fr["profile_interval"]
+    assert lo <= fr["value"] <= hi
+    report = (tmp_path / "out" / "loop" / "report.md").read_text()
+    assert "not identifiable from this data (could be anywhere in [0.2, 0.5])" in report
+    assert "| contact.restitution |" in report and "±" not in report

@@ -280,16 +280,19 @@ def test_slip_channels_are_the_testbeds() -> None:
 
 def test_collect_table_on_record_is_read_as_is() -> None:
     points, rec = load_slip_curve(REFERENCE_SLIP_CURVE)
+    raw = pd.read_csv(REFERENCE_SLIP_CURVE)
+    n = len(raw)  # 10 points since the three missing beta = 30 deg ones were run
     assert rec.channels == ("drawbar_pull_N", "side_force_N", "normal_load_N", "torque_Nm", "sinkage_m")
-    assert rec.n_points == rec.n_rows == 7 and rec.replicated_points == 0
+    assert rec.n_points == rec.n_rows == n and rec.replicated_points == 0
     assert rec.slip_angles_deg == (0.0, 30.0) and rec.has_slip_angle
     assert {"case_id", "slip_measured", "tractive_efficiency", "load_N"} <= set(rec.ignored_columns)
-    assert rec.unsteady_rows == (2, 4, 5, 6)  # the table's steady = False rows, said, not dropped
+    # the table's steady = False rows, said, not dropped
+    assert rec.unsteady_rows == tuple(int(i) + 1 for i in np.flatnonzero(~raw["steady"].astype(bool).to_numpy()))
+    assert rec.unsteady_rows
     assert not points.duplicated(list(KEY)).any()
     assert list(points["slip_angle_deg"]) == sorted(points["slip_angle_deg"])
-    raw = pd.read_csv(REFERENCE_SLIP_CURVE)
     merged = points.merge(raw, on=list(KEY), suffixes=("", "_raw"))
-    assert len(merged) == 7
+    assert len(merged) == n
     for c in rec.channels:
         np.testing.assert_allclose(merged[c], merged[c + "_raw"])
         np.testing.assert_allclose(merged[c + "_se"], merged[c + "_se_raw"])

@@ -79,6 +79,20 @@ def _group_label(kind: str, g: float) -> str:
     return f" ({GROUP_LABEL[kind].format(g)})" if kind in GROUP_LABEL else ""
 
 
+def _ident(u: Mapping[str, Any]) -> dict[str, Any]:
+    """A parameter's identifiability, as summarised: not identifiable with its range (no sigma), or its profile interval."""
+    if u.get("identifiable") is False:
+        return {"identifiable": False, "range": u.get("range"), "note": u.get("note")}
+    return {"identifiable": True, "profile_interval": u.get("profile_interval")} if "identifiable" in u else {}
+
+
+def _sigma_text(v: Mapping[str, Any]) -> str:
+    if v.get("identifiable") is False:
+        lo, hi = v["range"]
+        return f"not identifiable from this data (could be anywhere in [{lo:.4g}, {hi:.4g}])"
+    return fmt_value(v.get("sigma"))
+
+
 def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | None, m: Measured, study_source: str,
                  used: Mapping[str, int], out: Path) -> dict[str, Any]:
     baseline: LoopState = res["baseline"]
@@ -92,14 +106,14 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
             key = e.key(p.name)
             u = unc.get(key, {})
             params[p.name] = {"value": final.params.get(key), "sigma": u.get("sigma"), "unit": p.unit,
-                              "bounds": u.get("bounds")}
+                              "bounds": u.get("bounds"), **_ident(u)}
         rnd = next(r for r in res["rounds"] if r["added"] == name)
         cand = next(c for c in rnd["candidates"] if c["name"] == name)
         added.append({"name": name, "kind": "apparatus" if not e.soil else "soil", "round": rnd["round"],
                       "parameters": params, "delta_bic": cand["delta_bic"], "error_drop": cand["error_drop"],
                       "explained_fraction": cand["explained_fraction"], "description": e.description})
     free = {s.key: {"value": final.params.get(s.key), "sigma": unc.get(s.key, {}).get("sigma"), "bounds": [s.lo, s.hi],
-                    "baseline_value": baseline.params.get(s.key)} for s in lp.free}
+                    "baseline_value": baseline.params.get(s.key), **_ident(unc.get(s.key, {}))} for s in lp.free}
     candidates = [c for r in res["rounds"] for c in r["candidates"]]
     pred = None
     if prediction is not None:
@@ -352,10 +366,10 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
     L.append("## Calibrated parameters\n")
     L.append("| parameter | value | 1 sigma | bounds | baseline |\n|---|---|---|---|---|")
     for k, v in s["free_parameters"].items():
-        L.append(f"| {k} | {fmt_value(v['value'])} | {fmt_value(v['sigma'])} | {v['bounds']} | {fmt_value(v['baseline_value'])} |")
+        L.append(f"| {k} | {fmt_value(v['value'])} | {_sigma_text(v)} | {v['bounds']} | {fmt_value(v['baseline_value'])} |")
     for e in s["effects_added"]:
         for p, v in e["parameters"].items():
-            L.append(f"| {e['name']}:{p} ({v['unit']}) | {fmt_value(v['value'])} | {fmt_value(v['sigma'])} | {v['bounds']} | off |")
+            L.append(f"| {e['name']}:{p} ({v['unit']}) | {fmt_value(v['value'])} | {_sigma_text(v)} | {v['bounds']} | off |")
     if s.get("constrained_by"):
         names = [r["name"] for r in s["measurements"]]
         L.append("\nWhich measurement constrained which parameter (share of the Fisher information, "
@@ -363,6 +377,9 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
         L.append("| parameter | " + " | ".join(names) + " |\n|---|" + "---|" * len(names))
         for k, share in s["constrained_by"].items():
             L.append(f"| {k} | " + " | ".join(f"{share.get(n, 0.0):.0%}" for n in names) + " |")
+    L.append("\nA parameter whose profile (chi2 along it, the others re-fitted, variance = noise + model noise) "
+             "rises by less than 1 across its range is not identifiable from this data: its range is given, never a "
+             "sigma.\n")
     L.append("\nUncertainties: chi2 curvature on the surrogate (Delta chi2 = 1); None = not identified (flat). They are "
              "statistical: the surrogate is smooth where DEM runs scatter, so a weakly identified parameter (a flat "
              "error) can be further off than its sigma says.\n")
