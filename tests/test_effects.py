@@ -136,7 +136,8 @@ def test_pair_cohesion_table_reaches_the_material_table() -> None:
     same = _valid(_two_layers({"crust-crust": 3e5, "soil-crust": 0.0}, crust_k=None))
     assert material_tables(same).cohesion_Jm3 == t.cohesion_Jm3
     assert same.layer_contacts()[1].cohesion_energy_density_Jm3 == 3e5  # the time-step estimate sees it
-    assert same.param_hash() != s.param_hash() or same.bed.pair_cohesion_of("crust", "soil") == 0.0
+    assert same.bed.pair_cohesion == {"soil-crust": 0.0} and same.bed.pair_cohesion_of("crust", "soil") == 0.0
+    assert study_from_dict(_two_layers({"crust-crust": 3e5}, crust_k=None)).param_hash() == _valid(_two_layers()).param_hash()
 
 
 def test_studies_without_pairs_keep_their_case_ids() -> None:
@@ -259,6 +260,10 @@ def test_priors_and_ties_are_read() -> None:
     assert pr.effect_prior(fx.get_effect("sinkage_offset"), "offset_m", p) == pr.Prior("sinkage_offset:offset_m", 0.0, 0.001)
     assert pr.prior_bounds(p.prior("contact.rolling_friction"), 0.0, 0.5) == pytest.approx((0.0, 0.3))
     assert pr.prior_bounds(None, 0.0, 0.5) == (0.0, 0.5)
+    # a loop parameter vector: effect keys take their own prior, else their study field's
+    assert pr.params_penalty({"rolling_resistance:rolling_friction": 0.2, "sinkage_offset:offset_m": 0.002,
+                              "contact.friction": 0.5, "cohesion:energy_density_Jm3": 0.0, "crust:thickness_m": 0.01},
+                             p) == pytest.approx(4.0 + 4.0)
     # the considered list follows the priors and ties
     verdict = {e.name: (ok, why) for e, ok, why in fx.considered(["wheel"], fixed=p.fixed_fields(), tied=p.ties)}
     assert verdict["rolling_resistance"][0]

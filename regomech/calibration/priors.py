@@ -23,7 +23,7 @@ its own, ties do not chain into cycles, and a field cannot be tied to itself.
 The loop uses :func:`read_priors` on the sidecar's tables, :func:`apply_priors` to put the values
 into the model study (declared values first, then ties), :meth:`Priors.fixed_fields` and
 :attr:`Priors.ties` for :func:`regomech.calibration.effects.considered`,
-:func:`effect_prior` / :meth:`Priors.penalty` for the objective and :func:`prior_bounds` to keep a
+:func:`params_penalty` (per key :func:`prior_of_key`) for the objective and :func:`prior_bounds` to keep a
 fit within the prior's support.
 """
 from __future__ import annotations
@@ -38,7 +38,8 @@ from regomech.errors import ConfigError
 from regomech.util import get_dotted, set_dotted
 from regomech.calibration.effects import CATALOGUE, Effect, study_default
 
-__all__ = ["ALIASES", "Prior", "Tie", "Priors", "read_priors", "apply_ties", "apply_priors", "effect_prior", "prior_bounds"]
+__all__ = ["ALIASES", "Prior", "Tie", "Priors", "read_priors", "apply_ties", "apply_priors", "effect_prior", "prior_of_key",
+           "params_penalty", "prior_bounds"]
 
 #: Readable names of study fields accepted in [priors] and [ties].
 ALIASES = {"walls.friction": "contact.wall_friction", "wheel.friction": "contact.wall_friction"}
@@ -304,6 +305,26 @@ def effect_prior(effect: Effect, param: str, priors: Priors) -> Prior | None:
         return own
     f = effect.param(param).start_field
     return priors.prior(f) if f else None
+
+
+def prior_of_key(key: str, priors: Priors) -> Prior | None:
+    """The prior of a loop parameter key: a study field, or ``effect:param`` (its own prior, else its field's)."""
+    if ":" in key:
+        eff, par = key.split(":", 1)
+        if eff in CATALOGUE:
+            return effect_prior(CATALOGUE[eff], par, priors)
+    return priors.prior(key)
+
+
+def params_penalty(params: Mapping[str, float], priors: Priors) -> float:
+    """The priors' chi-square term of a loop parameter vector (keys as :func:`prior_of_key`); keys
+    without a prior add nothing. Add it to the likelihood's chi-square."""
+    total = 0.0
+    for k, x in params.items():
+        p = prior_of_key(k, priors)
+        if p is not None:
+            total += p.penalty(float(x))
+    return total
 
 
 def prior_bounds(prior: Prior | None, lo: float, hi: float, n_sd: float = 4.0) -> tuple[float, float]:
