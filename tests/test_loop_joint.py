@@ -111,3 +111,20 @@ def test_cli_dry_run_of_two_measurements(pair: list[Path], tmp_path: Path, capsy
     assert rc == 0 and "contact.friction [0.4, 0.8] shared" in out and "<yawed>" in out and "<straight>" in out
     assert not (tmp_path / "o").exists()
     json.dumps(out)
+
+
+def test_a_shared_soil_effect_leaves_a_measurement_that_fixes_its_field(pair: list[Path]) -> None:
+    """bed_compaction is shared, but the yawed measurement declares its bed's pouring friction: the
+    effect changes only the straight measurement's study."""
+    from typing import cast
+
+    from regomech.calibration.evaluator import Evaluator
+    from regomech.calibration.loop import LoopRun
+
+    pair[1].write_text(pair[1].read_text() + "[conditions.bed]\nfill_friction = 2.0\n")
+    ms, bases, _ = load_inputs(pair, STUDY)
+    lp = LoopRun(ms, bases, cast(Evaluator, None), ["bed_compaction"], lambda msg: None, 1, False)
+    assert [e.name for e in lp.cands] == ["bed_compaction"] and lp.acts_on["bed_compaction"] == [0]
+    p = {"contact.friction": 0.6, "bed_compaction:pour_friction": 0.5}
+    assert lp.study_for(p, leg=0)["bed"]["fill_friction"] == 0.5
+    assert lp.study_for(p, leg=1)["bed"]["fill_friction"] == 2.0

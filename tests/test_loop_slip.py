@@ -164,3 +164,19 @@ def test_a_flat_parameter_is_not_identifiable(slip_measurement: Path, tmp_path: 
     report = (tmp_path / "out" / "loop" / "report.md").read_text()
     assert "not identifiable from this data (could be anywhere in [0.2, 0.5])" in report
     assert "| contact.restitution |" in report and "±" not in report
+
+
+def test_declared_dig_longer_than_the_compared_window_is_a_note(tmp_path: Path) -> None:
+    """A declared wheel.dig_s that outlasts compare.t_max_s is said (plan and loop), not silent."""
+    from regomech.calibration.model import model_notes
+
+    src = REPO / "studies" / "measured" / "wheel_rig_torque.toml"
+    text = src.read_text().replace('data = "wheel_rig_torque.csv"', f'data = "{src.with_suffix(".csv")}"')
+    text = text.replace("[compare]\n", "[compare]\nt_max_s = 0.5\n", 1)
+    text = text.replace("[conditions.wheel]\n", "[conditions.wheel]\ndig_s = 1.5\n", 1)
+    (tmp_path / "w.toml").write_text(text)
+    m = load_measured(tmp_path / "w.toml")
+    (note,) = model_notes(m)
+    assert "dig_s = 1.5 s is longer than compare.t_max_s = 0.5 s" in note
+    plan = plan_loop(m, read_study_dict(REPO / "studies" / "measured" / "base_wheel.toml"), candidates=[], model_noise=False)
+    assert plan["notes"] == [note]

@@ -209,6 +209,11 @@ def _why_not(e: Effect, m: Measured) -> str:
     return "" if ok else why
 
 
+def effect_legs(legs: Sequence[Leg], e: Effect) -> list[int]:
+    """The legs a shared (soil) effect acts on: those it is a candidate for."""
+    return [i for i, leg in enumerate(legs) if not _why_not(e, leg.m)]
+
+
 def select_candidates(legs: Sequence[Leg], pool: Sequence[Effect]) -> tuple[list[Effect], list[dict[str, str]]]:
     """The candidate effects of the loop and those left out (with why). One leg: each effect that
     applies to it. Several: a soil effect once, when it applies to one leg at least; an apparatus

@@ -92,7 +92,7 @@ from regomech.calibration.model import model_notes, model_points, model_study_di
 from regomech.calibration.evaluator import Evaluator, RunOutput
 from regomech.calibration.compare import Comparison, model_frame
 from regomech.calibration.points import combine_points, comparison_for
-from regomech.calibration.joint import JointComparison, Leg, combine_legs, merge_free, select_candidates
+from regomech.calibration.joint import JointComparison, Leg, combine_legs, effect_legs, merge_free, select_candidates
 from regomech.calibration.predict import OTHER_TEST, predict_other
 from regomech.calibration.surrogate import (
     PSpec, Surrogate, build_increments, fit_bounded, param_value, surrogate_objective,
@@ -147,6 +147,8 @@ class LoopRun:
         pool = list(CATALOGUE.values()) if candidates is None else [get_effect(c) for c in candidates]
         self.cands, self.not_applicable = select_candidates(self.legs, pool)
         self._effects = {e.name: e for e in self.cands}
+        #: joint loop: the legs each candidate's study changes act on (its kinds, not declared there)
+        self.acts_on = {e.name: effect_legs(self.legs, e) for e in self.cands}
 
     def notes(self) -> list[str]:
         return [(f"{leg.name}: " if self.joint else "") + n for leg in self.legs for n in model_notes(leg.m)]
@@ -188,7 +190,7 @@ class LoopRun:
                 if self.effect(eff).needs_dem:
                     by_eff.setdefault(eff, {})[par] = float(v)
         for name in CATALOGUE:  # catalogue order, so a study is the same whatever the order of addition
-            if name in by_eff and kind in get_effect(name).kinds:
+            if name in by_eff and kind in get_effect(name).kinds and leg in self.acts_on.get(name, [leg]):
                 d = get_effect(name).study(d, by_eff[name])
         if role == "replicate":
             d.setdefault("bed", {})["seed"] = int(get_dotted(d, "bed.seed", 12345)) + 1
