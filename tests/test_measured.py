@@ -11,6 +11,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from regomech.experiments import slip_curve
+
 from regomech.errors import ConfigError
 from regomech.calibration.measured import load_measured, read_measured_csv, toml_dumps, write_sidecar
 from regomech.calibration.measured_slip import KEY, load_slip_curve
@@ -275,7 +277,7 @@ def test_slip_channels_are_the_testbeds() -> None:
     from regomech.experiments import testbed
 
     assert measured_slip.CHANNELS == testbed.CHANNELS
-    assert set(testbed.SLIP_CURVE_COLUMNS) <= measured_slip._wanted()
+    assert set(slip_curve.SLIP_CURVE_COLUMNS) <= measured_slip._wanted()
 
 
 def test_collect_table_on_record_is_read_as_is() -> None:
@@ -302,9 +304,10 @@ def test_collect_table_on_record_is_read_as_is() -> None:
 
 
 def test_collect_writer_output_is_accepted(tmp_path: Path) -> None:
-    """What ``regomech collect`` writes for a 3-point testbed sweep (testbed.write_slip_curve on
+    """What ``regomech collect`` writes for a 3-point testbed sweep (slip_curve.write_slip_curve on
     a results table) loads, and as a slip_curve measurement too."""
-    from regomech.experiments.testbed import CHANNELS, SLIP_CURVE_CSV, write_slip_curve
+    from regomech.experiments.slip_curve import SLIP_CURVE_CSV, write_slip_curve
+    from regomech.experiments.testbed import CHANNELS
 
     slips = [-0.2, 0.2, 0.5]
     results = pd.DataFrame({"case_id": [f"c-{i}" for i in range(3)], "state": "done",

@@ -18,6 +18,7 @@ import pandas as pd
 import pytest
 
 from regomech.experiments import testbed as tb_step
+from regomech.experiments import slip_curve
 from regomech.study.load import study_from_dict
 from regomech.engine.liggghts import Engine
 from regomech.errors import ConfigError
@@ -141,7 +142,7 @@ def test_slip_curve_takes_measured_slip_of_free_spin_points() -> None:
         {"case_id": "c-torque", **row, "testbed.slip_commanded": None, "testbed.slip_steady": 0.3,
          "testbed.slip_angle_deg": 0.0, "testbed.drive_torque_Nm": 0.1},
     ])
-    curve = tb_step.slip_curve_table(results)
+    curve = slip_curve.slip_curve_table(results)
     assert curve["case_id"].tolist() == ["c-towed", "c-slip", "c-torque"]
     assert curve["slip"].tolist() == [-0.12, 0.2, 0.3]
     assert curve["drive"].tolist() == ["towed", "slip", "torque"]
@@ -316,12 +317,12 @@ def test_collect_on_slip_sweep_writes_slip_curve(engine: Engine, tmp_path: Path)
     outcome = executors.run_local(plan, out, jobs=1)
     assert outcome.counts().get("done") == 3, outcome.states
     df, _, _ = collect(out)
-    curve = pd.read_csv(out / tb_step.SLIP_CURVE_CSV)
-    assert list(curve.columns[1 : 1 + len(tb_step.SLIP_CURVE_COLUMNS)]) == list(tb_step.SLIP_CURVE_COLUMNS)
+    curve = pd.read_csv(out / slip_curve.SLIP_CURVE_CSV)
+    assert list(curve.columns[1 : 1 + len(slip_curve.SLIP_CURVE_COLUMNS)]) == list(slip_curve.SLIP_CURVE_COLUMNS)
     assert curve["slip"].tolist() == [-0.2, 0.2, 0.5]
     assert (curve["slip_angle_deg"] == 0).all()
-    assert curve[list(tb_step.SLIP_CURVE_COLUMNS)].notna().all().all()
-    assert (out / tb_step.SLIP_CURVE_PNG).stat().st_size > 10_000
+    assert curve[list(slip_curve.SLIP_CURVE_COLUMNS)].notna().all().all()
+    assert (out / slip_curve.SLIP_CURVE_PNG).stat().st_size > 10_000
 
 
 @pytest.mark.engine

@@ -163,7 +163,7 @@ def collect(path: str | Path) -> tuple[pd.DataFrame, Path, Path]:
     parquet = write_bytes_atomic(out_dir / RESULTS_PARQUET, buf.getvalue())
     csv = write_text_atomic(out_dir / RESULTS_CSV, df.to_csv(index=False))
     if any(c.startswith("testbed.") for c in df.columns):  # a testbed sweep: its slip curve too
-        from regomech.experiments.testbed import write_slip_curve
+        from regomech.experiments.slip_curve import write_slip_curve
 
         write_slip_curve(df, out_dir)
     return df, parquet, csv

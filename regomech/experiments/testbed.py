@@ -40,7 +40,6 @@ the spin rate when it is free) must not drift. Means carry a block-averaging sta
 """
 from __future__ import annotations
 
-import io
 import math
 import warnings
 from dataclasses import dataclass
@@ -63,6 +62,14 @@ from regomech.engine.markers import MARKERS
 from regomech.engine.render import RenderedDeck, render_template
 from regomech.analysis.steady_state import steady_state
 from regomech.util import save_figure_atomic, write_json_atomic, write_text_atomic
+from regomech.experiments.testbed_geometry import (
+    stl_points,
+    heading_axle,
+    slip_from,
+    spin_rate_for_slip,
+    write_yawed_stl,
+)
+
 
 STEP_DIR = "testbed"
 TIMESERIES_RAW = "testbed_raw.txt"
@@ -109,27 +116,6 @@ class TestbedPlan:
     dt_s: float
 
 
-# ---------------------------------------------------------------- geometry
-def yaw_matrix(beta_rad: float) -> np.ndarray:
-    c, s = math.cos(beta_rad), math.sin(beta_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def heading_axle(beta_rad: float) -> tuple[np.ndarray, np.ndarray]:
-    """Unit heading h and axle a of a wheel yawed by beta about +z."""
-    return np.array([math.cos(beta_rad), math.sin(beta_rad), 0.0]), np.array([-math.sin(beta_rad), math.cos(beta_rad), 0.0])
-
-
-def spin_rate_for_slip(slip: float, speed_ms: float, beta_rad: float, radius_m: float) -> float:
-    """omega = v cos(beta) / (r (1 - i)): the spin that gives slip i at carriage speed v."""
-    return speed_ms * math.cos(beta_rad) / (radius_m * (1.0 - slip))
-
-
-def slip_from(speed_ms: float, omega_rads: float, beta_rad: float, radius_m: float) -> float:
-    """i = 1 - v cos(beta) / (omega r)."""
-    return 1.0 - speed_ms * math.cos(beta_rad) / (omega_rads * radius_m) if omega_rads else float("nan")
-
-
 def testbed_mesh(study: Study, mesh_dir: Path | None = None) -> tuple[Path, float, float, float]:
     """The unyawed wheel STL (generated and cached, or the user's), its rim radius, outer
     radius and width. A user STL's rim radius is taken as its outer radius."""
@@ -144,26 +130,6 @@ def testbed_mesh(study: Study, mesh_dir: Path | None = None) -> tuple[Path, floa
     outer = 0.5 * float(max(hi[0] - lo[0], hi[2] - lo[2]))
     rim = tb.geometry.radius_m if tb.stl_file is None else outer
     return path, rim, outer, float(hi[1] - lo[1])
-
-
-def _stl_points(path: Path) -> np.ndarray:
-    import meshio
-
-    return np.asarray(meshio.read(path, file_format="stl").points, dtype=np.float64)
-
-
-def write_yawed_stl(src: Path, dst: Path, beta_rad: float) -> Path:
-    """The wheel STL rotated by beta about +z (its centre at the origin)."""
-    import meshio
-
-    mesh = meshio.read(src, file_format="stl")
-    pts = np.asarray(mesh.points, dtype=np.float64) @ yaw_matrix(beta_rad).T
-    tri = mesh.cells_dict["triangle"]
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    buf = io.StringIO()
-    meshio.write(buf, meshio.Mesh(points=pts, cells=[("triangle", tri)]), file_format="stl", binary=False)
-    write_text_atomic(dst, buf.getvalue())
-    return dst
 
 
 # ---------------------------------------------------------------- plan
@@ -370,8 +336,8 @@ def measured_spin_angle(initial_stl: Path, final_stl: Path, centre0: np.ndarray,
                         axle: np.ndarray, commanded_rad: float) -> tuple[float, float]:
     """Rotation of the final mesh about the axle against the initial one (same vertex order),
     unwrapped near the commanded angle; and the rms residual of the fit (m)."""
-    p0 = _stl_points(initial_stl) - centre0
-    p1 = _stl_points(final_stl) - centre1
+    p0 = stl_points(initial_stl) - centre0
+    p1 = stl_points(final_stl) - centre1
     if p0.shape != p1.shape:
         return float("nan"), float("nan")
     # components in the plane normal to the axle
@@ -617,81 +583,3 @@ def run(study: Study, out_dir: Path, engine: Engine, progress: ProgressCallback 
     return analyse(study, plan, run_dir, bed, result.wall_s)
 
 
-# ---------------------------------------------------------------- slip curves (collect)
-#: Columns of a slip-curve table: one row per point, each channel with its standard error.
-SLIP_CURVE_COLUMNS = ("slip", "slip_angle_deg", *(c for ch in CHANNELS for c in (ch, ch + "_se")))
-SLIP_CURVE_CSV = "slip_curve.csv"
-SLIP_CURVE_PNG = "slip_curve.png"
-
-
-def slip_curve_table(results: pd.DataFrame) -> pd.DataFrame:
-    """The slip curve from a sweep's results table (regomech.execution.results.load_study): one row
-    per finished testbed case, sorted by slip angle then slip. ``slip`` is the commanded
-    slip, or with a free spin (towed, torque) the steady slip measured; the measured one, the
-    coefficients and the steady flag follow the standard columns."""
-    need = [f"testbed.{c}" for c in ("slip_angle_deg", *CHANNELS)]
-    if any(c not in results.columns for c in need):
-        return pd.DataFrame(columns=list(SLIP_CURVE_COLUMNS))
-    slip = pd.Series(np.nan, index=results.index, dtype=float)
-    for col in ("testbed.slip_steady", "testbed.slip_commanded"):  # commanded wins where there is one
-        if col in results.columns:
-            slip = pd.to_numeric(results[col], errors="coerce").where(lambda x: x.notna(), slip)
-    done = results.assign(_slip=slip).dropna(subset=["_slip", "testbed.drawbar_pull_N"])
-    out = pd.DataFrame({"slip": done["_slip"].astype(float),
-                        "slip_angle_deg": done["testbed.slip_angle_deg"].astype(float)})
-    for ch in CHANNELS:
-        out[ch] = done[f"testbed.{ch}"].astype(float)
-        out[ch + "_se"] = done[f"testbed.{ch}_se"].astype(float)
-    extra = {
-        "slip_measured": "testbed.slip_measured", "drawbar_pull_coefficient": "testbed.drawbar_pull_coefficient",
-        "torque_coefficient": "testbed.torque_coefficient", "tractive_efficiency": "testbed.tractive_efficiency",
-        "load_N": "testbed.load_N", "slip_radius_m": "testbed.slip_radius_m", "steady": "testbed.steady",
-        "drive_torque_Nm": "testbed.drive_torque_Nm", "slip_steady_se": "testbed.slip_steady_se",
-    }
-    for name, col in extra.items():
-        if col in done.columns:
-            out[name] = done[col].to_numpy()
-    # the results table keeps numbers only: the drive follows from which slip the point has
-    commanded = (pd.to_numeric(done["testbed.slip_commanded"], errors="coerce").notna().to_numpy()
-                 if "testbed.slip_commanded" in done else np.zeros(len(done), dtype=bool))
-    torque = out.get("drive_torque_Nm", pd.Series(0.0, index=out.index)).fillna(0.0).to_numpy()
-    out["drive"] = np.where(commanded, "slip", np.where(torque != 0.0, "torque", "towed"))
-    out.insert(0, "case_id", done["case_id"].to_numpy())
-    return out.sort_values(["slip_angle_deg", "slip"]).reset_index(drop=True)
-
-
-def plot_slip_curve(curve: pd.DataFrame, path: Path) -> Path:
-    """DP/W, T/(W r) and sinkage against slip, one line per slip angle, with 1-se bars."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(6.5, 8), tight_layout=True)
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(3, 1, sharex=True)
-    for beta, grp in curve.groupby("slip_angle_deg"):
-        W = grp["load_N"] if "load_N" in grp else 1.0
-        r = grp["slip_radius_m"] if "slip_radius_m" in grp else 1.0
-        label = f"beta = {beta:g} deg"
-        axes[0].errorbar(grp["slip"], grp["drawbar_pull_N"] / W, yerr=grp["drawbar_pull_N_se"] / W, marker="o", capsize=3, label=label)
-        axes[1].errorbar(grp["slip"], grp["torque_Nm"] / (W * r), yerr=grp["torque_Nm_se"] / (W * r), marker="o", capsize=3, label=label)
-        axes[2].errorbar(grp["slip"], grp["sinkage_m"] * 1000, yerr=grp["sinkage_m_se"] * 1000, marker="o", capsize=3, label=label)
-    for ax, lab in zip(axes, ("DP / W", "T / (W r)", "sinkage (mm)")):
-        ax.set_ylabel(lab)
-        ax.grid(alpha=0.3)
-        ax.axhline(0.0, color="0.6", lw=0.6)
-    axes[0].legend(fontsize=8)
-    axes[-1].set_xlabel("slip i = 1 - v cos(beta) / (omega r)")
-    save_figure_atomic(fig, path, dpi=110)
-    return path
-
-
-def write_slip_curve(results: pd.DataFrame, out_dir: Path) -> Path | None:
-    """``slip_curve.csv`` and ``slip_curve.png`` in ``out_dir`` if the sweep has testbed cases."""
-    from regomech.util import write_text_atomic as _write
-
-    curve = slip_curve_table(results)
-    if curve.empty:
-        return None
-    path = _write(Path(out_dir) / SLIP_CURVE_CSV, curve.to_csv(index=False, float_format="%.10g"))
-    plot_slip_curve(curve, Path(out_dir) / SLIP_CURVE_PNG)
-    return path
