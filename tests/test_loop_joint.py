@@ -128,3 +128,18 @@ def test_a_shared_soil_effect_leaves_a_measurement_that_fixes_its_field(pair: li
     p = {"contact.friction": 0.6, "bed_compaction:pour_friction": 0.5}
     assert lp.study_for(p, leg=0)["bed"]["fill_friction"] == 0.5
     assert lp.study_for(p, leg=1)["bed"]["fill_friction"] == 2.0
+
+
+def test_offsets_on_either_measurement_are_confounded(pair: list[Path], tmp_path: Path) -> None:
+    """A drawbar-pull offset in the straight measurement only: with the shared friction free, an offset
+    of the straight rig, or a higher friction plus an offset of the yawed rig, fit alike (the stand-in
+    model moves drawbar pull uniformly with friction). The loop says confounded and adds neither."""
+    df = pd.read_csv(tmp_path / "straight.csv")
+    df["drawbar_pull_N"] += 3.0
+    df.to_csv(tmp_path / "straight.csv", index=False)
+    ms, bases, sources = load_inputs(pair, STUDY)
+    s = run_loop(ms, bases, tmp_path / "out", evaluator=RecordedEvaluator(tmp_path / "c"),  # type: ignore[arg-type]
+                 candidates=["drawbar_pull_offset"], study_source=sources)
+    (c,) = s["confounded"]
+    assert c["effects"] == ["drawbar_pull_offset@straight", "drawbar_pull_offset@yawed"]
+    assert s["effects_added"] == [] and "no measurement kind separates them" in c["message"]
