@@ -1,24 +1,55 @@
 """Is each experiment's automatic time step converged? Quantities of interest against the step.
 
 The automatic step (regomech.numerics: the smaller of 0.15 Rayleigh times and 0.05 Hertz
-collision times at the experiment's peak overlap) is run at factors x {1.4, 1, 0.5, 0.25} (the
-1.4x probe is above the default, to show the margin; explicit steps are set on a validated study
-with ``model_copy``, so probes above the caps still run). Differences are against the smallest step.
+collision times at the experiment's peak overlap).
 
 - triaxial: the soft-grain rig of issue #11 (3-4 mm spheres, E = 5 MPa, Hertz-Mindlin, friction
-  0.5, no rolling resistance, 720 grains), sigma3 = 10, 20 and 40 kPa: q at 5 % axial strain,
-  peak q (to 6 %), void ratio after consolidation;
-- wheel: the quickstart wheel (10 cm, 1.5 kg on the 947 mm arm, 3 rad/s, 0.8 s dig) on one
-  common bed: mean dig torque, final sinkage; plus two replicates at the automatic step with the
-  wheel started 10 and 20 um higher, whose spread is the chaotic scatter.
+  0.5, no rolling resistance, 720 grains), sigma3 = 10, 20 and 40 kPa, one run per step at
+  factors {1.4, 1, 0.5, 0.25} x auto (1.4x probes above the default; explicit steps are set on a
+  validated study with ``model_copy``, so probes above the caps still run): q at 5 % axial
+  strain, peak q (to 6 %), void ratio after consolidation, against the smallest step. The cell is
+  quasi-static and nearly deterministic, so single runs resolve 2 %.
+- wheel and testbed: single runs are chaotic (runs started 10-20 um apart scatter by 15 % in
+  the wheel's last-half torque and 200 % in the testbed's drawbar pull), so each is an
+  **ensemble**: N replicates at the automatic step dt and N at dt/2. Every run of an experiment starts from the same bed restart;
+  replicate k (k = 0 .. N-1) starts the wheel k x 10 um higher, at both steps. The bed
+  realisation is thus common to both steps (common random numbers: bed-to-bed scatter cancels
+  in the difference; the means are for this one bed), and the tiny start-gap perturbation
+  samples the chaotic trajectories on it. Runs are interleaved (dt, dt/2 for replicate 0, then
+  replicate 1, ...), so a load change on the shared machine or a stopped campaign leaves
+  balanced ensembles.
+  - wheel: the quickstart wheel (10 cm, 1.5 kg on the 947 mm arm, 3 rad/s, 0.3 s settle, 0.8 s
+    dig): torque time-averaged over the whole dig (every 5 ms sample of the spin phase, not the
+    last-half window), final sinkage;
+  - testbed: tests/test_testbed.py's scale (2.3k grains of 4-5 mm, a 9 cm wheel under 7 N,
+    0.1 m/s over 80 mm at slip 0.3): torque, sinkage and drawbar-pull coefficient DP/W, each
+    averaged over one fixed window, the last 60 % of the drive (48 mm; the run's own adaptive
+    steady window varies from run to run and would add scatter).
 
-"converged" means within 2 % of the smallest step (the issue's band); a factor whose run and
-every smaller one pass is safe. Run: ``.venv/bin/python bench/convergence.py [--quick]``
+  Per quantity: ensemble mean +- standard error (std/sqrt(N)) at each step, the difference
+  dt - dt/2 with its SE (Welch), its 95 % interval (Student t, Welch-Satterthwaite degrees of
+  freedom) and a verdict. Torque and sinkage use a relative band (2 % of the dt/2 mean; the
+  mean's own uncertainty in that ratio is second order and neglected); DP/W uses an absolute
+  band (0.02 in DP/W), since drawbar pull crosses zero with slip and a relative band on it is
+  meaningless. "within" only if the whole 95 % interval lies inside the band; "moves" if it lies
+  wholly outside; otherwise "not resolved" with the bound the ensemble gives (|difference| <
+  the larger end of the interval, at 95 %).
+
+Run: ``.venv/bin/python bench/convergence.py [--quick] [--only triaxial|wheel|testbed]
+[--repeats N] [--resume] [--budget-s S]``. The triaxial sweep writes results/convergence.json,
+the ensembles results/convergence_ensemble.json (``--only`` keeps the other experiments'
+recorded results).
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import math
+import statistics
 import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +58,7 @@ import _common as C  # noqa: E402
 
 import pandas as pd  # noqa: E402
 
-from regomech import triaxial, wheel as wheel_step  # noqa: E402
+from regomech import testbed as tb_step, triaxial, wheel as wheel_step  # noqa: E402
 from regomech.config import Study, Timestep  # noqa: E402
 from regomech.errors import EngineError  # noqa: E402
 
@@ -72,87 +103,6 @@ def triaxial_rows(factors: list[float], pressures: list[float]) -> list[dict[str
     return rows
 
 
-#: start-gap perturbations (m) of the replicates at the automatic step: any perturbation changes
-#: a granular run, so their spread is the chaotic scatter a step effect must be told from
-GAP_REPLICATES = (1e-5, 2e-5)
-
-
-def wheel_rows(factors: list[float], mode: str) -> list[dict[str, Any]]:
-    d = C.read_study_dict(C.STUDIES / "quickstart.toml")
-    d["engine"] = {"ranks": 1}
-    d["steps"] = ["fill", "wheel"]
-    d["wheel"] = {**d["wheel"], "settle_s": 0.3, "dig_s": 0.3 if mode == "quick" else 0.8, "render": False}
-    base = C.study(d)
-    bed_dir = C.ensure_bed(base, ranks=1, engine=C.make_engine(1, rusage=False))
-    auto = base.dt_s("wheel")
-    runs = [(f, 0.0) for f in factors] + [(1.0, g) for g in (GAP_REPLICATES if mode != "quick" else GAP_REPLICATES[:1])]
-    rows = []
-    for f, gap in runs:
-        st = at_step(base, f * auto)
-        if gap:
-            st = st.model_copy(update={"wheel": st.wheel.model_copy(update={"start_gap_m": st.wheel.start_gap_m + gap})})
-        out = C.OUT / "convergence" / (f"wheel_{f:g}" + (f"_gap{gap * 1e6:g}um" if gap else ""))
-        err = None
-        try:
-            s = wheel_step.run(st, out, C.make_engine(1, rusage=False), None, bed_dir)
-        except EngineError as e:
-            err, s = str(e).splitlines()[0], {}
-        rows.append({"experiment": "wheel", "factor": f, "replicate_gap_um": gap * 1e6, "dt_s": f * auto,
-                     "torque_Nm": s.get("steady_torque_mean_Nm"), "final_sinkage_m": s.get("final_sinkage_m"),
-                     "mean_overlap": (s.get("overlap") or {}).get("mean_overlap_ratio"), "error": err})
-    return rows
-
-
-def chaos_scatter(rows: list[dict[str, Any]], key: str) -> float:
-    """Largest relative difference between the automatic-step run and its perturbed replicates."""
-    ref = next(r for r in rows if r["factor"] == 1.0 and not r.get("replicate_gap_um"))
-    reps = [r for r in rows if r.get("replicate_gap_um") and r.get(key) is not None]
-    if ref.get(key) is None or not reps:
-        return float("nan")
-    return max(abs(rel(r[key], ref[key])) for r in reps)
-
-
-#: a small testbed (tests/test_testbed.py's scale): 2.3k grains of 4-5 mm, a 9 cm wheel under 7 N,
-#: 0.1 m/s over 80 mm at slip 0.3
-TESTBED: dict[str, Any] = {
-    "name": "conv_testbed",
-    "steps": ["fill", "testbed"],
-    "grains": {"size": {"kind": "discrete", "radii_m": [0.004, 0.005], "mass_fractions": [0.5, 0.5]}},
-    "bed": {"length_m": 0.24, "width_m": 0.13, "fill_height_m": 0.045, "box_height_m": 0.18, "seed": 21},
-    "overlap": {"max_ratio": 0.15},
-    "testbed": {"normal_load_N": 7.0, "carriage_speed_ms": 0.1, "travel_m": 0.08, "slip": 0.3,
-                "wall_margin_diameters": 2.0, "render": False,
-                "geometry": {"diameter_m": 0.09, "width_m": 0.04, "grouser_count": 10, "grouser_height_m": 0.005,
-                             "grouser_thickness_m": 0.003, "mesh_size_m": 0.008}},
-}
-
-
-def testbed_rows(factors: list[float], mode: str) -> list[dict[str, Any]]:
-    from regomech import testbed as tb_step
-
-    base = C.study(TESTBED)
-    bed_dir = C.ensure_bed(base, ranks=1, engine=C.make_engine(1, rusage=False))
-    auto = base.dt_s("testbed")
-    runs = [(f, 0.0) for f in factors] + [(1.0, g) for g in (GAP_REPLICATES if mode != "quick" else GAP_REPLICATES[:1])]
-    rows = []
-    for f, gap in runs:
-        st = at_step(base, f * auto)
-        if gap:
-            st = st.model_copy(update={"testbed": st.testbed.model_copy(update={"start_gap_m": st.testbed.start_gap_m + gap})})
-        out = C.OUT / "convergence" / (f"testbed_{f:g}" + (f"_gap{gap * 1e6:g}um" if gap else ""))
-        err = None
-        try:
-            summ = tb_step.run(st, out, C.make_engine(1, rusage=False), None, bed_dir)
-        except EngineError as e:
-            err, summ = str(e).splitlines()[0], {}
-        ch = (summ.get("channels") or {})
-        rows.append({"experiment": "testbed", "factor": f, "replicate_gap_um": gap * 1e6, "dt_s": f * auto,
-                     "drawbar_pull_N": (ch.get("drawbar_pull_N") or {}).get("mean"),
-                     "torque_Nm": (ch.get("torque_Nm") or {}).get("mean"),
-                     "sinkage_m": (ch.get("sinkage_m") or {}).get("mean"), "steady": summ.get("steady"), "error": err})
-    return rows
-
-
 def mark(rows: list[dict[str, Any]], keys: list[str], group: str | None) -> None:
     """Relative difference of each quantity against the smallest step of its group."""
     groups: dict[Any, list[dict[str, Any]]] = {}
@@ -173,59 +123,280 @@ def mark(rows: list[dict[str, Any]], keys: list[str], group: str | None) -> None
             r["converged"] = ok
 
 
+# ------------------------------------------------------------------ ensembles (wheel, testbed)
+
+#: the steps of an ensemble comparison, as factors of the automatic step
+ENSEMBLE_FACTORS = (1.0, 0.5)
+#: replicates per step (``--repeats`` overrides)
+REPLICATES = {"quick": {"wheel": 2, "testbed": 2}, "default": {"wheel": 4, "testbed": 6}}
+#: replicate k starts the wheel k x GAP_STEP_M higher (runs 10 um apart are known to decorrelate)
+GAP_STEP_M = 1e-5
+#: the testbed's averaging window: the last TESTBED_WINDOW of the drive (by time: equal travel)
+TESTBED_WINDOW = 0.6
+#: do not start an engine run while the 1-minute load average is above this (shared machine);
+#: right after one of ours, its own contribution (1) is allowed for
+MAX_LOAD = 2.5
+
+
+@dataclass(frozen=True)
+class Quantity:
+    key: str
+    label: str
+    band: float
+    absolute: bool  # band in the quantity's units (DP/W crosses zero) rather than relative
+    fmt: str
+    scale: float = 1.0  # display only (m -> mm)
+
+
+@dataclass(frozen=True)
+class Ensemble:
+    """One experiment's ensemble: its test study, the config section holding ``start_gap_m``
+    (also the experiment name of ``Study.dt_s``), and a run function (study, out dir, bed dir)
+    -> the run's quantities of interest."""
+
+    name: str
+    base: Callable[[str], Study]
+    run: Callable[[Study, Path, Path], dict[str, Any]]
+    quantities: tuple[Quantity, ...]
+
+
+def wheel_study(mode: str) -> Study:
+    d = C.read_study_dict(C.STUDIES / "quickstart.toml")
+    d["engine"] = {"ranks": 1}
+    d["steps"] = ["fill", "wheel"]
+    d["wheel"] = {**d["wheel"], "settle_s": 0.3, "dig_s": 0.3 if mode == "quick" else 0.8, "render": False}
+    return C.study(d)
+
+
+def run_wheel(st: Study, out: Path, bed_dir: Path) -> dict[str, Any]:
+    s = wheel_step.run(st, out, C.make_engine(1, rusage=False), None, bed_dir)
+    ts = pd.read_csv(out / "wheel" / "timeseries.csv")
+    dig = ts[ts["phase"] == "dig"]
+    return {"dig_torque_Nm": float(dig["torque_Nm"].mean()), "final_sinkage_m": float(s["final_sinkage_m"]),
+            "last_half_torque_Nm": s.get("steady_torque_mean_Nm"), "dig_samples": int(len(dig)),
+            "mean_overlap": (s.get("overlap") or {}).get("mean_overlap_ratio"), "engine_wall_s": s.get("wall_s")}
+
+
+#: a small testbed (tests/test_testbed.py's scale): 2.3k grains of 4-5 mm, a 9 cm wheel under 7 N,
+#: 0.1 m/s over 80 mm at slip 0.3
+TESTBED: dict[str, Any] = {
+    "name": "conv_testbed",
+    "steps": ["fill", "testbed"],
+    "grains": {"size": {"kind": "discrete", "radii_m": [0.004, 0.005], "mass_fractions": [0.5, 0.5]}},
+    "bed": {"length_m": 0.24, "width_m": 0.13, "fill_height_m": 0.045, "box_height_m": 0.18, "seed": 21},
+    "overlap": {"max_ratio": 0.15},
+    "testbed": {"normal_load_N": 7.0, "carriage_speed_ms": 0.1, "travel_m": 0.08, "slip": 0.3,
+                "wall_margin_diameters": 2.0, "render": False,
+                "geometry": {"diameter_m": 0.09, "width_m": 0.04, "grouser_count": 10, "grouser_height_m": 0.005,
+                             "grouser_thickness_m": 0.003, "mesh_size_m": 0.008}},
+}
+
+
+def testbed_study(mode: str) -> Study:
+    return C.study(TESTBED)
+
+
+def run_testbed(st: Study, out: Path, bed_dir: Path) -> dict[str, Any]:
+    summ = tb_step.run(st, out, C.make_engine(1, rusage=False), None, bed_dir)
+    ts = pd.read_csv(out / "testbed" / "timeseries.csv")
+    drive = ts[ts["phase"] == "drive"]
+    t0, t1 = float(drive["time_s"].iloc[0]), float(drive["time_s"].iloc[-1])
+    win = drive[drive["time_s"] >= t1 - TESTBED_WINDOW * (t1 - t0)]
+    load = float(summ.get("load_N") or st.testbed.normal_load_N)
+    return {"torque_Nm": float(win["torque_Nm"].mean()), "sinkage_m": float(win["sinkage_m"].mean()),
+            "dp_coefficient": float(win["drawbar_pull_N"].mean()) / load, "window_samples": int(len(win)),
+            "steady": summ.get("steady"), "own_window_dp_coefficient": summ.get("drawbar_pull_coefficient"),
+            "engine_wall_s": summ.get("wall_s")}
+
+
+ENSEMBLES: dict[str, Ensemble] = {
+    "wheel": Ensemble("wheel", wheel_study, run_wheel, (
+        Quantity("dig_torque_Nm", "mean dig torque (N m)", BAND, False, ".4f"),
+        Quantity("final_sinkage_m", "final sinkage (mm)", BAND, False, ".2f", 1e3))),
+    "testbed": Ensemble("testbed", testbed_study, run_testbed, (
+        Quantity("torque_Nm", "steady torque (N m)", BAND, False, ".4f"),
+        Quantity("sinkage_m", "sinkage (mm)", BAND, False, ".2f", 1e3),
+        Quantity("dp_coefficient", "DP/W", 0.02, True, ".3f"))),
+}
+
+
+def with_gap(st: Study, section: str, gap: float) -> Study:
+    sec = getattr(st, section)
+    return st.model_copy(update={section: sec.model_copy(update={"start_gap_m": sec.start_gap_m + gap})})
+
+
+def study_hash(st: Study) -> str:
+    return hashlib.sha1(st.model_dump_json().encode()).hexdigest()[:16]
+
+
+def wait_for_load(ours_just_ran: bool) -> None:
+    limit = MAX_LOAD + (1.0 if ours_just_ran else 0.0)
+    while (la := C.loadavg()[0]) > limit:
+        print(f"  load average {la:.2f} > {limit:.1f}: waiting", flush=True)
+        time.sleep(30)
+
+
+def ensemble_rows(ex: Ensemble, mode: str, n: int, resume: bool, budget_s: float | None) -> list[dict[str, Any]]:
+    """Run ``n`` replicates at each of ENSEMBLE_FACTORS x the automatic step, interleaved.
+
+    With ``resume`` a run whose recorded quantities match its study (hash) is not rerun. With
+    ``budget_s`` no further replicate is started once the time spent plus the last replicate's
+    time would exceed it."""
+    base = ex.base(mode)
+    bed_dir = C.ensure_bed(base, ranks=1, engine=C.make_engine(1, rusage=False))
+    auto = base.dt_s(ex.name)
+    rows: list[dict[str, Any]] = []
+    t_start, last_rep_s, ran = time.monotonic(), 0.0, False
+    for k in range(n):
+        if budget_s is not None and k and time.monotonic() - t_start + last_rep_s > budget_s:
+            print(f"  {ex.name}: budget {budget_s:.0f} s reached after {k} replicates per step", flush=True)
+            break
+        t_rep = time.monotonic()
+        for f in ENSEMBLE_FACTORS:
+            gap = k * GAP_STEP_M
+            st = with_gap(at_step(base, f * auto), ex.name, gap)
+            out = C.OUT / "convergence" / "ensemble" / f"{ex.name}_{f:g}_rep{k}"
+            rec = out / "quantities.json"
+            h = study_hash(st)
+            if resume and rec.is_file() and json.loads(rec.read_text()).get("study_hash") == h:
+                row = json.loads(rec.read_text())
+                row["resumed"] = True
+            else:
+                wait_for_load(ran)
+                t0 = time.monotonic()
+                row = {"experiment": ex.name, "factor": f, "dt_s": f * auto, "replicate": k,
+                       "start_gap_plus_um": gap * 1e6, "study_hash": h, "error": None}
+                try:
+                    row.update(ex.run(st, out, bed_dir))
+                except EngineError as e:  # keep the failure; the ensemble statistics leave it out
+                    row["error"] = str(e).splitlines()[0]
+                row["wall_s"] = time.monotonic() - t0
+                row["loadavg_after"] = C.loadavg()
+                out.mkdir(parents=True, exist_ok=True)
+                rec.write_text(json.dumps(row, indent=1))
+                ran = True
+            rows.append(row)
+            q = ", ".join(f"{x.key} {row[x.key] * x.scale:{x.fmt}}" for x in ex.quantities if row.get(x.key) is not None)
+            print(f"  {ex.name} x{f:g} rep {k}: {q or row.get('error')} ({row.get('wall_s', 0):.0f} s)", flush=True)
+        last_rep_s = time.monotonic() - t_rep
+    return rows
+
+
+def t975(df: float) -> float:
+    from scipy import stats
+
+    return float(stats.t.ppf(0.975, df)) if df > 0 and math.isfinite(df) else float("nan")
+
+
+def mean_se(xs: list[float]) -> tuple[float, float]:
+    m = statistics.fmean(xs) if xs else float("nan")
+    se = statistics.stdev(xs) / math.sqrt(len(xs)) if len(xs) > 1 else float("nan")
+    return m, se
+
+
+def compare(rows: list[dict[str, Any]], q: Quantity) -> dict[str, Any]:
+    """Ensemble means at dt and dt/2, their difference (dt - dt/2) with SE, 95 % interval, verdict."""
+    f1, f2 = ENSEMBLE_FACTORS
+    vals = {f: [r[q.key] for r in rows if r["factor"] == f and not r.get("error") and r.get(q.key) is not None]
+            for f in (f1, f2)}
+    (m1, se1), (m2, se2) = mean_se(vals[f1]), mean_se(vals[f2])
+    n1, n2 = len(vals[f1]), len(vals[f2])
+    d, se_d = m1 - m2, math.hypot(se1, se2)
+    df = se_d**4 / (se1**4 / (n1 - 1) + se2**4 / (n2 - 1)) if n1 > 1 and n2 > 1 and se_d > 0 else float("nan")
+    t = t975(df)
+    norm = 1.0 if q.absolute else abs(m2)
+    diff, se_diff = d / norm, se_d / norm
+    lo, hi = diff - t * se_diff, diff + t * se_diff
+    bound = max(abs(lo), abs(hi))
+    unit = "" if q.absolute else " %"
+    show = (lambda x: f"{x:.3f}") if q.absolute else (lambda x: f"{100 * x:.1f}")
+    if not math.isfinite(bound):
+        verdict = "too few runs"
+    elif -q.band <= lo and hi <= q.band:
+        verdict = f"within {show(q.band)}{unit}"
+    elif lo > q.band or hi < -q.band:
+        verdict = f"moves by more than {show(q.band)}{unit}"
+    else:
+        verdict = f"not resolved: difference within +-{show(bound)}{unit} (95 %)"
+    # paired correlation of replicate k at both steps (same start gap): near 0 means the step change
+    # itself decorrelates the runs, so the unpaired (Welch) comparison is the right one
+    pairs = [(a[q.key], b[q.key]) for a in rows for b in rows
+             if a["factor"] == f1 and b["factor"] == f2 and a["replicate"] == b["replicate"]
+             and not a.get("error") and not b.get("error")]
+    corr = float(pd.DataFrame(pairs).corr().iloc[0, 1]) if len(pairs) > 2 else float("nan")
+    return {"quantity": q.key, "label": q.label, "absolute_band": q.absolute, "band": q.band,
+            "n_dt": n1, "mean_dt": m1, "se_dt": se1, "n_half": n2, "mean_half": m2, "se_half": se2,
+            "difference": diff, "difference_se": se_diff, "welch_df": df, "ci95": [lo, hi], "bound95": bound,
+            "replicate_std_rel_dt": (statistics.stdev(vals[f1]) / abs(m1)) if n1 > 1 and not q.absolute else None,
+            "paired_correlation": corr, "verdict": verdict}
+
+
+def ensemble_table(ex: Ensemble, comps: list[dict[str, Any]]) -> str:
+    lines = ["| quantity | dt: mean +- SE (n) | dt/2: mean +- SE (n) | dt - dt/2 +- SE | 95 % interval | verdict |",
+             "|---|---:|---:|---:|---:|---|"]
+    for q, c in zip(ex.quantities, comps):
+        def v(x: float, q: Quantity = q) -> str:
+            return f"{x * q.scale:{q.fmt}}"
+
+        if q.absolute:
+            dd = f"{c['difference']:+.3f} +- {c['difference_se']:.3f}"
+            ci = f"[{c['ci95'][0]:+.3f}, {c['ci95'][1]:+.3f}]"
+        else:
+            dd = f"{100 * c['difference']:+.1f} % +- {100 * c['difference_se']:.1f} %"
+            ci = f"[{100 * c['ci95'][0]:+.1f} %, {100 * c['ci95'][1]:+.1f} %]"
+        lines.append(f"| {q.label} | {v(c['mean_dt'])} +- {v(c['se_dt'])} ({c['n_dt']}) | "
+                     f"{v(c['mean_half'])} +- {v(c['se_half'])} ({c['n_half']}) | {dd} | {ci} | {c['verdict']} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = C.mode_from_argv(argv, __doc__.splitlines()[0])
-    p.add_argument("--only", choices=("triaxial", "wheel", "testbed"), help="run one experiment; keep the others' recorded rows")
+    p.add_argument("--only", choices=("triaxial", "wheel", "testbed"), help="run one experiment; keep the others' recorded results")
+    p.add_argument("--resume", action="store_true", help="reuse ensemble runs already recorded for the same study")
+    p.add_argument("--budget-s", type=float, default=None, help="per ensemble: start no replicate that would run past this")
     args = p.parse_args(argv)
     mode = "quick" if args.quick else "default"
     factors = FACTORS[mode]
     mach = C.machine()
-    print(f"convergence ({mode}) on {C.machine_line(mach)}; factors of the automatic step {factors}", flush=True)
-    pressures = [10000.0, 40000.0] if mode == "quick" else [10000.0, 20000.0, 40000.0]
-    recorded = C.RESULTS / f"convergence{'_quick' if mode == 'quick' else ''}.json"
-    old = json.loads(recorded.read_text()) if args.only and recorded.is_file() else {}
-    tri = old.get("triaxial", []) if args.only in ("wheel", "testbed") else triaxial_rows(factors, pressures)
-    mark(tri, ["q5_Pa", "qpeak_Pa", "void_ratio_consolidated"], "sigma3_Pa")
-    print(C.table(tri, [("sigma3_Pa", "sigma3 (Pa)", ".0f"), ("factor", "x auto", ""), ("dt_s", "dt (s)", ".3g"),
-                        ("q5_Pa", "q at 5 % (Pa)", ".0f"), ("q5_Pa_vs_smallest", "vs smallest", "+.3f"),
-                        ("qpeak_Pa", "peak q (Pa)", ".0f"), ("qpeak_Pa_vs_smallest", "vs smallest", "+.3f"),
-                        ("void_ratio_consolidated", "e after consolidation", ".4f"),
-                        ("void_ratio_consolidated_vs_smallest", "vs smallest", "+.4f"), ("converged", "within 2 %", "")]))
-    wh = old.get("wheel", []) if args.only in ("triaxial", "testbed") else wheel_rows(factors, mode)
-    steps_only = [r for r in wh if not r.get("replicate_gap_um")]
-    mark(steps_only, ["torque_Nm", "final_sinkage_m"], None)
-    scatter = {k: chaos_scatter(wh, k) for k in ("torque_Nm", "final_sinkage_m")}
-    print(C.table(wh, [("factor", "x auto", ""), ("replicate_gap_um", "start gap + (um)", ".0f"),
-                       ("dt_s", "dt (s)", ".3g"), ("torque_Nm", "dig torque (N m)", ".4f"),
-                       ("torque_Nm_vs_smallest", "vs smallest", "+.3f"), ("final_sinkage_m", "final sinkage (m)", ".4f"),
-                       ("final_sinkage_m_vs_smallest", "vs smallest", "+.3f"), ("mean_overlap", "mean overlap / r", ".4f"),
-                       ("converged", "within 2 %", "")]))
-    print(f"wheel chaotic scatter (start gap +{', +'.join(f'{g * 1e6:g}' for g in GAP_REPLICATES)} um at the "
-          f"automatic step): torque {scatter['torque_Nm']:.1%}, sinkage {scatter['final_sinkage_m']:.1%}")
-    tbr = old.get("testbed", []) if args.only in ("triaxial", "wheel") else testbed_rows(factors, mode)
-    tb_steps = [r for r in tbr if not r.get("replicate_gap_um")]
-    mark(tb_steps, ["drawbar_pull_N", "torque_Nm", "sinkage_m"], None)
-    tb_scatter = {k: chaos_scatter(tbr, k) for k in ("drawbar_pull_N", "torque_Nm", "sinkage_m")} if tbr else {}
-    if tbr:
-        print(C.table(tbr, [("factor", "x auto", ""), ("replicate_gap_um", "start gap + (um)", ".0f"), ("dt_s", "dt (s)", ".3g"),
-                            ("drawbar_pull_N", "DP (N)", ".3f"), ("drawbar_pull_N_vs_smallest", "vs smallest", "+.3f"),
-                            ("torque_Nm", "torque (N m)", ".4f"), ("torque_Nm_vs_smallest", "vs smallest", "+.3f"),
-                            ("sinkage_m", "sinkage (m)", ".4f"), ("sinkage_m_vs_smallest", "vs smallest", "+.3f"),
-                            ("steady", "steady", "")]))
-        print("testbed chaotic scatter: " + ", ".join(f"{k} {v:.1%}" for k, v in tb_scatter.items()))
-    verdict = {}
-    for name, rows in (("triaxial", tri), ("wheel", steps_only), ("testbed", tb_steps)):
-        if not rows:
-            continue
-        bad = sorted({r["factor"] for r in rows if not r.get("converged")})
-        verdict[name] = {"not_converged_factors": bad, "auto_converged": 1.0 not in bad and 0.5 not in bad}
-        print(f"{name}: automatic step {'converged' if verdict[name]['auto_converged'] else 'NOT converged'} "
+    print(f"convergence ({mode}) on {C.machine_line(mach)}", flush=True)
+    suffix = "_quick" if mode == "quick" else ""
+    if args.only in (None, "triaxial"):
+        print(f"triaxial: factors of the automatic step {factors}", flush=True)
+        pressures = [10000.0, 40000.0] if mode == "quick" else [10000.0, 20000.0, 40000.0]
+        tri = triaxial_rows(factors, pressures)
+        mark(tri, ["q5_Pa", "qpeak_Pa", "void_ratio_consolidated"], "sigma3_Pa")
+        print(C.table(tri, [("sigma3_Pa", "sigma3 (Pa)", ".0f"), ("factor", "x auto", ""), ("dt_s", "dt (s)", ".3g"),
+                            ("q5_Pa", "q at 5 % (Pa)", ".0f"), ("q5_Pa_vs_smallest", "vs smallest", "+.3f"),
+                            ("qpeak_Pa", "peak q (Pa)", ".0f"), ("qpeak_Pa_vs_smallest", "vs smallest", "+.3f"),
+                            ("void_ratio_consolidated", "e after consolidation", ".4f"),
+                            ("void_ratio_consolidated_vs_smallest", "vs smallest", "+.4f"), ("converged", "within 2 %", "")]))
+        bad = sorted({r["factor"] for r in tri if not r.get("converged")})
+        verdict = {"not_converged_factors": bad, "auto_converged": 1.0 not in bad and 0.5 not in bad}
+        print(f"triaxial: automatic step {'converged' if verdict['auto_converged'] else 'NOT converged'} "
               f"within {BAND:.0%} (factors outside the band: {bad or 'none'})")
-    verdict["wheel"]["chaotic_scatter"] = scatter
-    if "testbed" in verdict:
-        verdict["testbed"]["chaotic_scatter"] = tb_scatter
-    C.write_results("convergence", {"mode": mode, "machine": mach, "band": BAND, "factors": factors,
-                                    "triaxial": tri, "wheel": wh, "testbed": tbr, "verdict": verdict, "loadavg_at_end": C.loadavg()}, mode)
+        C.write_results("convergence", {"mode": mode, "machine": mach, "band": BAND, "factors": factors,
+                                        "triaxial": tri, "verdict": {"triaxial": verdict},
+                                        "loadavg_at_end": C.loadavg()}, mode)
+    names = [n for n in ENSEMBLES if args.only in (None, n)]
+    if not names:
+        return 0
+    recorded = C.RESULTS / f"convergence_ensemble{suffix}.json"
+    data = json.loads(recorded.read_text()) if args.only and recorded.is_file() else {}
+    data.update({"mode": mode, "machine": mach, "factors": list(ENSEMBLE_FACTORS), "gap_step_um": GAP_STEP_M * 1e6,
+                 "testbed_window_fraction": TESTBED_WINDOW})
+    for name in names:
+        ex = ENSEMBLES[name]
+        n = args.repeats or REPLICATES[mode][name]
+        print(f"\n{name}: ensembles of {n} at {' and '.join(f'{f:g}' for f in ENSEMBLE_FACTORS)} x the automatic step",
+              flush=True)
+        t0 = time.monotonic()
+        rows = ensemble_rows(ex, mode, n, args.resume, args.budget_s)
+        comps = [compare(rows, q) for q in ex.quantities]
+        print(ensemble_table(ex, comps), flush=True)
+        data[name] = {"runs": rows, "comparison": comps, "campaign_wall_s": time.monotonic() - t0,
+                      "engine_wall_s": sum(r.get("wall_s", 0.0) for r in rows if not r.get("resumed")),
+                      "machine_at_start": mach, "loadavg_at_end": C.loadavg()}
+        C.write_results("convergence_ensemble", data, mode)
     return 0
 
 
