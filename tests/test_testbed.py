@@ -306,7 +306,7 @@ def test_outputs_and_plot(point, tmp_path: Path) -> None:  # type: ignore[no-unt
 @pytest.mark.engine
 @pytest.mark.slow
 def test_collect_on_slip_sweep_writes_slip_curve(engine: Engine, tmp_path: Path) -> None:
-    from regomech import executors
+    from regomech.execution.local import run_local
     from regomech.execution.results import collect
     from regomech.study.sweep import plan_sweep
 
@@ -314,7 +314,7 @@ def test_collect_on_slip_sweep_writes_slip_curve(engine: Engine, tmp_path: Path)
     d["sweep"] = {"mode": "list", "parameters": {"testbed.slip": [-0.2, 0.2, 0.5]}}
     plan = plan_sweep(study_from_dict(d))
     out = tmp_path / "sweep"
-    outcome = executors.run_local(plan, out, jobs=1)
+    outcome = run_local(plan, out, jobs=1)
     assert outcome.counts().get("done") == 3, outcome.states
     df, _, _ = collect(out)
     curve = pd.read_csv(out / slip_curve.SLIP_CURVE_CSV)
@@ -330,7 +330,7 @@ def test_collect_on_slip_sweep_writes_slip_curve(engine: Engine, tmp_path: Path)
 def test_paraview_export_one_frame_per_dump(engine: Engine, bed_dir: Path, tmp_path: Path) -> None:
     import meshio
 
-    from regomech.cli import main
+    from regomech.cli.main import main
     from regomech.analysis.paraview import PVD_NAME
 
     d = _study_dict(travel_m=0.02, settle_min_s=0.05, n_blocks=4)
