@@ -111,3 +111,49 @@ def test_two_ranks_run(engine: Engine, tmp_path: Path, mpi_available: bool) -> N
     res = eng.run(deck)
     assert "on 2 procs" in (deck.parent / "log.liggghts").read_text()
     assert res.returncode == 0
+
+
+def _crashing_liggghts(tmp_path: Path, engine: Engine, crashes: int) -> Engine:
+    """The real LIGGGHTS behind a wrapper whose first ``crashes`` deck runs die of SIGSEGV,
+    as the rare crash of session 4's CI did (OpenMPI's report, then the signal)."""
+    wrapper = tmp_path / "liggghts-segv"
+    wrapper.write_text(
+        "#!/bin/sh\n"
+        'case " $* " in *" -in "*)\n'
+        "  n=$(cat segv.count 2>/dev/null || echo 0)\n"
+        f"  if [ \"$n\" -lt {crashes} ]; then\n"
+        "    echo $((n + 1)) > segv.count\n"
+        "    echo '[host:01] *** Process received signal ***'\n"
+        "    echo '[host:01] Signal: Segmentation fault (11)'\n"
+        "    kill -SEGV $$\n"
+        "  fi;;\n"
+        "esac\n"
+        f'exec "{engine.resolved_executable()}" "$@"\n'
+    )
+    wrapper.chmod(0o755)
+    return Engine(executable=str(wrapper))
+
+
+def test_a_segfault_is_run_again_once_and_said(engine: Engine, tmp_path: Path) -> None:
+    eng = _crashing_liggghts(tmp_path, engine, crashes=1)
+    deck = _write(tmp_path, TINY_DECK.format(steps=200))
+    res = eng.run(deck)
+    assert res.returncode == 0
+    assert (deck.parent / "segv.count").read_text().strip() == "1"
+    assert any("segmentation fault" in w and "run again" in w for w in res.warnings)
+    prov = json.loads((deck.parent / "provenance.json").read_text())
+    (crash,) = prov["segfault_reruns"]
+    assert crash["returncode"] == -11 and "Segmentation fault" in crash["excerpt"]
+    assert (deck.parent / "screen.txt.segfault-1").read_text().count("Segmentation fault") == 1
+    assert "Segmentation fault" not in (deck.parent / "screen.txt").read_text()  # the rerun's own screen
+    assert "Loop time" in (deck.parent / "log.liggghts").read_text()
+
+
+def test_a_second_segfault_is_a_failure(engine: Engine, tmp_path: Path) -> None:
+    eng = _crashing_liggghts(tmp_path, engine, crashes=2)
+    deck = _write(tmp_path, TINY_DECK.format(steps=200))
+    with pytest.raises(EngineError, match=r"exit code -11") as info:
+        eng.run(deck)
+    assert "Segmentation fault" in (info.value.excerpt or "")
+    prov = json.loads((deck.parent / "provenance.json").read_text())
+    assert len(prov["segfault_reruns"]) == 1 and prov["returncode"] == -11

@@ -169,3 +169,30 @@ def test_shipped_studies_pass() -> None:
             check_study_geometry(load_study(path))
 
 
+
+
+def test_sweep_case_too_large_is_refused_before_the_fill(guard: Path, tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """`plan` and `sweep` check every case, not only the base: the shipped testbed study once
+    filled its bed before each of its ten cases failed the domain-height check."""
+    extra = '[sweep]\nmode = "grid"\n[sweep.parameters]\n"wheel.geometry.diameter_m" = [0.5, 0.6]\n'
+    study = _write(tmp_path / "row", extra)
+    for argv in (["plan", str(study)], ["sweep", str(study), "--out", str(tmp_path / "out"), "-q"]):
+        rc = main(argv)
+        err = capsys.readouterr().err
+        assert rc == 2, err
+        assert "case 0 (c-" in err and "wheel.geometry: the wheel (outer diameter 0.514 m)" in err, err
+    assert not guard.exists(), "the engine ran before the geometry was refused"
+    assert not (tmp_path / "out" / "beds").exists()
+
+
+def test_shipped_sweeps_pass_case_by_case() -> None:
+    from regomech.study.sweep import load_sweep
+
+    for path in sorted(STUDIES.glob("*.toml")):
+        if "[sweep]" not in path.read_text():
+            continue
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for case in load_sweep(path).cases:
+                check_study_geometry(case.study)

@@ -73,6 +73,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
     from regomech.study.sweep import load_sweep
 
     plan = load_sweep(args.study)
+    _check_case_geometry(plan)
     if args.json:
         print(json.dumps(plan.to_json(), indent=2))
         return EXIT_OK
@@ -94,6 +95,18 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _check_case_geometry(plan: Any) -> None:
+    """Every case's STL and wheel-in-bed checks (ConfigError naming the case and the field)."""
+    from regomech.errors import ConfigError
+    from regomech.experiments.geometry_checks import check_study_geometry
+
+    for case in plan.cases:
+        try:
+            check_study_geometry(case.study)
+        except ConfigError as err:
+            raise ConfigError(f"case {case.index} ({case.case_id}): {err}") from None
+
+
 # ---------------------------------------------------------------- sweep
 def _print_event(event: Any) -> None:
     detail = f" {event.detail}" if event.detail else ""
@@ -111,6 +124,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(f"regomech: --jobs = {args.jobs} is out of range: at least 1 core slot", file=sys.stderr)
         return EXIT_CONFIG
     plan = load_sweep(args.study)
+    _check_case_geometry(plan)  # a wheel too large for its bed or domain, before any fill runs
     if not args.no_cost_limits:
         from regomech.experiments.cost import check_cost, cost_caps, estimate_cost
 

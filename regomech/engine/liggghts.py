@@ -117,6 +117,8 @@ class Engine:
     mpirun: str = "mpirun"
     mpirun_args: tuple[str, ...] = ()
     walltime_s: float = 4 * 3600.0
+    #: reruns of a run that died of SIGSEGV (each logged in provenance.json and the warnings)
+    segfault_retries: int = 1
     _version: str | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -247,23 +249,17 @@ class Engine:
         for stale in (log, screen):
             stale.unlink(missing_ok=True)
         env[ENV_ENGINE_DIR] = str(run_dir)
-        t0 = time.monotonic()
-        with open(screen, "wb") as out:
-            proc = subprocess.Popen(
-                supervised(cmd), cwd=run_dir, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                env=env, start_new_session=True,
-            )
-            timed_out = False
-            try:
-                _watch(proc, screen, limit, total_steps, progress)
-            except subprocess.TimeoutExpired:
-                timed_out = True
-                _kill_group(proc)
-            except BaseException:
-                _kill_group(proc)
-                raise
-        wall = time.monotonic() - t0
-        rc = proc.returncode if proc.returncode is not None else -9
+        crashes: list[dict[str, Any]] = []
+        while True:
+            rc, wall, timed_out = self._run_once(cmd, run_dir, screen, env, limit, total_steps, progress)
+            if timed_out or not _died_of_segfault(rc, screen) or len(crashes) >= self.segfault_retries:
+                break
+            # LIGGGHTS 3.8 (Debian's OpenMPI build) very rarely dies of SIGSEGV in a deck that
+            # runs cleanly again (about 1 run in 150 in session 4's CI, never reproduced): rerun
+            # it once, keeping the crashed run's screen and log and saying so in provenance
+            excerpt = failure_excerpt(log, screen)
+            kept = _keep_crash_output(log, screen, len(crashes) + 1)
+            crashes.append({"returncode": rc, "wall_s": round(wall, 3), "kept": kept, "excerpt": excerpt})
         free = _free_bytes(run_dir)
         if free is not None and free < DISK_FULL_BYTES:
             # LIGGGHTS does not report failed writes: a full disk shows only as truncated files
@@ -289,6 +285,7 @@ class Engine:
                 "wall_s": wall,
                 "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 "inputs": dict(inputs or {}),
+                "segfault_reruns": crashes,
             },
         )
         if timed_out:
@@ -305,8 +302,59 @@ class Engine:
                 excerpt=failure_excerpt(log, screen),
                 run_dir=str(run_dir),
             )
-        warn = tuple(line for line in _read_lines(screen) if line.startswith("WARNING"))
+        warn = tuple(
+            f"WARNING: LIGGGHTS died of a segmentation fault (exit {c['returncode']}) after {c['wall_s']:.1f} s "
+            f"and was run again; its output is kept as {', '.join(c['kept'])}"
+            for c in crashes
+        ) + tuple(line for line in _read_lines(screen) if line.startswith("WARNING"))
         return RunResult(run_dir, deck, log, screen, rc, wall, version, deck_sha, warn[:50])
+
+    def _run_once(
+        self,
+        cmd: list[str],
+        run_dir: Path,
+        screen: Path,
+        env: dict[str, str],
+        limit: float,
+        total_steps: int | None,
+        progress: ProgressCallback | None,
+    ) -> tuple[int, float, bool]:
+        """One supervised engine process: (return code, wall seconds, stopped at the wall-time limit)."""
+        t0 = time.monotonic()
+        with open(screen, "wb") as out:
+            proc = subprocess.Popen(
+                supervised(cmd), cwd=run_dir, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                env=env, start_new_session=True,
+            )
+            timed_out = False
+            try:
+                _watch(proc, screen, limit, total_steps, progress)
+            except subprocess.TimeoutExpired:
+                timed_out = True
+                _kill_group(proc)
+            except BaseException:
+                _kill_group(proc)
+                raise
+        rc = proc.returncode if proc.returncode is not None else -9
+        return rc, time.monotonic() - t0, timed_out
+
+
+def _died_of_segfault(returncode: int, screen: Path) -> bool:
+    """The engine died of SIGSEGV: its signal, the shell-style 139, or OpenMPI's signal report."""
+    if returncode in (-signal.SIGSEGV, 128 + signal.SIGSEGV):
+        return True
+    return returncode != 0 and any("Segmentation fault" in line for line in _read_lines(screen))
+
+
+def _keep_crash_output(log: Path, screen: Path, attempt: int) -> list[str]:
+    """Move a crashed attempt's log and screen aside (``*.segfault-N``); the names kept."""
+    kept = []
+    for path in (screen, log):
+        if path.exists():
+            target = path.with_name(f"{path.name}.segfault-{attempt}")
+            os.replace(path, target)
+            kept.append(target.name)
+    return kept
 
 
 def supervised(cmd: Sequence[str]) -> list[str]:
