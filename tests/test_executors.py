@@ -120,7 +120,7 @@ def test_status_cli(local_run: tuple[Path, pd.DataFrame], capsys: pytest.Capture
 
 
 def test_non_fill_parameter_fills_once(engine: Engine, tmp_path: Path) -> None:
-    study = _study(tmp_path, '[sweep]\nmode = "list"\n[sweep.parameters]\n"triaxial.max_axial_strain" = [0.1, 0.15, 0.2]\n')
+    study = _study(tmp_path, '[sweep]\nmode = "list"\n[sweep.parameters]\n"engine.walltime_s" = [3600.0, 7200.0, 10800.0]\n')
     out = tmp_path / "out"
     outcome = run_local(load_sweep(study), out, jobs=2)
     assert outcome.ok and len(outcome.ran) == 3
@@ -130,7 +130,7 @@ def test_non_fill_parameter_fills_once(engine: Engine, tmp_path: Path) -> None:
     assert len(fills) == 1, "the engine ran one fill"
     assert len(list(out.rglob("fill.in"))) == 1
     df = load_study(out)
-    assert list(df["triaxial.max_axial_strain"]) == [0.1, 0.15, 0.2]
+    assert list(df["engine.walltime_s"]) == [3600.0, 7200.0, 10800.0]
     assert df["fill.bulk_density_kgm3"].nunique() == 1 and df["fill.n_grains"].nunique() == 1
 
 
@@ -352,7 +352,7 @@ def test_slurm_submission_layout_without_cluster(tmp_path: Path, monkeypatch: py
     monkeypatch.setattr(slurm, "submit", fake_submit)
     monkeypatch.setattr(local, "_slurm_states", lambda ids: {})
     study = _study(tmp_path, '[sweep]\nmode = "grid"\n[sweep.parameters]\n'
-                             '"contact.friction" = [0.3, 0.5]\n"triaxial.max_axial_strain" = [0.1, 0.2]\n')
+                             '"contact.friction" = [0.3, 0.5]\n"engine.walltime_s" = [3600.0, 7200.0]\n')
     plan = load_sweep(study)
     out = tmp_path / "out"
     settings = slurm_submit.SlurmSettings(partition="debug", time_limit="00:20:00", mem_per_task="1G", account="proj",

@@ -69,9 +69,29 @@ def test_zip_varies_together_and_needs_equal_lengths() -> None:
 
 def test_nested_field_names() -> None:
     plan = _plan({"mode": "grid", "parameters": {
-        "wheel.geometry.grouser_height_m": [0.005, 0.01], "triaxial.max_axial_strain": [0.1]}})
+        "wheel.geometry.grouser_height_m": [0.005, 0.01], "triaxial.max_axial_strain": [0.1]}},
+        steps=["fill", "wheel", "triaxial"], overlap={"warn_ratio": 0.4, "max_ratio": 0.4})
     assert [c.study.wheel.geometry.grouser_height_m for c in plan.cases] == [0.005, 0.01]
     assert all(c.study.triaxial.max_axial_strain == 0.1 for c in plan.cases)
+
+
+def test_a_field_no_step_reads_is_refused() -> None:
+    """A fill-only study swept over a wheel field would run one study twice (a case ID hashes only
+    the tables of the study's steps)."""
+    with pytest.raises(ConfigError, match=r"'wheel.geometry.grouser_height_m' is in \[wheel\], which none of the "
+                                          r"study's steps \(fill\) runs"):
+        _plan({"mode": "grid", "parameters": {"wheel.geometry.grouser_height_m": [0.005, 0.01]}})
+
+
+def test_case_id_ignores_the_tables_of_rigs_not_run() -> None:
+    """A testbed default changed once moved every case ID; now only the tables of the steps count."""
+    fill_only = study_from_dict(copy.deepcopy(BASE))
+    other_testbed = study_from_dict(copy.deepcopy(BASE) | {"testbed": {"travel_m": 0.05}})
+    assert case_id(fill_only) == case_id(other_testbed)
+    wheel = dict(copy.deepcopy(BASE), steps=["fill", "wheel"], overlap={"warn_ratio": 0.4, "max_ratio": 0.4})
+    assert case_id(study_from_dict(copy.deepcopy(wheel))) == case_id(study_from_dict(wheel | {"testbed": {"travel_m": 0.05}}))
+    assert case_id(study_from_dict(copy.deepcopy(wheel))) != case_id(fill_only)
+    assert case_id(study_from_dict(wheel | {"wheel": {"spin_rate_rads": 0.5}})) != case_id(study_from_dict(copy.deepcopy(wheel)))
 
 
 def test_unquoted_dotted_keys_equal_quoted() -> None:
@@ -215,7 +235,7 @@ def test_repeated_values_are_refused() -> None:
 
 # ---------------------------------------------------------------- beds, study files, plan CLI
 def test_non_fill_parameter_shares_one_bed() -> None:
-    plan = _plan({"mode": "list", "parameters": {"triaxial.max_axial_strain": [0.1, 0.15, 0.2]}})
+    plan = _plan({"mode": "list", "parameters": {"engine.walltime_s": [3600.0, 7200.0, 10800.0]}})
     assert len(plan.cases) == 3 and len(plan.beds()) == 1
     assert len({fill_key(c.study) for c in plan.cases}) == 1
 

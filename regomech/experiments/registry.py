@@ -45,6 +45,10 @@ class Experiment:
     #: whose stress scale bounds this experiment's time step and overlap (regomech.study.timestep):
     #: "fill" (overburden), "wheel" or "testbed" (wheel contact pressure), "triaxial" (sigma3)
     stress_scale: str = "fill"
+    #: the study's rig tables (``wheel``, ``triaxial``, ``time_scaling``, ``testbed``) the experiment
+    #: reads; a case ID hashes only the tables of its steps (regomech.study.identity), so a default
+    #: changed in one rig's table leaves other studies' IDs alone. None: not declared, all count.
+    study_tables: tuple[str, ...] | None = None
 
     def implementation(self) -> ModuleType:
         return importlib.import_module(self.module)
@@ -117,16 +121,16 @@ SUMMARY_FILES: Mapping[str, str] = _SummaryFiles()
 
 
 register(Experiment("fill", "regomech.experiments.fill", needs_bed=False, summary_file="fill/bed.json",
-                    templates=("fill.in.j2",), description="pour and settle the bed; calibrated pouring to a density"))
+                    templates=("fill.in.j2",), study_tables=(), description="pour and settle the bed; calibrated pouring to a density"))
 register(Experiment("wheel", "regomech.experiments.wheel", needs_bed=True, summary_file="wheel/summary.json",
                     table_file="wheel/timeseries.csv", templates=("wheel_dig.in.j2",), stress_scale="wheel",
-                    description="a wheel digging in place on a pivoting arm (Knuth et al. 2012)"))
+                    study_tables=("wheel",), description="a wheel digging in place on a pivoting arm (Knuth et al. 2012)"))
 register(Experiment("triaxial", "regomech.experiments.triaxial", needs_bed=False, summary_file="triaxial/strength.json",
                     table_file="triaxial/curves.csv", templates=("triaxial.in.j2",), stress_scale="triaxial",
-                    description="servo triaxial cell and Mohr-Coulomb fit"))
+                    study_tables=("triaxial",), description="servo triaxial cell and Mohr-Coulomb fit"))
 register(Experiment("time_scaling", "regomech.experiments.time_scaling", needs_bed=True,
                     summary_file="time_scaling/comparison.json", templates=("wheel_dig.in.j2",), stress_scale="wheel",
-                    description="the dig at 1x and k x the spin rate over the same revolutions"))
+                    study_tables=("wheel", "time_scaling"), description="the dig at 1x and k x the spin rate over the same revolutions"))
 register(Experiment("testbed", "regomech.experiments.testbed", needs_bed=True, summary_file="testbed/steady.json",
                     table_file="testbed/timeseries.csv", templates=("testbed.in.j2",), stress_scale="testbed",
-                    description="single-wheel testbed: prescribed slip and slip angle on a vertical slide"))
+                    study_tables=("testbed",), description="single-wheel testbed: prescribed slip and slip angle on a vertical slide"))

@@ -26,9 +26,29 @@ def canonical_hash(data: Any, length: int = 16) -> str:
     return hashlib.sha256(canonical_json(data).encode("utf-8")).hexdigest()[:length]
 
 
+#: The study's tables that belong to one rig each; a case hashes only those its steps read.
+RIG_TABLES = ("wheel", "triaxial", "time_scaling", "testbed")
+
+
+def rig_tables_used(study: Study) -> set[str]:
+    """The rig tables the study's steps read (every one, if a step does not declare its own)."""
+    from regomech.experiments import registry
+
+    used: set[str] = set()
+    for step in study.steps:
+        tables = registry.get(step).study_tables
+        if tables is None:
+            return set(RIG_TABLES)
+        used.update(tables)
+    return used
+
+
 def case_id(study: Study) -> str:
-    """Stable ID of a resolved study: ``c-`` + 12 hex digits of the hash of its canonical JSON."""
-    return CASE_ID_PREFIX + canonical_hash(study.model_dump(mode="json", exclude={"sweep"}), CASE_ID_HEX)
+    """Stable ID of a resolved study: ``c-`` + 12 hex digits of the hash of its canonical JSON,
+    without the sweep table and the tables of rigs its steps do not run (a wheel study's ID does
+    not move when a testbed default does)."""
+    unused = set(RIG_TABLES) - rig_tables_used(study)
+    return CASE_ID_PREFIX + canonical_hash(study.model_dump(mode="json", exclude={"sweep", *unused}), CASE_ID_HEX)
 
 
 def fill_inputs(study: Study) -> dict[str, Any]:

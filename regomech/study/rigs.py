@@ -198,16 +198,12 @@ class TestbedConfig(FrozenModel):
         return self
 
     @model_serializer(mode="wrap")
-    def _omit_default_drive(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        """Dumps leave the free-spin fields out at their defaults (prescribed slip), so a study
-        written before they existed keeps its case ID (regomech.study.identity hashes the dump), and
-        leave ``slip`` out when the spin is free (it is then an outcome, and refused as an input)."""
+    def _omit_outcome_slip(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        """Dumps leave ``slip`` out when the spin is free (towed or torque-driven): it is then an
+        outcome, and refused as an input."""
         data: dict[str, Any] = handler(self)
         if self.drive != "slip":
             data.pop("slip", None)
-        for name, default in (("drive", "slip"), ("drive_torque_Nm", None), ("wheel_inertia_kgm2", None)):
-            if name in data and data[name] == default:
-                del data[name]
         return data
 
     def load_N(self, g: float) -> float:

@@ -309,6 +309,22 @@ def count_cases(spec: SweepSpec) -> int:
     return min(lengths, default=0)
 
 
+def _check_tables_read(spec: SweepSpec, base: Study, source: str) -> None:
+    """Refuse a swept field in a rig table none of the steps reads: its cases would be one study."""
+    from regomech.study.identity import RIG_TABLES, rig_tables_used
+
+    if "steps" in spec.parameters:
+        return
+    used = rig_tables_used(base)
+    for name in spec.parameters:
+        table = name.split(".", 1)[0]
+        if table in RIG_TABLES and table not in used:
+            raise ConfigError(
+                f"{source}: [sweep] parameter {name!r} is in [{table}], which none of the study's steps "
+                f"({', '.join(base.steps)}) runs: add the experiment to steps, or drop the parameter"
+            )
+
+
 def plan_sweep(study: Study, source: str = "<study>", max_cases: int | None = None) -> SweepPlan:
     """Expand and validate the sweep of ``study``; raises ConfigError naming each bad case.
 
@@ -323,6 +339,7 @@ def plan_sweep(study: Study, source: str = "<study>", max_cases: int | None = No
         from regomech.experiments.cost import cost_caps
 
         max_cases = int(cost_caps()["max_cases"])
+    _check_tables_read(spec, base, source)
     n_cases = count_cases(spec)
     if n_cases > max_cases:
         raise ConfigError(
