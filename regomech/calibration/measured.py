@@ -77,6 +77,11 @@ The sidecar (``NAME.toml``)
     exclude = ["dense_layer_at_depth"]
     bounds = { "cohesion:energy_density_Jm3" = [0.0, 1e5] }
 
+    [priors]                            # optional: beliefs, not switches (regomech.calibration.priors)
+    "contact.rolling_friction" = { value = 0.1, sd = 0.05 }
+    [ties]                              # optional: a field that follows another
+    "walls.friction" = "contact.friction"
+
 Slip-curve sidecars describe the rig in ``[conditions.testbed]`` (geometry, load, carriage
 speed); ``testbed.slip`` and ``testbed.slip_angle_deg`` come from the rows and may not be set
 there. For a slip curve the noise is added in quadrature to each point's standard error (see
@@ -130,6 +135,7 @@ from regomech.calibration.measured_slip import (
     read_slip_rows,
 )
 from regomech.calibration.measured_states import ScalarState, parse_states
+from regomech.calibration.priors import Priors, read_priors
 from regomech.analysis.triaxial_data import MIN_SIGMA3_PA, OPTIONAL_COLUMNS, validate_triaxial_curves
 
 if sys.version_info >= (3, 11):
@@ -209,6 +215,8 @@ class Sidecar(_M):
     compare: CompareOptions = CompareOptions()
     effects: EffectOptions = EffectOptions()
     states: dict[str, Any] = {}  # scalar states as data (regomech.calibration.measured_states)
+    priors: dict[str, Any] = {}  # read by regomech.calibration.priors.read_priors
+    ties: dict[str, Any] = {}
 
     @field_validator("noise")
     @classmethod
@@ -261,6 +269,7 @@ class Measured:
     slip: SlipChannels | None = None  # slip curve: what the file holds
     states: tuple[ScalarState, ...] = ()  # scalar states as data ([states])
     study_path: Path | None = None  # the sidecar's own base study (``study = "..."``), resolved
+    priors: Priors = field(default_factory=Priors)  # [priors] and [ties], validated
 
     @property
     def x_column(self) -> str:
@@ -419,7 +428,7 @@ def _read_sidecar(sp: Path) -> Sidecar:
             msg = e["msg"].removeprefix("Value error, ")
             if e["type"] == "extra_forbidden":
                 msg = ("unknown key (allowed: kind, data, study, name, description, spin_start_s, sinkage_zero, "
-                       "conditions, noise, free, compare, effects, states)")
+                       "conditions, noise, free, compare, effects, states, priors, ties)")
             if loc.startswith("noise.") and e["type"] != "value_error":
                 # one line per key, not one per member of the union
                 loc = ".".join(str(x) for x in e["loc"][:2])
@@ -473,6 +482,12 @@ def load_measured(path: str | Path) -> Measured:
     if both:
         raise ConfigError(f"{sp}: {', '.join(both)} is both a known condition and a free parameter")
     _check_conditions(sp, side.conditions, side.kind)
+    priors = read_priors(side.priors, side.ties, source=str(sp))
+    for name in side.free:  # a free field is fitted: a prior may pull it, a fix or a tie contradicts it
+        p = priors.prior(name)
+        if (p is not None and p.fixed) or name in priors.ties:
+            raise ConfigError(f"{sp}: free.{name} is {'fixed by its prior' if name not in priors.ties else 'tied'}: "
+                              "a free parameter is fitted (give it sd > 0, or leave it out of [free])")
     if side.kind == "triaxial":
         _check_declared_pressures(side, frame, lines, data_path)
     elif side.kind == "wheel":
@@ -490,7 +505,7 @@ def load_measured(path: str | Path) -> Measured:
         noise_source=source, free=dict(side.free), channels=channels, spin_start_s=side.spin_start_s,
         sinkage_zero=side.sinkage_zero, compare=side.compare, effects=side.effects,
         noise_spec={c: specs[c] for c in channels if c in specs}, slip=slip, states=states,
-        study_path=_study_path(sp, side.study),
+        study_path=_study_path(sp, side.study), priors=priors,
     )
 
 

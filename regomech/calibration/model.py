@@ -10,6 +10,7 @@ from typing import Any
 from regomech.errors import ConfigError
 from regomech.study.load import study_from_dict
 from regomech.calibration.measured import Measured
+from regomech.calibration.priors import apply_priors
 from regomech.util import deep_merge, get_dotted
 
 
@@ -78,9 +79,11 @@ MODEL_COMPLETION: dict[str, Callable[[dict[str, Any], Measured], None]] = {
 
 def model_study_dict(base: Mapping[str, Any], measured: Measured) -> dict[str, Any]:
     """The study the model runs for ``measured``: the base deep-merged with its conditions, the steps
-    set to fill + the test, long enough to cover the data. Validated (ConfigError on a problem).
-    A slip curve's study is its first point's; :func:`model_points` gives one study per point."""
-    d = deep_merge(dict(base), measured.conditions)
+    set to fill + the test, long enough to cover the data, with the priors' values and the ties
+    (:func:`~regomech.calibration.priors.apply_priors`: a prior's value is the model's until fitted).
+    Validated (ConfigError on a problem). A slip curve's study is its first point's; :func:`model_points`
+    gives one study per point."""
+    d = apply_priors(deep_merge(dict(base), measured.conditions), measured.priors, measured.conditions)
     complete = MODEL_COMPLETION.get(measured.kind)
     if complete is None:
         raise ConfigError(f"{measured.sidecar_path}: the loop has no model for a {measured.kind!r} measurement "
