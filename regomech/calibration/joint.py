@@ -33,10 +33,11 @@ from regomech.calibration.compare import Comparison, _Series
 from regomech.calibration.effects import CATALOGUE, Effect
 from regomech.calibration.evaluator import RunOutput
 from regomech.calibration.measured import Measured
+from regomech.calibration.priors import Prior, Priors, prior_of_key
 from regomech.errors import ConfigError
 
 __all__ = ["Leg", "LegEffect", "JointComparison", "SOIL_PREFIXES", "merge_free", "leg_effect", "combine_legs",
-           "constraint_shares"]
+           "constraint_shares", "merge_priors", "key_prior"]
 
 #: study fields that are properties of the soil, shared between the measurements of a joint loop
 SOIL_PREFIXES = ("contact.", "grains.", "bed.")
@@ -199,8 +200,13 @@ def constraint_shares(comp: JointComparison, yfun: Callable[[np.ndarray], np.nda
 
 
 def _why_not(e: Effect, m: Measured) -> str:
-    """Why ``e`` is not a candidate for ``m`` ('' when it is)."""
-    ok, why = e.applicable(m.kind, m.conditions)
+    """Why ``e`` is not a candidate for ``m`` ('' when it is): as :func:`regomech.calibration.effects.considered`
+    with the measurement's priors (a field fixed by sd = 0 or tied; an own parameter fixed)."""
+    ok, why = e.applicable(m.kind, m.conditions, m.priors.fixed_fields(), m.priors.ties)
+    base = getattr(e, "base_name", "") or e.name
+    own = [f"{base}:{p.name}" for p in e.params if (pr := m.priors.prior(f"{base}:{p.name}")) is not None and pr.fixed]
+    if ok and own:
+        ok, why = False, f"{', '.join(own)} is fixed by its prior (sd = 0): not a candidate"
     if ok and e.name in m.effects.exclude:
         ok, why = False, "excluded by the sidecar ([effects] exclude)"
     missing = [p.scale_channel for p in e.params if p.scale_channel and p.scale_channel not in m.channels]
@@ -239,3 +245,33 @@ def select_candidates(legs: Sequence[Leg], pool: Sequence[Effect]) -> tuple[list
             if eff not in CATALOGUE:
                 raise ConfigError(f"{leg.m.sidecar_path}: [effects] bounds names unknown effect {eff!r}")
     return cands, left
+
+
+def merge_priors(legs: Sequence[Leg]) -> Priors:
+    """The loop's priors of shared parameters (study fields, soil effects): each leg's, one per key;
+    ConfigError where two measurements give one key different priors. An apparatus effect's own
+    prior stays its measurement's (:func:`key_prior`)."""
+    if len(legs) == 1:
+        return legs[0].m.priors
+    out: dict[str, Prior] = {}
+    for leg in legs:
+        for k, p in leg.m.priors.priors.items():
+            eff = k.split(":", 1)[0] if ":" in k else ""
+            if eff and eff in CATALOGUE and not CATALOGUE[eff].soil:
+                continue
+            if k in out and out[k] != p:
+                raise ConfigError(f"{leg.m.sidecar_path}: [priors] {p.describe()} differs from another measurement's "
+                                  f"{out[k].describe()}: a shared parameter has one prior")
+            out[k] = p
+    return Priors(out, ())
+
+
+def key_prior(key: str, legs: Sequence[Leg], shared: Priors) -> Prior | None:
+    """The prior of a loop parameter: an apparatus effect of one measurement (``<effect>@<leg>:param``)
+    takes that measurement's, anything else the shared one."""
+    eff, _, par = key.partition(":")
+    if par and LEG_SEP in eff:
+        base, _, name = eff.partition(LEG_SEP)
+        leg = next((g for g in legs if g.name == name), None)
+        return prior_of_key(f"{base}:{par}", leg.m.priors) if leg is not None else None
+    return prior_of_key(key, shared)
