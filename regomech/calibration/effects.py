@@ -192,12 +192,16 @@ class Effect:
 
     def design_points(
         self, study_dict: Mapping[str, Any], channel_scale: Mapping[str, float] | None = None,
+        start: Mapping[str, float] | None = None, bounds: Mapping[str, tuple[float, float]] | None = None,
     ) -> list[dict[str, float]]:
         """The effect's design runs, each a full ``{param: value}``: one parameter at a time from the
         start (a star), or, for a ``joint_design`` effect, all parameters at their k-th design
-        magnitude together plus, per parameter, its last magnitude with the others at their first."""
-        start = self.off_values(study_dict)
-        values = {p.name: p.design_values(start[p.name], *self.bounds(p, channel_scale, study_dict)) for p in self.params}
+        magnitude together plus, per parameter, its last magnitude with the others at their first.
+        ``start`` and ``bounds`` (per parameter) replace the study's start and the effect's bounds
+        (the loop's: a prior's value, the sidecar's and the prior's bounds)."""
+        start = {**self.off_values(study_dict), **dict(start or {})}
+        lims = {p.name: (bounds or {}).get(p.name) or self.bounds(p, channel_scale, study_dict) for p in self.params}
+        values = {p.name: p.design_values(start[p.name], *lims[p.name]) for p in self.params}
         if not self.joint_design:
             return [{**start, p.name: v} for p in self.params for v in values[p.name]]
         n = min(len(v) for v in values.values())

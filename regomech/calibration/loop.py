@@ -33,10 +33,12 @@ leg against one measurement (:mod:`regomech.calibration.measured`) and predicts 
    ``sqrt(diag(2 H^-1))`` of the chi2 Hessian on the surrogate (Delta chi2 = 1).
 
 5. **Attribution.** Each candidate effect of :mod:`regomech.calibration.effects` that applies to the test is
-   given two design runs at the reference (its ``design`` magnitudes), its own increments in the
+   given its design runs at the reference (:meth:`~regomech.calibration.effects.Effect.design_points`:
+   two per parameter from its start; a joint design such as the crust, thickness and cohesion
+   together, a 2 x 2 factorial fitted around its first point), its own increments in the
    surrogate, a joint bounded fit with the free parameters (and effects already added), and one
-   confirming run: 3 DEM runs per candidate; apparatus (output) effects none, they are fitted
-   exactly on existing runs. A candidate's result is its best DEM-evaluated run. It is
+   confirming run: 3 DEM runs per one-parameter candidate; apparatus (output) effects none, they
+   are fitted exactly on existing runs. A candidate's result is its best DEM-evaluated run. It is
    **significant** when ``Delta BIC < -10`` against the current model *and* the total error drops
    by at least 30 % (:data:`MIN_ERROR_DROP`). The most significant (lowest BIC) is added, and the
    search repeats on the remaining candidates (screened on the surrogate; only those predicted
@@ -57,6 +59,12 @@ measured (slip, slip angle) point on one shared bed (points above the ``testbed.
 skipped and listed), compared per point on the channels present with sigma^2 = C_sigma^2 + the
 model's steady-state se^2; model points whose steady-state test failed are listed in the report
 (:mod:`regomech.calibration.points`). No other test is predicted from a slip curve.
+
+**Priors and ties** (a sidecar's ``[priors]``, ``[ties]``; :mod:`regomech.calibration.loop_priors`):
+the model study holds the priors' values, every run's study the ties (applied last); a field fixed
+(sd = 0) or tied drops its effect from the candidates (reported why); an effect with a prior
+starts from its value, within ``value +- 4 sd``; free bounds are narrowed likewise; the priors'
+chi-square is added to every chi2 that chooses (fits, scores, BIC). Without priors nothing changes.
 
 Several measurements (``run_loop([A, B], [base_A, base_B])``, ``regomech loop --measured A.toml
 --measured B.toml``) make one joint loop (:mod:`regomech.calibration.joint`): soil parameters
@@ -92,7 +100,11 @@ from regomech.calibration.model import model_notes, model_points, model_study_di
 from regomech.calibration.evaluator import Evaluator, RunOutput
 from regomech.calibration.compare import Comparison, model_frame
 from regomech.calibration.points import combine_points, comparison_for
-from regomech.calibration.joint import JointComparison, Leg, combine_legs, effect_legs, merge_free, select_candidates
+from regomech.calibration.joint import (
+    JointComparison, Leg, combine_legs, effect_legs, key_prior, merge_free, merge_priors, select_candidates,
+)
+from regomech.calibration.priors import apply_ties, prior_bounds
+from regomech.calibration.loop_priors import effect_design_requests, joint_anchor, prior_penalty
 from regomech.calibration.predict import OTHER_TEST, predict_other
 from regomech.calibration.surrogate import (
     PSpec, Surrogate, build_increments, fit_bounded, param_value, surrogate_objective,
@@ -142,8 +154,9 @@ class LoopRun:
         self.leg_runs: dict[str, list[RunOutput]] = {}
         self.runs: list[RunOutput] = []
         self.vectors: dict[str, np.ndarray] = {}
+        self.priors = merge_priors(self.legs)
         free, self.free_legs = merge_free(self.legs)
-        self.free = [PSpec(k, float(lo), float(hi), "free") for k, (lo, hi) in free.items()]
+        self.free = [PSpec(k, *prior_bounds(self.priors.prior(k), float(lo), float(hi)), "free") for k, (lo, hi) in free.items()]
         pool = list(CATALOGUE.values()) if candidates is None else [get_effect(c) for c in candidates]
         self.cands, self.not_applicable = select_candidates(self.legs, pool)
         self._effects = {e.name: e for e in self.cands}
@@ -173,11 +186,17 @@ class LoopRun:
             over = leg.m.effects.bounds.get(f"{getattr(e, 'base_name', '') or e.name}:{p.name}")
             if over is not None:
                 lo, hi = float(over[0]), float(over[1])
+            lo, hi = prior_bounds(key_prior(e.key(p.name), self.legs, self.priors), lo, hi)
             out.append(PSpec(e.key(p.name), lo, hi, "output" if not e.needs_dem else "dem", e.name, p.name, p.unit))
         return out
 
+    def penalty(self, params: Mapping[str, float]) -> float:
+        """The priors' chi-square (:func:`~regomech.calibration.loop_priors.prior_penalty`), added to every chi2 that chooses."""
+        return prior_penalty(self, params)
+
     def study_for(self, params: Mapping[str, float], role: str = "", leg: int = 0) -> dict[str, Any]:
-        """The model study of leg ``leg`` (the measurement, with one) at ``params``."""
+        """The model study of leg ``leg`` (the measurement, with one) at ``params``; the ties last, so a
+        tied field follows its target wherever a free parameter or an effect moved it."""
         d = copy.deepcopy(self.legs[leg].model)
         kind = self.legs[leg].m.kind
         for s in self.free:
@@ -192,6 +211,8 @@ class LoopRun:
         for name in CATALOGUE:  # catalogue order, so a study is the same whatever the order of addition
             if name in by_eff and kind in get_effect(name).kinds and leg in self.acts_on.get(name, [leg]):
                 d = get_effect(name).study(d, by_eff[name])
+        if self.legs[leg].m.priors.tie_list:
+            d = apply_ties(d, self.legs[leg].m.priors)
         if role == "replicate":
             d.setdefault("bed", {})["seed"] = int(get_dotted(d, "bed.seed", 12345)) + 1
         return d
@@ -266,12 +287,14 @@ class LoopRun:
         specs = [s for e in output_effects for s in self.effect_specs(self.effect(e), run.study)]
         fitted: dict[str, dict[str, float]] = {}
         if specs:
-            f = surrogate_objective(self.comp, None, y, specs, {}, [], self.effect)
+            f = surrogate_objective(self.comp, None, y, specs, {}, [], self.effect, self.penalty)
             u, _ = fit_bounded(f, [(s.lo, s.hi) for s in specs])
             for s, v in zip(specs, u):
                 fitted.setdefault(s.effect or "", {})[s.param or ""] = float(v)
         yo = self.comp.apply_outputs(y, [(self.effect(e), v) for e, v in fitted.items()])
-        return Score(run, self.comp.chi2(yo), k, self.comp.size, self.comp.errors(yo), fitted, yo)
+        out_keys = {f"{e}:{par}": v for e, vals in fitted.items() for par, v in vals.items()}
+        chi2 = self.comp.chi2(yo) + self.penalty({**run.params, **out_keys})
+        return Score(run, chi2, k, self.comp.size, self.comp.errors(yo), fitted, yo)
 
     def family(self, dem_effects: set[str]) -> list[RunOutput]:
         return [r for r in self.runs if r.ok and r.role != "replicate" and set(r.effects) == dem_effects]
@@ -284,6 +307,7 @@ class LoopRun:
     def surrogate_fit(
         self, anchor: RunOutput, effects: Sequence[str], start: Mapping[str, float]
     ) -> tuple[dict[str, float], float, list[PSpec], Callable[[np.ndarray], float], np.ndarray]:
+        anchor = joint_anchor(self, anchor, effects)
         specs: list[PSpec] = list(self.free)
         for e in effects:
             specs += self.effect_specs(self.effect(e), anchor.study)
@@ -303,7 +327,7 @@ class LoopRun:
                 fit_specs.append(PSpec(s.key, lo, hi, s.role, s.effect, s.param, s.unit))
         sur = Surrogate(anchor, self.vectors[anchor.case_id], inc)
         fixed = {s.key: param_value(anchor.params, s.key, anchor.study) for s in specs if s.role != "output"}
-        f = surrogate_objective(self.comp, sur, None, fit_specs, fixed, [], self.effect)
+        f = surrogate_objective(self.comp, sur, None, fit_specs, fixed, [], self.effect, self.penalty)
         x0 = [start.get(s.key, fixed.get(s.key, 0.5 * (s.lo + s.hi))) for s in fit_specs]
         u, val = fit_bounded(f, [(s.lo, s.hi) for s in fit_specs], x0)
         p = dict(fixed)
@@ -336,14 +360,9 @@ class LoopRun:
         for e in self.cands:
             if not e.needs_dem:
                 continue
-            ref_study = self.study_for(ref, leg=self.legs.index(self.leg_of(e)))
-            for ps in self.effect_specs(e, ref_study):
-                p = next(pp for pp in e.params if pp.name == ps.param)
-                off = p.off_value(ref_study)
-                for v in p.design_values(off, ps.lo, ps.hi):
-                    req = {**ref, ps.key: snap_to_grid(v, ps.lo, ps.hi)}
-                    designs.setdefault(e.name, []).append(req)
-                    reqs.append((req, f"design:{e.name}"))
+            for req in effect_design_requests(self, e, ref):
+                designs.setdefault(e.name, []).append(req)
+                reqs.append((req, f"design:{e.name}"))
         return reqs, designs
 
     def execute(self) -> dict[str, Any]:
@@ -470,6 +489,7 @@ class LoopRun:
         keys = [s.key for s in self.free] + [
             s.key for e in effects for s in self.effect_specs(self.effect(e), anchor.study) if s.role == "dem"
         ]
+        anchor = joint_anchor(self, anchor, effects)
         inc = build_increments(self.runs, self.vectors, keys, anchor)
         y = Surrogate(anchor, self.vectors[anchor.case_id], inc)(p)
         outs = []

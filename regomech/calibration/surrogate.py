@@ -132,7 +132,10 @@ def differing_params(a: RunOutput, b: RunOutput) -> set[str]:
 # ---------------------------------------------------------------- fitting
 def surrogate_objective(comp: Comparison, sur: Surrogate | None, y_fixed: np.ndarray | None, specs: Sequence[PSpec],
                fixed: Mapping[str, float], outputs_fixed: Sequence[tuple[Effect, dict[str, float]]],
-               resolve: Callable[[str], Effect] = get_effect) -> Callable[[np.ndarray], float]:
+               resolve: Callable[[str], Effect] = get_effect,
+               penalty: Callable[[Mapping[str, float]], float] | None = None) -> Callable[[np.ndarray], float]:
+    """chi2 of the model at a parameter vector ``u`` (of ``specs``), plus ``penalty`` of the full
+    parameter dict (the priors' chi-square, where the loop has priors)."""
     out_specs = [s for s in specs if s.role == "output"]
 
     def f(u: np.ndarray) -> float:
@@ -146,7 +149,8 @@ def surrogate_objective(comp: Comparison, sur: Surrogate | None, y_fixed: np.nda
             by_eff.setdefault(s.effect or "", {})[s.param or ""] = p[s.key]
         for eff, vals in by_eff.items():
             outs.append((resolve(eff), vals))
-        return comp.chi2(comp.apply_outputs(y, outs))
+        chi2 = comp.chi2(comp.apply_outputs(y, outs))
+        return chi2 + penalty(p) if penalty is not None else chi2
 
     return f
 

@@ -1,0 +1,84 @@
+"""The loop's use of priors, ties and joint designs (issue 15 item 3: priors, not switches).
+
+Kept apart from :mod:`regomech.calibration.loop` (size limit); these read a :class:`LoopRun`'s
+state. What the loop does with a measurement's ``[priors]`` and ``[ties]``
+(:mod:`regomech.calibration.priors`):
+
+- the model study holds the priors' values and the ties (:func:`~regomech.calibration.model.model_study_dict`);
+  every run's study has the ties applied last (:meth:`LoopRun.study_for`);
+- an effect whose field (or own parameter) is fixed (sd = 0) or tied is no candidate (the reason
+  is reported); any other starts from the prior's value (:func:`effect_start`) within the prior's
+  bounds (``value +- 4 sd``, truncated);
+- the priors' chi-square (:func:`prior_penalty`) is added to every chi2 that chooses: the
+  surrogate fits, each run's Score (so its BIC); the parameter uncertainties stay the data's alone;
+- an effect's design runs are its :meth:`~regomech.calibration.effects.Effect.design_points`
+  (:func:`effect_design_requests`); a joint design (a crust) is fitted on the surrogate around its
+  first design run (:func:`joint_anchor`).
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Any
+
+from regomech.calibration.criteria import snap_to_grid
+from regomech.calibration.effects import Effect
+from regomech.calibration.evaluator import RunOutput
+from regomech.calibration.joint import key_prior
+from regomech.calibration.surrogate import differing_params
+
+if TYPE_CHECKING:  # the loop calls these; they only read its state
+    from regomech.calibration.loop import LoopRun
+
+__all__ = ["effect_start", "prior_penalty", "joint_anchor", "effect_design_requests"]
+
+
+def effect_start(lp: LoopRun, e: Effect, study_dict: Mapping[str, Any]) -> dict[str, float]:
+    """An effect's start: its own prior's value (``effect:param``), else the study's (which holds a field's prior)."""
+    out = e.off_values(study_dict)
+    for p in e.params:
+        pr = key_prior(e.key(p.name), lp.legs, lp.priors)
+        if pr is not None and ":" in pr.field:
+            out[p.name] = pr.value
+    return out
+
+
+def prior_penalty(lp: LoopRun, params: Mapping[str, float]) -> float:
+    """The priors' chi-square of a loop parameter vector; 0.0 without priors (numbers as before)."""
+    total = 0.0
+    for k, x in params.items():
+        pr = key_prior(k, lp.legs, lp.priors)
+        if pr is not None:
+            total += pr.penalty(float(x))
+    return total
+
+
+def joint_anchor(lp: LoopRun, anchor: RunOutput, effects: Sequence[str]) -> RunOutput:
+    """The anchor of a surrogate fit with ``effects``: a joint-design effect (a crust: thickness and
+    cohesion act only together) missing from ``anchor`` is fitted around its first design run, where
+    the star families of its factorial meet; an additive surrogate extrapolated from a run without it
+    cannot hold that interaction. Where no such run exists (a later round's anchor), ``anchor``."""
+    for name in effects:
+        e = lp.effect(name)
+        if not (e.joint_design and e.needs_dem) or name in anchor.effects:
+            continue
+        keys = {e.key(p.name) for p in e.params}
+        want = set(anchor.effects) | {name}
+        anchor = next((r for r in lp.runs if r.ok and r.case_id in lp.vectors and r.role != "replicate"
+                       and set(r.effects) == want and differing_params(anchor, r) <= keys), anchor)
+    return anchor
+
+
+def effect_design_requests(lp: LoopRun, e: Effect, ref: Mapping[str, float]) -> list[dict[str, float]]:
+    """The design runs of a DEM effect at the reference ``ref``: its design points from its start,
+    within the loop's bounds, snapped to the grid. A star point (not joint) names its varied
+    parameter only (and any other whose start is not its off value), as the loop always did."""
+    ref_study = lp.study_for(ref, leg=lp.legs.index(lp.leg_of(e)))
+    specs = {ps.param or "": ps for ps in lp.effect_specs(e, ref_study)}
+    start, off = effect_start(lp, e, ref_study), e.off_values(ref_study)
+    pts = e.design_points(ref_study, start=start, bounds={n: (ps.lo, ps.hi) for n, ps in specs.items()})
+    varied = [p.name for p in e.params for _ in p.design]  # a star's points, in order
+    out = []
+    for i, pt in enumerate(pts):
+        names = [n for n in pt if e.joint_design or n == varied[i] or start[n] != off[n]]
+        out.append({**ref, **{e.key(n): snap_to_grid(pt[n], specs[n].lo, specs[n].hi) for n in names}})
+    return out
