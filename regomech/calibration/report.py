@@ -93,6 +93,18 @@ def _sigma_text(v: Mapping[str, Any]) -> str:
     return fmt_value(v.get("sigma"))
 
 
+def priors_json(lp: LoopRun) -> list[dict[str, Any]]:
+    """Each measurement's priors and ties as used (empty: none declared)."""
+    out = []
+    for leg in lp.legs:
+        pr = leg.m.priors
+        if pr.priors or pr.tie_list:
+            out.append({"measurement": leg.name, "priors": [p.describe() for p in pr.priors.values()],
+                        "ties": [f"{t.field} = {fmt_value(t.factor)} x {t.to}" if t.factor != 1.0 else f"{t.field} = {t.to}"
+                                 for t in pr.tie_list]})
+    return out
+
+
 def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | None, m: Measured, study_source: str,
                  used: Mapping[str, int], out: Path) -> dict[str, Any]:
     baseline: LoopState = res["baseline"]
@@ -139,6 +151,7 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
         "candidates": candidates,
         "rounds": res["rounds"],
         "not_applicable": lp.not_applicable,
+        "priors": priors_json(lp),
         "uncertainties": unc,
         "model_noise": lp.comp.model_noise,
         "noise": {"sigma": m.noise, "source": m.noise_source},
@@ -363,6 +376,13 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
     L.append("")
     for c in s.get("confounded", []):
         L.append(f"**Round {c['round']}, {c['message']}.**\n")
+    if s.get("priors"):
+        L.append("## Priors and ties\n")
+        for pr in s["priors"]:
+            who = f"{pr['measurement']}: " if len(s["measurements"]) > 1 else ""
+            L.append(f"- {who}priors: {'; '.join(pr['priors']) or 'none'}; ties: {'; '.join(pr['ties']) or 'none'}")
+        L.append("\nA prior's value is the model's and its effect's start; its chi-square ((x - value) / sd)^2 is in "
+                 "every chi2 and BIC above; fixed (sd = 0) or tied fields are no candidates.\n")
     L.append("## Calibrated parameters\n")
     L.append("| parameter | value | 1 sigma | bounds | baseline |\n|---|---|---|---|---|")
     for k, v in s["free_parameters"].items():
