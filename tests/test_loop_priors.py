@@ -137,3 +137,30 @@ def test_crust_design_runs_are_joint(tmp_path: Path) -> None:
     assert all(not math.isnan(confirm["params"][k]) and confirm["params"][k] > 0
                for k in ("crust:thickness_m", "crust:cohesion_energy_density_Jm3"))
 
+
+
+def test_joint_loop_priors_are_shared_or_per_measurement(tmp_path: Path) -> None:
+    """A shared soil field has one prior (two different ones are refused); an apparatus effect's own
+    prior is its measurement's only; each leg's studies carry its own ties."""
+    from regomech.calibration.joint import key_prior
+    from test_loop_joint import _curve
+
+    a, b = _curve(tmp_path, "straight", 0.0, "[0.3, 0.8]", None), _curve(tmp_path, "yawed", 30.0, "[0.4, 0.9]", None, 0.2)
+    a.write_text(a.read_text() + '[priors]\n"contact.friction" = { value = 0.5, sd = 0.1 }\n'
+                                 '"sinkage_offset:offset_m" = { value = 0.001, sd = 0.002 }\n')
+    b.write_text(b.read_text() + '[priors]\n"contact.friction" = { value = 0.6, sd = 0.1 }\n'
+                                 '[ties]\n"walls.friction" = "contact.friction"\n')
+    base = read_study_dict(STUDY)
+    ma, mb = load_measured(a), load_measured(b)
+    with pytest.raises(ConfigError, match="a shared parameter has one prior"):
+        LoopRun([ma, mb], [base, base], cast(Evaluator, None), [], lambda msg: None, MAX_ROUNDS, False)
+    b.write_text(b.read_text().replace("value = 0.6", "value = 0.5"))
+    lp = LoopRun([ma, load_measured(b)], [base, base], cast(Evaluator, None), ["sinkage_offset"], lambda msg: None,
+                 MAX_ROUNDS, False)
+    assert lp.priors.prior("contact.friction") is not None and lp.priors.prior("sinkage_offset:offset_m") is None
+    assert key_prior("sinkage_offset@straight:offset_m", lp.legs, lp.priors) is not None
+    assert key_prior("sinkage_offset@yawed:offset_m", lp.legs, lp.priors) is None
+    ref = lp.reference_params()
+    sa, sb = lp.study_for({**ref, "contact.friction": 0.7}, leg=0), lp.study_for({**ref, "contact.friction": 0.7}, leg=1)
+    assert sb["contact"]["wall_friction"] == 0.7 and sa["contact"].get("wall_friction") != 0.7
+    assert lp.penalty({"contact.friction": 0.7, "sinkage_offset@straight:offset_m": 0.003}) == pytest.approx(4.0 + 1.0)
