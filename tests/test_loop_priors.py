@@ -164,3 +164,31 @@ def test_joint_loop_priors_are_shared_or_per_measurement(tmp_path: Path) -> None
     sa, sb = lp.study_for({**ref, "contact.friction": 0.7}, leg=0), lp.study_for({**ref, "contact.friction": 0.7}, leg=1)
     assert sb["contact"]["wall_friction"] == 0.7 and sa["contact"].get("wall_friction") != 0.7
     assert lp.penalty({"contact.friction": 0.7, "sinkage_offset@straight:offset_m": 0.003}) == pytest.approx(4.0 + 1.0)
+
+
+def test_a_joint_effect_is_fitted_around_a_run_that_has_it(tmp_path: Path) -> None:
+    """The surrogate of a crust fit is anchored on a run with the crust: the anchor plus the crust where
+    one exists, else the crust's first design run; never on a run without it (other effects: unchanged)."""
+    import numpy as np
+
+    from regomech.calibration.evaluator import RunOutput
+    from regomech.calibration.loop_priors import joint_anchor
+
+    lp = _loop(_measurement(tmp_path), ["crust", "bed_compaction"])
+    crust = {"crust:thickness_m": 0.02, "crust:cohesion_energy_density_Jm3": 1e5}
+
+    def add(cid: str, params: dict[str, float], role: str) -> RunOutput:
+        r = RunOutput(cid, {"contact.friction": 0.55, **params}, lp.legs[0].model, role, True)
+        lp.runs.append(r)
+        lp.vectors[cid] = np.zeros(lp.comp.size)
+        return r
+
+    ref = add("ref", {}, "reference")
+    design = add("d1", crust, "design:crust")
+    comp = add("c1", {"bed_compaction:pour_friction": 0.2}, "confirm:bed_compaction")
+    assert joint_anchor(lp, ref, ["crust"]) is design
+    assert joint_anchor(lp, comp, ["bed_compaction"]) is comp
+    assert joint_anchor(lp, comp, ["bed_compaction", "crust"]) is design  # no run with both: the crust's own
+    both = add("s1", {"bed_compaction:pour_friction": 0.2, **crust}, "screen:crust")
+    assert joint_anchor(lp, comp, ["bed_compaction", "crust"]) is both
+    assert joint_anchor(lp, design, ["crust"]) is design

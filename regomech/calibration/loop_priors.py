@@ -12,8 +12,8 @@ state. What the loop does with a measurement's ``[priors]`` and ``[ties]``
 - the priors' chi-square (:func:`prior_penalty`) is added to every chi2 that chooses: the
   surrogate fits, each run's Score (so its BIC); the parameter uncertainties stay the data's alone;
 - an effect's design runs are its :meth:`~regomech.calibration.effects.Effect.design_points`
-  (:func:`effect_design_requests`); a joint design (a crust) is fitted on the surrogate around its
-  first design run (:func:`joint_anchor`).
+  (:func:`effect_design_requests`); a joint design (a crust) is fitted on the surrogate around a
+  run that has it (:func:`joint_anchor`).
 """
 from __future__ import annotations
 
@@ -54,17 +54,20 @@ def prior_penalty(lp: LoopRun, params: Mapping[str, float]) -> float:
 
 def joint_anchor(lp: LoopRun, anchor: RunOutput, effects: Sequence[str]) -> RunOutput:
     """The anchor of a surrogate fit with ``effects``: a joint-design effect (a crust: thickness and
-    cohesion act only together) missing from ``anchor`` is fitted around its first design run, where
-    the star families of its factorial meet; an additive surrogate extrapolated from a run without it
-    cannot hold that interaction. Where no such run exists (a later round's anchor), ``anchor``."""
+    cohesion act only together) missing from ``anchor`` is fitted around a run with it: ``anchor``
+    plus the effect where one exists, else the effect's first design run, where the star families of
+    its factorial meet (the other parameters' increments are added to it, as for any effect). An
+    additive surrogate extrapolated to a run without the effect cannot hold that interaction (at
+    zero thickness the cohesion does nothing)."""
     for name in effects:
         e = lp.effect(name)
         if not (e.joint_design and e.needs_dem) or name in anchor.effects:
             continue
         keys = {e.key(p.name) for p in e.params}
         want = set(anchor.effects) | {name}
-        anchor = next((r for r in lp.runs if r.ok and r.case_id in lp.vectors and r.role != "replicate"
-                       and set(r.effects) == want and differing_params(anchor, r) <= keys), anchor)
+        usable = [r for r in lp.runs if r.ok and r.case_id in lp.vectors and r.role != "replicate"]
+        anchor = next((r for r in usable if set(r.effects) == want and differing_params(anchor, r) <= keys),
+                      next((r for r in usable if r.role == f"design:{name}"), anchor))
     return anchor
 
 
