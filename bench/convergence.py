@@ -238,8 +238,9 @@ def wait_for_load(ours_just_ran: bool) -> None:
         time.sleep(30)
 
 
-def ensemble_rows(ex: Ensemble, mode: str, n: int, resume: bool, budget_s: float | None) -> list[dict[str, Any]]:
-    """Run ``n`` replicates at each of ENSEMBLE_FACTORS x the automatic step, interleaved.
+def ensemble_rows(ex: Ensemble, mode: str, n: int, resume: bool, budget_s: float | None,
+                  factors: tuple[float, ...] = ENSEMBLE_FACTORS) -> list[dict[str, Any]]:
+    """Run ``n`` replicates at each of ``factors`` x the automatic step, interleaved.
 
     With ``resume`` a run whose recorded quantities match its study (hash) is not rerun. With
     ``budget_s`` no further replicate is started once the time spent plus the last replicate's
@@ -254,7 +255,7 @@ def ensemble_rows(ex: Ensemble, mode: str, n: int, resume: bool, budget_s: float
             print(f"  {ex.name}: budget {budget_s:.0f} s reached after {k} replicates per step", flush=True)
             break
         t_rep = time.monotonic()
-        for f in ENSEMBLE_FACTORS:
+        for f in factors:
             gap = k * GAP_STEP_M
             st = with_gap(at_step(base, f * auto), ex.name, gap)
             out = C.OUT / "convergence" / "ensemble" / f"{ex.name}_{f:g}_rep{k}"
@@ -296,9 +297,10 @@ def mean_se(xs: list[float]) -> tuple[float, float]:
     return m, se
 
 
-def compare(rows: list[dict[str, Any]], q: Quantity) -> dict[str, Any]:
-    """Ensemble means at dt and dt/2, their difference (dt - dt/2) with SE, 95 % interval, verdict."""
-    f1, f2 = ENSEMBLE_FACTORS
+def compare(rows: list[dict[str, Any]], q: Quantity, f1: float = ENSEMBLE_FACTORS[0],
+            f2: float = ENSEMBLE_FACTORS[1]) -> dict[str, Any]:
+    """Ensemble means at f1 x dt and f2 x dt (f2 = f1 / 2 by default), their difference with SE,
+    95 % interval, verdict."""
     vals = {f: [r[q.key] for r in rows if r["factor"] == f and not r.get("error") and r.get(q.key) is not None]
             for f in (f1, f2)}
     (m1, se1), (m2, se2) = mean_se(vals[f1]), mean_se(vals[f2])
@@ -326,7 +328,14 @@ def compare(rows: list[dict[str, Any]], q: Quantity) -> dict[str, Any]:
              if a["factor"] == f1 and b["factor"] == f2 and a["replicate"] == b["replicate"]
              and not a.get("error") and not b.get("error")]
     corr = float(pd.DataFrame(pairs).corr().iloc[0, 1]) if len(pairs) > 2 else float("nan")
+    # the paired statistic: replicate k at both steps share a bed and a start gap
+    dpair = [a - b for a, b in pairs]
+    pm, pse = mean_se(dpair) if dpair else (float("nan"), float("nan"))
+    ptt = t975(len(dpair) - 1) if len(dpair) > 1 else float("nan")
+    paired = {"n": len(dpair), "difference": pm / norm, "difference_se": pse / norm,
+              "ci95": [(pm - ptt * pse) / norm, (pm + ptt * pse) / norm]}
     return {"quantity": q.key, "label": q.label, "absolute_band": q.absolute, "band": q.band,
+            "factors": [f1, f2], "paired": paired,
             "n_dt": n1, "mean_dt": m1, "se_dt": se1, "n_half": n2, "mean_half": m2, "se_half": se2,
             "difference": diff, "difference_se": se_diff, "welch_df": df, "ci95": [lo, hi], "bound95": bound,
             "replicate_std_rel_dt": (statistics.stdev(vals[f1]) / abs(m1)) if n1 > 1 and not q.absolute else None,
@@ -334,8 +343,10 @@ def compare(rows: list[dict[str, Any]], q: Quantity) -> dict[str, Any]:
 
 
 def ensemble_table(ex: Ensemble, comps: list[dict[str, Any]]) -> str:
-    lines = ["| quantity | dt: mean +- SE (n) | dt/2: mean +- SE (n) | dt - dt/2 +- SE | 95 % interval | verdict |",
-             "|---|---:|---:|---:|---:|---|"]
+    a, b = comps[0].get("factors", ENSEMBLE_FACTORS)
+    lines = [f"| quantity | {a:g} dt: mean +- SE (n) | {b:g} dt: mean +- SE (n) | difference +- SE | 95 % interval | verdict "
+             "| paired difference +- SE (95 %) |",
+             "|---|---:|---:|---:|---:|---|---:|"]
     for q, c in zip(ex.quantities, comps):
         def v(x: float, q: Quantity = q) -> str:
             return f"{x * q.scale:{q.fmt}}"
@@ -346,8 +357,12 @@ def ensemble_table(ex: Ensemble, comps: list[dict[str, Any]]) -> str:
         else:
             dd = f"{100 * c['difference']:+.1f} % +- {100 * c['difference_se']:.1f} %"
             ci = f"[{100 * c['ci95'][0]:+.1f} %, {100 * c['ci95'][1]:+.1f} %]"
+        pr = c.get("paired") or {}
+        k = 1.0 if q.absolute else 100.0
+        pp = (f"{k * pr['difference']:+.3g} +- {k * pr['difference_se']:.2g} ([{k * pr['ci95'][0]:+.3g}, "
+              f"{k * pr['ci95'][1]:+.3g}]){'' if q.absolute else ' %'}") if pr.get("n", 0) > 1 else "-"
         lines.append(f"| {q.label} | {v(c['mean_dt'])} +- {v(c['se_dt'])} ({c['n_dt']}) | "
-                     f"{v(c['mean_half'])} +- {v(c['se_half'])} ({c['n_half']}) | {dd} | {ci} | {c['verdict']} |")
+                     f"{v(c['mean_half'])} +- {v(c['se_half'])} ({c['n_half']}) | {dd} | {ci} | {c['verdict']} | {pp} |")
     return "\n".join(lines)
 
 
@@ -356,7 +371,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", choices=("triaxial", "wheel", "testbed"), help="run one experiment; keep the others' recorded results")
     p.add_argument("--resume", action="store_true", help="reuse ensemble runs already recorded for the same study")
     p.add_argument("--budget-s", type=float, default=None, help="per ensemble: start no replicate that would run past this")
+    p.add_argument("--factors", default=",".join(f"{f:g}" for f in ENSEMBLE_FACTORS),
+                   help="ensembles: step factors, largest first (default 1,0.5); each is compared with the next")
     args = p.parse_args(argv)
+    ens_factors = tuple(float(x) for x in args.factors.split(","))
+    if len(ens_factors) < 2 or list(ens_factors) != sorted(ens_factors, reverse=True) or min(ens_factors) <= 0:
+        p.error(f"--factors {args.factors}: at least two positive factors, largest first")
     mode = "quick" if args.quick else "default"
     factors = FACTORS[mode]
     mach = C.machine()
@@ -384,18 +404,22 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     recorded = C.RESULTS / f"convergence_ensemble{suffix}.json"
     data = json.loads(recorded.read_text()) if args.only and recorded.is_file() else {}
-    data.update({"mode": mode, "machine": mach, "factors": list(ENSEMBLE_FACTORS), "gap_step_um": GAP_STEP_M * 1e6,
+    data.update({"mode": mode, "machine": mach, "factors": list(ens_factors), "gap_step_um": GAP_STEP_M * 1e6,
                  "testbed_window_fraction": TESTBED_WINDOW})
     for name in names:
         ex = ENSEMBLES[name]
         n = args.repeats or REPLICATES[mode][name]
-        print(f"\n{name}: ensembles of {n} at {' and '.join(f'{f:g}' for f in ENSEMBLE_FACTORS)} x the automatic step",
+        print(f"\n{name}: ensembles of {n} at {' and '.join(f'{f:g}' for f in ens_factors)} x the automatic step",
               flush=True)
         t0 = time.monotonic()
-        rows = ensemble_rows(ex, mode, n, args.resume, args.budget_s)
-        comps = [compare(rows, q) for q in ex.quantities]
-        print(ensemble_table(ex, comps), flush=True)
-        data[name] = {"runs": rows, "comparison": comps, "campaign_wall_s": time.monotonic() - t0,
+        rows = ensemble_rows(ex, mode, n, args.resume, args.budget_s, ens_factors)
+        by_pair = {}
+        for f1, f2 in zip(ens_factors, ens_factors[1:]):
+            comps = [compare(rows, q, f1, f2) for q in ex.quantities]
+            by_pair[f"{f1:g}-{f2:g}"] = comps
+            print(ensemble_table(ex, comps), flush=True)
+        data[name] = {"runs": rows, "comparison": next(iter(by_pair.values())), "comparisons": by_pair,
+                      "campaign_wall_s": time.monotonic() - t0,
                       "engine_wall_s": sum(r.get("wall_s", 0.0) for r in rows if not r.get("resumed")),
                       "machine_at_start": mach, "loadavg_at_end": C.loadavg()}
         C.write_results("convergence_ensemble", data, mode)

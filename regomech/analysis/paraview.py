@@ -20,6 +20,7 @@ import numpy as np
 
 from regomech.errors import ParseError
 from regomech.io import iter_dump_frames
+from regomech.io.stl import read_stl
 from regomech.util import write_json_atomic, write_text_atomic
 
 OUT_DIR = "paraview"
@@ -75,7 +76,7 @@ def export_paraview(run_dir: str | Path, out_dir: str | Path | None = None) -> P
         meshio.write(out / name, meshio.Mesh(pts, cells, point_data=data), file_format="vtu")
         entries.append((t, name, 0))
         if frame.step in stls:
-            wheel = meshio.read(stls[frame.step], file_format="stl")
+            wheel = read_stl(stls[frame.step])
             wname = f"wheel_{frame.step:010d}.vtu"
             meshio.write(out / wname, meshio.Mesh(wheel.points, [("triangle", wheel.cells_dict["triangle"])]), file_format="vtu")
             entries.append((t, wname, 1))

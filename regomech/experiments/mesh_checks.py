@@ -6,11 +6,11 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import meshio
 import numpy as np
 from numpy.typing import NDArray
 
 from regomech.errors import MeshError
+from regomech.io.stl import read_stl
 
 
 # Coincident-vertex merge tolerance, relative to the bounding-box diagonal: far below any
@@ -126,9 +126,7 @@ def _read_stl_corners(path: Path) -> NDArray[np.float64]:
     if not path.is_file():
         raise MeshError(f"mesh file {path} does not exist or is not a file")
     try:
-        # meshio probes for binary STL with uint32 arithmetic that overflows on ASCII files.
-        with np.errstate(over="ignore"):
-            mesh = meshio.read(path, file_format="stl")
+        mesh = read_stl(path)
     except Exception as exc:  # meshio raises assorted types on corrupt input
         raise MeshError(f"mesh file {path} could not be read as STL: {exc}") from exc
     triangles = [block.data for block in mesh.cells if block.type == "triangle"]

@@ -54,7 +54,7 @@ from regomech.experiments.decks import common_context
 from regomech.engine.liggghts import Engine, ProgressCallback, RunResult
 from regomech.errors import ConfigError, EngineError
 from regomech.experiments.fill import RESTART_NAME, link_bed_restart, load_bed
-from regomech.io import read_dump, read_fix_print
+from regomech.io import read_fix_print
 from regomech.io.bindump import COLUMNS_SUFFIX
 from regomech.experiments.meshes import build_wheel_stl, mesh_cache_dir
 from regomech.experiments.mesh_checks import check_mesh, load_user_stl
@@ -506,25 +506,10 @@ def plot_testbed(ts: pd.DataFrame, steady: dict[str, Any], path: Path) -> Path:
 
 def render_png(run_dir: Path, path: Path) -> Path:
     """Off-screen pyvista picture of the wheel in its rut (the wheel module's renderer)."""
-    import pyvista as pv
+    from regomech.experiments.wheel import render_scene
 
-    atoms = read_dump(run_dir / DUMP_NAME)
-    atoms = atoms[atoms["step"] == atoms["step"].max()]
-    cloud = pv.PolyData(atoms[["x_m", "y_m", "z_m"]].to_numpy())
-    cloud["speed_ms"] = np.sqrt(atoms["vx_ms"] ** 2 + atoms["vy_ms"] ** 2 + atoms["vz_ms"] ** 2).to_numpy()
-    cloud["diameter"] = 2 * atoms["radius_m"].to_numpy()
-    glyphs = cloud.glyph(geom=pv.Sphere(radius=0.5, theta_resolution=8, phi_resolution=8), scale="diameter", orient=False)
-    plotter = pv.Plotter(off_screen=True, window_size=[1200, 800])
-    plotter.add_mesh(glyphs, scalars="speed_ms", cmap="viridis", scalar_bar_args={"title": "grain speed (m/s)"})
-    finals = sorted(run_dir.glob(FINAL_STL))
-    plotter.add_mesh(pv.read(str(finals[-1] if finals else run_dir / WHEEL_STL)), color="silver", opacity=0.6)
-    plotter.camera_position = "xz"
-    plotter.camera.azimuth = 30
-    plotter.camera.elevation = 25
-    plotter.reset_camera()  # type: ignore[call-arg]
-    plotter.screenshot(str(path))
-    plotter.close()
-    return path
+    return render_scene(run_dir / DUMP_NAME, sorted(run_dir.glob(FINAL_STL)), run_dir / WHEEL_STL, path,
+                        azimuth=30, elevation=25, opacity=0.6)
 
 
 def analyse(study: Study, plan: TestbedPlan, run_dir: Path, bed: dict[str, Any], wall_s: float | None) -> dict[str, Any]:

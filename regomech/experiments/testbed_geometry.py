@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from regomech.io.stl import read_stl
 from regomech.util import write_text_atomic
 
 
@@ -33,16 +34,14 @@ def slip_from(speed_ms: float, omega_rads: float, beta_rad: float, radius_m: flo
 
 
 def stl_points(path: Path) -> np.ndarray:
-    import meshio
-
-    return np.asarray(meshio.read(path, file_format="stl").points, dtype=np.float64)
+    return np.asarray(read_stl(path).points, dtype=np.float64)
 
 
 def write_yawed_stl(src: Path, dst: Path, beta_rad: float) -> Path:
     """The wheel STL rotated by beta about +z (its centre at the origin)."""
     import meshio
 
-    mesh = meshio.read(src, file_format="stl")
+    mesh = read_stl(src)
     pts = np.asarray(mesh.points, dtype=np.float64) @ yaw_matrix(beta_rad).T
     tri = mesh.cells_dict["triangle"]
     dst.parent.mkdir(parents=True, exist_ok=True)

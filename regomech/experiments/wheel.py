@@ -347,23 +347,29 @@ def plot_torque_sinkage(ts: pd.DataFrame, path: Path) -> Path:
 
 def render_png(run_dir: Path, path: Path) -> Path:
     """Off-screen pyvista picture: the wheel in its trench, grains coloured by speed."""
+    return render_scene(run_dir / DUMP_NAME, sorted(run_dir.glob(FINAL_STL)), run_dir / "wheel.stl", path,
+                        azimuth=25, elevation=20, opacity=0.55)
+
+
+def render_scene(dump: Path, final_stls: list[Path], fallback_stl: Path, path: Path, *,
+                 azimuth: float, elevation: float, opacity: float) -> Path:
+    """Grains of the dump's last frame as spheres coloured by speed, and the last wheel STL
+    (else ``fallback_stl``), seen from the side; the dig's and the testbed's render."""
     import pyvista as pv
 
-    atoms = read_dump(run_dir / DUMP_NAME)
+    atoms = read_dump(dump)
     atoms = atoms[atoms["step"] == atoms["step"].max()]
-    pts = atoms[["x_m", "y_m", "z_m"]].to_numpy()
-    cloud = pv.PolyData(pts)
+    cloud = pv.PolyData(atoms[["x_m", "y_m", "z_m"]].to_numpy())
     cloud["speed_ms"] = np.sqrt(atoms["vx_ms"] ** 2 + atoms["vy_ms"] ** 2 + atoms["vz_ms"] ** 2).to_numpy()
     cloud["diameter"] = 2 * atoms["radius_m"].to_numpy()
     glyphs = cloud.glyph(geom=pv.Sphere(radius=0.5, theta_resolution=8, phi_resolution=8), scale="diameter", orient=False)
     plotter = pv.Plotter(off_screen=True, window_size=[1200, 800])
     plotter.add_mesh(glyphs, scalars="speed_ms", cmap="viridis", scalar_bar_args={"title": "grain speed (m/s)"})
-    finals = sorted(run_dir.glob(FINAL_STL))
-    wheel = pv.read(str(finals[-1] if finals else run_dir / "wheel.stl"))
-    plotter.add_mesh(wheel, color="silver", opacity=0.55, smooth_shading=False)
+    wheel = pv.read(str(final_stls[-1] if final_stls else fallback_stl))
+    plotter.add_mesh(wheel, color="silver", opacity=opacity, smooth_shading=False)
     plotter.camera_position = "xz"
-    plotter.camera.azimuth = 25
-    plotter.camera.elevation = 20
+    plotter.camera.azimuth = azimuth
+    plotter.camera.elevation = elevation
     plotter.reset_camera()  # type: ignore[call-arg]  # pyvista's decorator hides the signature
     plotter.screenshot(str(path))
     plotter.close()

@@ -179,18 +179,21 @@ class Contact(FrozenModel):
 
 
 #: Largest overlap / radius at which SJKR cohesion alone may hold two grains (see check_cohesion).
-MAX_COHESIVE_OVERLAP = 0.075
+MAX_COHESIVE_OVERLAP = 0.3
 
 
 def cohesive_overlap_ratio(energy_density_Jm3: float, youngs_Pa: float, poisson: float) -> float:
     """Overlap / radius at which SJKR cohesion balances Hertz repulsion for two equal spheres.
 
-    SJKR pulls with k pi a^2 over the contact radius a; Hertz pushes with (4/3) E* a^3 / R*
-    (R* = r/2, E* = E / (2 (1 - nu^2))), so they balance at a/R* = 3 pi k / (4 E*), i.e. an
-    overlap delta = a^2 / R* of delta / r = (3 pi k / (4 E*))^2 / 2.
+    LIGGGHTS' SJKR pulls with k times the lens cross-section of the two spheres, pi (r delta -
+    delta^2 / 4) ~ pi r delta (cohesion_model_sjkr.h; twice the Hertz contact area pi R* delta,
+    the same area regomech.analysis.contact.overlap_ratio uses); Hertz pushes with
+    (4/3) E* sqrt(R*) delta^(3/2) (R* = r/2, E* = E / (2 (1 - nu^2))). They balance at
+    delta / r = 2 (3 pi k / (4 E*))^2. (Before session 5 this used pi R* delta, a quarter of
+    the overlap; the limit below was rescaled with it, so the same energy densities pass.)
     """
     e_star = youngs_Pa / (2.0 * (1.0 - poisson**2))
-    return 0.5 * (3.0 * math.pi * energy_density_Jm3 / (4.0 * e_star)) ** 2
+    return 2.0 * (3.0 * math.pi * energy_density_Jm3 / (4.0 * e_star)) ** 2
 
 
 def max_cohesion_energy_density(youngs_Pa: float, poisson: float) -> float:
@@ -204,8 +207,8 @@ def check_cohesion(contact: "Contact", field: str) -> None:
 
     Beyond an equilibrium overlap of MAX_COHESIVE_OVERLAP radii Hertz contact is far outside
     its small-strain range and fills no longer settle: 5e5 J/m3 on E = 5 MPa grains (overlap
-    0.09 r by this estimate) gave dangerous neighbour builds and an unsettled bed, 3e5 J/m3
-    (0.03 r) runs well; the limit sits between them.
+    0.36 r by this estimate) gave dangerous neighbour builds and an unsettled bed, 3e5 J/m3
+    (0.13 r; 0.156 r measured under a 5 kPa overburden) runs well; the limit sits between them.
     """
     check_cohesion_value(contact.cohesion_energy_density_Jm3, contact.youngs_modulus_Pa, contact.poisson_ratio, field)
 
