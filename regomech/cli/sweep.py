@@ -139,10 +139,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.executor == "local":
         outcome = local.run_local(plan, out_dir, jobs=args.jobs, retry_failed=args.retry_failed, on_event=on_event)
     else:
-        settings = slurm_submit.SlurmSettings(
-            partition=args.partition, time_limit=args.time, mem_per_task=args.mem, account=args.account,
-            extra_sbatch_lines=tuple(args.sbatch_line or ()), max_parallel=args.max_parallel,
-        )
+        settings = slurm_settings(args)
         outcome = slurm_submit.run_slurm(
             plan, out_dir, settings, retry_failed=args.retry_failed, wait=not args.no_wait,
             poll_s=args.poll, timeout_s=args.timeout, on_event=on_event,
@@ -240,6 +237,30 @@ def cmd_bed(args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------- parser
+def add_executor_arguments(p: argparse.ArgumentParser) -> None:
+    """``--executor`` and the Slurm options (shared by ``sweep`` and ``loop``; read by :func:`slurm_settings`)."""
+    p.add_argument("--executor", choices=("local", "slurm"), default="local")
+    p.add_argument("--partition", default=None)
+    p.add_argument("--time", default="01:00:00", help="slurm: time limit per task (default 01:00:00)")
+    p.add_argument("--mem", default=None, help="slurm: memory per MPI rank, e.g. 2G")
+    p.add_argument("--account", default=None)
+    p.add_argument("--sbatch-line", action="append", default=None, metavar="'#SBATCH ...'",
+                   help="slurm: an extra #SBATCH line (repeatable)")
+    p.add_argument("--max-parallel", type=int, default=None, help="slurm: array tasks running at once")
+    p.add_argument("--poll", type=float, default=2.0, help="slurm: seconds between squeue polls")
+    p.add_argument("--timeout", type=float, default=None, help="slurm: give up waiting after this many seconds")
+
+
+def slurm_settings(args: argparse.Namespace) -> Any:
+    """The :class:`~regomech.execution.slurm_submit.SlurmSettings` of :func:`add_executor_arguments`' options."""
+    from regomech.execution.slurm_submit import SlurmSettings
+
+    return SlurmSettings(
+        partition=args.partition, time_limit=args.time, mem_per_task=args.mem, account=args.account,
+        extra_sbatch_lines=tuple(args.sbatch_line or ()), max_parallel=args.max_parallel,
+    )
+
+
 def add_subcommands(subparsers: Any) -> None:
     """Add plan, sweep, status, collect, case and bed to the ``regomech`` parser."""
     p = subparsers.add_parser("plan", help="list the cases of a sweep and the beds they share, without running")
@@ -250,19 +271,10 @@ def add_subcommands(subparsers: Any) -> None:
     s = subparsers.add_parser("sweep", help="run every case of a sweep (skips complete ones)")
     s.add_argument("study", type=Path)
     s.add_argument("--out", type=Path, default=None, help="study directory (default: runs/<study file stem>)")
-    s.add_argument("--executor", choices=("local", "slurm"), default="local")
     s.add_argument("--jobs", type=int, default=None, help="local: core slots (default: available cores)")
     s.add_argument("--retry-failed", action="store_true", help="run failed cases (and failed fills) again")
     s.add_argument("--no-wait", action="store_true", help="slurm: submit and return (follow with `regomech status`)")
-    s.add_argument("--partition", default=None)
-    s.add_argument("--time", default="01:00:00", help="slurm: time limit per task (default 01:00:00)")
-    s.add_argument("--mem", default=None, help="slurm: memory per MPI rank, e.g. 2G")
-    s.add_argument("--account", default=None)
-    s.add_argument("--sbatch-line", action="append", default=None, metavar="'#SBATCH ...'",
-                   help="slurm: an extra #SBATCH line (repeatable)")
-    s.add_argument("--max-parallel", type=int, default=None, help="slurm: array tasks running at once")
-    s.add_argument("--poll", type=float, default=2.0, help="slurm: seconds between squeue polls")
-    s.add_argument("--timeout", type=float, default=None, help="slurm: give up waiting after this many seconds")
+    add_executor_arguments(s)
     s.add_argument("-q", "--quiet", action="store_true", help="no per-case lines")
     s.add_argument("--no-cost-limits", action="store_true", help="run cases even above the cost caps")
     s.add_argument("--replace-sweep", action="store_true",
