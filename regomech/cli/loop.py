@@ -1,7 +1,8 @@
 """``regomech loop``: calibrate a model against a measurement, attribute the residual, report.
 
     regomech loop MEASURED.toml --study STUDY.toml --out DIR [--other OTHER.toml] [--other-study S.toml]
-                  [--candidates a,b,...] [--jobs N] [--cache DIR] [--max-rounds N] [--no-predict] [-q]
+                  [--candidates a,b,...] [--jobs N] [--cache DIR] [--resume] [--max-rounds N] [--no-predict] [-q]
+                  [--executor local|slurm [--partition P] [--time T] [--mem M] [--max-parallel N] ...]
     regomech loop --measured A.toml --measured B.toml [--study DEFAULT.toml] --out DIR ...
 
 Several measurements make one joint loop (regomech.calibration.joint): soil parameters shared,
@@ -10,7 +11,11 @@ apparatus effects per measurement, chi2 summed. Each measurement's base study is
 before anything runs.
 
 Writes ``DIR/loop/summary.json``, ``DIR/loop/report.md`` and its plots; DEM runs are cached under
-``DIR/loop/runs`` (or ``--cache``). See :mod:`regomech.calibration.loop` for the algorithm and
+``DIR/loop/runs`` (or ``--cache``, which may be shared by loops on several measurements: a case is
+the hash of its resolved study, so the same run is never made twice). Each DEM batch runs on this
+machine (``--executor local``, ``--jobs`` core slots) or as one Slurm job array waited for
+(``--executor slurm``, the options of ``regomech sweep``). ``--resume`` reruns a loop that was killed:
+finished runs are read from the cache, only the unfinished ones run again. See :mod:`regomech.calibration.loop` for the algorithm and
 :mod:`regomech.calibration.measured` for the data format.
 """
 from __future__ import annotations
@@ -21,6 +26,8 @@ from pathlib import Path
 from typing import Any
 
 from regomech.calibration.effects import CATALOGUE
+from regomech.cli.sweep import _exit_on_sigterm, add_executor_arguments
+from regomech.errors import RegomechError
 
 
 def cmd_loop(args: argparse.Namespace) -> int:
@@ -36,11 +43,15 @@ def cmd_loop(args: argparse.Namespace) -> int:
         candidates = [c.strip() for c in args.candidates.split(",") if c.strip()]
     if args.dry_run:
         return _dry_run(args, candidates)
+    executor = _executor(args)  # bad --executor/--jobs/--max-parallel/... before anything is read or run
     paths = _measured_paths(args)
     _check_inputs(args)  # [free] bounds and unit slips, before the run cache is made or a DEM run starts
     out = Path(args.out)
     cache = Path(args.cache) if args.cache else out / "loop" / "runs"
-    ev = Evaluator(cache, jobs=args.jobs, log=log)
+    if args.resume:
+        _resume_note(cache, log)
+    _exit_on_sigterm()  # SIGTERM stops the batch's engines and records their runs as to be run again
+    ev = Evaluator(cache, log=log, executor=executor)
     summary = loop_from_files(
         paths if len(paths) > 1 else paths[0], args.study, out, other_path=args.other, other_study_path=args.other_study,
         evaluator=ev, candidates=candidates, max_rounds=args.max_rounds, predict=not args.no_predict, log=log,
@@ -59,6 +70,63 @@ def cmd_loop(args: argparse.Namespace) -> int:
             print(f"prediction of the {p['kind']} test: {pred}{err}")
         print(f"report: {out / 'loop' / 'report.md'}")
     return 0
+
+
+def _executor(args: argparse.Namespace) -> Any:
+    """The :class:`LoopExecutor` of the options; ConfigError naming the option that is wrong."""
+    import shutil
+
+    from regomech.calibration.evaluator import LoopExecutor
+    from regomech.errors import ConfigError
+    from regomech.execution.slurm import SlurmOptions, SlurmOptionsError
+
+    if args.jobs is not None and args.jobs < 1:
+        raise ConfigError(f"regomech loop: --jobs = {args.jobs} is out of range: at least 1 core slot")
+    if args.executor != "slurm":
+        return LoopExecutor("local", jobs=args.jobs)
+    if args.max_parallel is not None and args.max_parallel < 1:
+        raise ConfigError(f"regomech loop: --max-parallel = {args.max_parallel} is out of range: at least 1 array task")
+    if not args.poll > 0:
+        raise ConfigError(f"regomech loop: --poll = {args.poll:g} must be positive (seconds)")
+    if args.timeout is not None and not args.timeout > 0:
+        raise ConfigError(f"regomech loop: --timeout = {args.timeout:g} must be positive (seconds)")
+    for opt, kw in (("--time", {"time_limit": args.time}), ("--mem", {"mem_per_task": args.mem}),
+                    ("--partition", {"partition": args.partition}), ("--account", {"account": args.account}),
+                    ("--sbatch-line", {"extra_sbatch_lines": tuple(args.sbatch_line or ())})):
+        try:
+            SlurmOptions(**kw)  # type: ignore[arg-type]
+        except SlurmOptionsError as err:
+            raise ConfigError(f"regomech loop: {opt}: {err}") from None
+    if shutil.which("sbatch") is None and not args.dry_run:
+        raise ConfigError("regomech loop: --executor slurm: sbatch is not on PATH (is Slurm installed here? "
+                          "or use --executor local)")
+    from regomech.cli.sweep import slurm_settings
+
+    ex = LoopExecutor("slurm", jobs=args.jobs, slurm=slurm_settings(args), poll_s=args.poll, timeout_s=args.timeout)
+    if not args.dry_run:
+        try:
+            ex.check_available()
+        except RegomechError as err:
+            raise ConfigError(f"regomech loop: --executor slurm: {err}") from None
+    return ex
+
+
+def _resume_note(cache: Path, log: Any) -> None:
+    """``--resume``: the run cache must exist; say what is finished in it and what will run again."""
+    from regomech.errors import ConfigError
+    from regomech.execution.layout import CASE_JSON, read_record
+
+    cases = sorted((cache / "cases").glob(f"*/{CASE_JSON}")) if (cache / "cases").is_dir() else []
+    if not cases:
+        raise ConfigError(f"regomech loop: --resume: no DEM runs in the cache {cache} (give the --out or --cache "
+                          "of the loop to resume, or drop --resume to start)")
+    states: dict[str, int] = {}
+    for p in cases:
+        st = str((read_record(p) or {}).get("state") or "unreadable")
+        states[st] = states.get(st, 0) + 1
+    unfinished = sum(n for st, n in states.items() if st not in ("done", "failed"))
+    log(f"resuming on {cache}: {states.get('done', 0)} run(s) done, {states.get('failed', 0)} failed (read back, "
+        f"not run again), {unfinished} unfinished (run again when the loop asks for them)")
 
 
 def _measured_paths(args: argparse.Namespace) -> list[Path]:
@@ -137,8 +205,14 @@ def add_subcommands(subparsers: Any) -> None:
     p.add_argument("--other-study", type=Path, default=None, help="base study of the other test (default: --study)")
     p.add_argument("--candidates", default=None,
                    help="comma-separated effects to consider (default: the whole catalogue that applies)")
-    p.add_argument("--jobs", type=int, default=None, help="DEM runs in parallel (default: min(2, cores))")
-    p.add_argument("--cache", type=Path, default=None, help="DEM run cache (default: DIR/loop/runs)")
+    p.add_argument("--jobs", type=int, default=None, help="local: DEM runs in parallel (default: min(2, cores))")
+    add_executor_arguments(p)  # --executor local|slurm and the Slurm options of `regomech sweep`
+    p.add_argument("--cache", type=Path, default=None,
+                   help="DEM run cache (default: DIR/loop/runs); may be shared by loops on other measurements "
+                        "and reruns: a run already in it (same resolved study) is read back, not run again")
+    p.add_argument("--resume", action="store_true",
+                   help="rerun a loop that was stopped, on its --out/--cache: finished runs are read back, "
+                        "runs left unfinished run again (refused when the cache holds no runs)")
     p.add_argument("--max-rounds", type=int, default=3, help="effects added at most (default 3)")
     p.add_argument("--no-predict", action="store_true", help="do not run the other test")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
