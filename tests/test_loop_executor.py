@@ -258,3 +258,24 @@ def test_loop_executor_checks_its_settings() -> None:
 
     with pytest.raises(ExecutorError, match="max_parallel"):
         LoopExecutor("slurm", slurm=SlurmSettings(max_parallel=0))
+
+
+def test_record_poller_reports_runs_and_fills_finished_since_the_batch_began(tmp_path: Path) -> None:
+    """What the Slurm batch's progress reads while run_slurm waits: the records the tasks write."""
+    from regomech.calibration.progress import RecordPoller
+
+    def write(path: Path, **rec: Any) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(rec))
+
+    write(case_dir(tmp_path, "c-old") / CASE_JSON, state="done", run_s=5.0, finished_at="2000-01-01T00:00:00+00:00")
+    events: list[Event] = []
+    poller = RecordPoller(tmp_path, ["c-old", "c-a", "c-b", "c-c"], events.append, beds=["k1"])
+    write(case_dir(tmp_path, "c-a") / CASE_JSON, state="done", run_s=12.5, finished_at=now_iso())
+    write(case_dir(tmp_path, "c-b") / CASE_JSON, state="failed", reason="lost atoms", finished_at=now_iso())
+    write(case_dir(tmp_path, "c-c") / CASE_JSON, state="running")
+    write(bed_root(tmp_path, "k1") / BED_STATE_JSON, state="done", run_s=3.0, finished_at=now_iso())
+    poller.poll()
+    assert events == [Event("bed", "k1", "done", "3.0 s"), Event("case", "c-a", "done", "12.5 s"),
+                      Event("case", "c-b", "failed", "lost atoms")]  # c-old finished before the batch
+    assert poller.max_running == 1

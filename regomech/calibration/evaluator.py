@@ -265,7 +265,7 @@ class Evaluator:
                 else:
                     progress(event)
 
-            poller = RecordPoller(self.cache_dir, fresh, on_event, poll_s=ex.poll_s)
+            poller = RecordPoller(self.cache_dir, fresh, on_event, poll_s=ex.poll_s, beds=plan.beds())
             if settings.max_parallel is None:  # the slots are the most runs seen running at once
                 poller.on_poll = lambda p: setattr(progress, "slots", max(1, p.max_running or len(cases)))
             with poller:

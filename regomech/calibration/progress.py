@@ -170,17 +170,19 @@ def case_wall_s(cache_dir: Path, case_id: str) -> float | None:
 
 
 class RecordPoller:
-    """While a Slurm batch runs, read the batch's ``case.json`` records every ``poll_s`` and report
-    each case that reached done/failed as the executor's Event (``run_slurm`` reports them only
-    when the whole batch has ended). Used as a context manager around the executor call."""
+    """While a Slurm batch runs, read the batch's ``case.json`` (and its beds' ``state.json``) records
+    every ``poll_s`` and report each case (bed) that reached done/failed since the batch began as the
+    executor's Event (``run_slurm`` reports cases only when the whole batch has ended, beds never).
+    Used as a context manager around the executor call."""
 
     def __init__(self, cache_dir: Path, case_ids: Iterable[str], on_event: Callable[[Event], None],
-                 poll_s: float = 2.0) -> None:
+                 poll_s: float = 2.0, beds: Iterable[str] = ()) -> None:
         from regomech.execution.layout import now_iso
 
         self.since = now_iso()  # a record finished before the batch began is an earlier attempt's
         self.cache_dir = Path(cache_dir)
         self.case_ids = list(case_ids)
+        self.beds = list(beds)  # fill keys: their state.json are polled too
         self.on_event = on_event
         self.poll_s = max(0.05, float(poll_s))
         self.max_running = 0
@@ -189,6 +191,13 @@ class RecordPoller:
         self._thread = threading.Thread(target=self._run, name="regomech-batch-poller", daemon=True)
 
     def poll(self) -> None:
+        from regomech.execution.layout import BED_STATE_JSON, bed_root
+
+        for key in self.beds:
+            rec = read_record(bed_root(self.cache_dir, key) / BED_STATE_JSON) or {}
+            st = rec.get("state")
+            if st in ("done", "failed") and str(rec.get("finished_at") or "") >= self.since:
+                self.on_event(Event("bed", key, st, f"{rec.get('run_s') or 0:.1f} s" if st == "done" else (rec.get("reason") or "")))
         running = 0
         for cid in self.case_ids:
             rec = read_record(case_dir(self.cache_dir, cid) / CASE_JSON) or {}
