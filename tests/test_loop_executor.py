@@ -153,10 +153,18 @@ def test_evaluator_accounts_core_hours_per_effect_and_logs_each_run(tmp_path: Pa
     assert (by["baseline"]["runs"], by["baseline"]["cached"], by["baseline"]["fills"]) == (1, 1, 1)
     assert by["wall_friction"]["core_hours"] == pytest.approx(720 * 2 / 3600 + fill_h / 3, abs=1e-6)
     assert by["bed_compaction"]["core_hours"] == pytest.approx(1080 * 2 / 3600 + fill_h / 3, abs=1e-6)
-    # a second loop on the same cache: every run is read back, none costs anything
+    # a second loop on the same Evaluator: its cost (the change of counts["ledger_entries"]) is its own
+    mark = ev.counts["ledger_entries"]
+    ev.evaluate([({}, _study(0.8), "design:wall_friction")])
+    own = ev.cost_of_last(ev.counts["ledger_entries"] - mark)
+    assert set(own["by_effect"]) == {"wall_friction"} and own["by_effect"]["wall_friction"]["runs"] == 1
+    assert own["core_hours"] == pytest.approx((360.0 + 6.0) * 2 / 3600, abs=1e-6)  # the fake's case 0 and bed
+    assert ev.cost["core_hours"] == pytest.approx(own["core_hours"] + (360 + 720 + 1080) * 2 / 3600 + fill_h, abs=1e-5)
+    assert ev.cost_of_last(0)["core_hours"] == 0.0 and ev.cost_of_last(0)["by_effect"] == {}
+    # a second Evaluator on the same cache: every run is read back, none costs anything
     ev2 = Evaluator(tmp_path / "cache", executor=LoopExecutor("local", jobs=2))
     out2 = ev2.evaluate([({}, b, "confirm:wall_friction"), ({}, a, "reference")])
-    assert len(fake.calls) == 1 and all(o.cached for o in out2)
+    assert len(fake.calls) == 2 and all(o.cached for o in out2)
     cost = ev2.cost
     assert cost["core_hours"] == 0.0 and cost["executor"] == "local"
     assert cost["by_effect"]["wall_friction"] == {"core_hours": 0.0, "runs": 0, "cached": 1, "fills": 0}
@@ -249,7 +257,9 @@ def test_cli_resume_needs_a_cache_with_runs(tmp_path: Path, capsys: pytest.Captu
     assert rc == 2 and "--resume: no DEM runs in the cache" in capsys.readouterr().err
 
 
-def test_loop_executor_checks_its_settings() -> None:
+def test_loop_executor_checks_its_settings(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="not beside it"):
+        Evaluator(tmp_path, jobs=2, executor=LoopExecutor("local", jobs=1))
     with pytest.raises(ConfigError, match="not one of"):
         LoopExecutor("pbs")
     with pytest.raises(ConfigError, match="jobs"):

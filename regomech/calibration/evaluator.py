@@ -96,6 +96,8 @@ class Evaluator:
 
     def __init__(self, cache_dir: Path, jobs: int | None = None,
                  log: Callable[[str], None] | None = None, executor: LoopExecutor | None = None) -> None:
+        if executor is not None and jobs is not None:
+            raise ConfigError("Evaluator: give jobs in the LoopExecutor, not beside it")
         executor = executor or LoopExecutor("local", jobs=jobs)
         executor.check_available()
         self.executor = executor
@@ -170,7 +172,8 @@ class Evaluator:
 
     @property
     def counts(self) -> dict[str, int]:
-        return {"dem_runs": self.executed, "cached": self.cached, "failed": self.failed, "batches": self.batches}
+        return {"dem_runs": self.executed, "cached": self.cached, "failed": self.failed, "batches": self.batches,
+                "ledger_entries": len(self.ledger.entries)}  # its difference over a loop is that loop's cost_of_last
 
     def core_hours_by_effect(self) -> dict[str, dict[str, Any]]:
         """Core-hours (wall time x ranks) of the runs made for each effect (``design:<effect>``,
@@ -180,8 +183,12 @@ class Evaluator:
 
     @property
     def cost(self) -> dict[str, Any]:
-        """What the loop's DEM runs cost: total and fill core-hours, by effect and by role (JSON)."""
+        """What this Evaluator's DEM runs cost: total and fill core-hours, by effect and by role (JSON)."""
         return {"executor": self.executor.kind, **self.ledger.summary()}
+
+    def cost_of_last(self, entries: int) -> dict[str, Any]:
+        """:attr:`cost` of the last ``entries`` requests (one loop's: the change of ``counts["ledger_entries"]``)."""
+        return {"executor": self.executor.kind, **self.ledger.summary(last=entries)}
 
     # -- cost accounting
     def _charge(self, requests: Sequence[tuple[dict[str, float], dict[str, Any], str]],

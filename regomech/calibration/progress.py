@@ -146,19 +146,22 @@ class CostLedger:
 
     def by_effect(self) -> dict[str, dict[str, Any]]:
         """``{effect | "baseline": {core_hours, runs, cached, fills}}``: runs counts executed cases,
-        cached the requests the cache (or an earlier batch) answered at no cost, fills the shared
-        beds filled for that group's first request."""
+        cached the requests that cost nothing (the run was in the cache, made by an earlier batch, or
+        asked for twice in one batch), fills the shared beds filled for that group's first request."""
         return self._group(lambda e: e.effect)
 
     def by_role(self) -> dict[str, dict[str, Any]]:
         return self._group(lambda e: e.role)
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self, last: int | None = None) -> dict[str, Any]:
+        """Totals and groups of every entry, or of the ``last`` ones (those of one loop)."""
+        part = CostLedger()
+        part.entries = self.entries if last is None else self.entries[max(0, len(self.entries) - last):] if last > 0 else []
         return {
-            "core_hours": round(sum(e.core_hours for e in self.entries), 6),
-            "fill_core_hours": round(sum(e.core_hours for e in self.entries if e.kind == "fill"), 6),
-            "by_effect": self.by_effect(),
-            "by_role": self.by_role(),
+            "core_hours": round(sum(e.core_hours for e in part.entries), 6),
+            "fill_core_hours": round(sum(e.core_hours for e in part.entries if e.kind == "fill"), 6),
+            "by_effect": part.by_effect(),
+            "by_role": part.by_role(),
         }
 
 

@@ -160,7 +160,7 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
                   **({"reason": r.reason.splitlines()[0]} if not r.ok and r.reason else {}),
                   **({"bulk_density_kgm3": r.bed.get("bulk_density_kgm3")} if r.bed else {})} for r in lp.runs],
         "cache": relative(lp.ev.cache_dir, out),
-        "cost": getattr(lp.ev, "cost", None),  # core-hours by effect and role (Evaluator.cost; None for test fakes)
+        "cost": lp.ev.cost_of_last(used["ledger_entries"]) if "ledger_entries" in used else None,  # core-hours of this loop
         "notes": res.get("notes", []),
         "skipped_points": lp.skipped_points,
         "unsteady_model_points": lp.unsteady,

@@ -41,9 +41,9 @@ def cmd_loop(args: argparse.Namespace) -> int:
     candidates = None
     if args.candidates:
         candidates = [c.strip() for c in args.candidates.split(",") if c.strip()]
+    executor = _executor(args)  # bad --executor/--jobs/--max-parallel/... before anything is read or run
     if args.dry_run:
         return _dry_run(args, candidates)
-    executor = _executor(args)  # bad --executor/--jobs/--max-parallel/... before anything is read or run
     paths = _measured_paths(args)
     _check_inputs(args)  # [free] bounds and unit slips, before the run cache is made or a DEM run starts
     out = Path(args.out)
