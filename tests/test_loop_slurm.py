@@ -83,3 +83,35 @@ def test_slurm_batch_matches_the_local_one(cluster: None, engine: Any, tmp_path:
     assert set(by) == {"baseline", "rolling_resistance"}
     assert all(g["runs"] == 1 and g["fills"] == 1 and g["core_hours"] > 0 for g in by.values())
     assert ev.cost["executor"] == "slurm"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_slurm_resume_waits_for_the_tasks_a_stopped_loop_left_queued(cluster: None, engine: Any, tmp_path: Path) -> None:
+    """A loop stopped while it waited on Slurm leaves its tasks queued; the rerun on the same cache
+    submits nothing new, waits for them and reads their runs."""
+    import copy
+
+    from regomech.execution.slurm_submit import submit_slurm
+    from regomech.experiments.fill import fill_key
+    from regomech.study.load import study_from_dict
+    from regomech.study.sweep import Case, SweepPlan, case_id
+
+    reqs, _ = _requests()
+    studies = [study_from_dict(copy.deepcopy(sd), source="test") for _p, sd, _r in reqs]
+    cases = tuple(Case(i, case_id(s), {"loop_case": i}, s, fill_key(s)) for i, s in enumerate(studies))
+    cache = tmp_path / "cache"
+    settings = SlurmSettings(time_limit="00:15:00")
+    first = submit_slurm(SweepPlan(cases[0].study, None, cases, source="regomech loop", parameter_names=()),
+                         cache.absolute(), settings)  # what the stopped loop had submitted
+    assert first.job_ids and sorted(first.ran) == sorted(c.case_id for c in cases)
+    lines: list[str] = []
+    ev = Evaluator(cache, log=lines.append, executor=LoopExecutor("slurm", slurm=settings, poll_s=1.0, timeout_s=800.0))
+    t0 = time.monotonic()
+    out = ev.evaluate(reqs)
+    print(f"resumed Slurm batch {time.monotonic() - t0:.0f} s\n" + "\n".join(lines))
+    assert all(o.ok for o in out), [o.reason for o in out]
+    assert [o.case_id for o in out] == [c.case_id for c in cases]
+    assert any("waiting for 2 Slurm task(s) an earlier run submitted" in ln for ln in lines)
+    assert [p.name for p in sorted((cache / "slurm").iterdir())] == ["001"]  # nothing submitted again
+    assert not any(ln.startswith("  Slurm job ") for ln in lines)  # no "Slurm job N submitted" line

@@ -278,6 +278,9 @@ class Evaluator:
             with poller:
                 outcome = slurm_submit.run_slurm(plan, self.cache_dir, settings, retry_failed=False, wait=True,
                                                  poll_s=ex.poll_s, timeout_s=ex.timeout_s, on_event=on_event)
+                self._wait_for_earlier_slurm_tasks(plan, fresh)
+        if ex.kind == "local":
+            self._wait_for_earlier_slurm_tasks(plan, fresh)
         unfinished = []
         for cid in fresh:
             rec = read_record(case_dir(self.cache_dir, cid) / CASE_JSON) or {}
@@ -291,6 +294,28 @@ class Evaluator:
                 + ". Let the other process finish (or stop it), then run the loop again with the same --cache "
                 "(--resume): finished runs are read back, only these run again")
         return list(outcome.ran), list(outcome.filled)
+
+    def _wait_for_earlier_slurm_tasks(self, plan: Any, fresh: dict[str, Study]) -> None:
+        """Runs of the batch still queued in Slurm by an earlier loop on this cache (stopped while it
+        waited; the executor left them alone as running elsewhere): wait for their tasks, then record
+        what Slurm ended without the case recording it."""
+        from regomech.execution import slurm
+        from regomech.execution.layout import CASE_JSON, case_dir, read_record
+        from regomech.execution.locks import study_lock
+        from regomech.execution.slurm_submit import reconcile_slurm
+
+        jobs = set()
+        for cid in fresh:
+            rec = read_record(case_dir(self.cache_dir, cid) / CASE_JSON) or {}
+            if rec.get("state") in ("pending", "running") and rec.get("slurm_job"):
+                jobs.add(str(rec["slurm_job"]))
+        if not jobs or not slurm.slurm_available():
+            return
+        self.log(f"  waiting for {len(jobs)} Slurm task(s) an earlier run submitted: {', '.join(sorted(jobs)[:5])}"
+                 + (", ..." if len(jobs) > 5 else ""))
+        states = slurm.wait(sorted(jobs), poll_s=self.executor.poll_s, timeout_s=self.executor.timeout_s)
+        with study_lock(self.cache_dir):
+            reconcile_slurm(plan, self.cache_dir, states)
 
     def _read(self, cid: str, study: Study) -> RunOutput:
         cdir = self._case_dir(cid)
