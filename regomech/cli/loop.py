@@ -212,7 +212,8 @@ def add_subcommands(subparsers: Any) -> None:
                         "and reruns: a run already in it (same resolved study) is read back, not run again")
     p.add_argument("--resume", action="store_true",
                    help="rerun a loop that was stopped, on its --out/--cache: finished runs are read back, "
-                        "runs left unfinished run again (refused when the cache holds no runs)")
+                        "runs left unfinished run again, runs still queued in Slurm are waited for "
+                        "(refused when the cache holds no runs)")
     p.add_argument("--max-rounds", type=int, default=3, help="effects added at most (default 3)")
     p.add_argument("--no-predict", action="store_true", help="do not run the other test")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")

@@ -239,8 +239,9 @@ def cmd_bed(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- parser
 def add_executor_arguments(p: argparse.ArgumentParser) -> None:
     """``--executor`` and the Slurm options (shared by ``sweep`` and ``loop``; read by :func:`slurm_settings`)."""
-    p.add_argument("--executor", choices=("local", "slurm"), default="local")
-    p.add_argument("--partition", default=None)
+    p.add_argument("--executor", choices=("local", "slurm"), default="local",
+                   help="local: processes on this machine (default); slurm: job arrays through sbatch")
+    p.add_argument("--partition", default=None, help="slurm: partition (default: the cluster's default)")
     p.add_argument("--time", default="01:00:00", help="slurm: time limit per task (default 01:00:00)")
     p.add_argument("--mem", default=None, help="slurm: memory per MPI rank, e.g. 2G")
     p.add_argument("--account", default=None)
