@@ -100,4 +100,9 @@ MARKERS: dict[str, Marker] = {
         ("szz", "$(v_szz)"), ("grains", "$(count(all))"), ("mass_kg", "$(mass(all))"),
     ),
     "shear_done": _m("SHEAR_DONE", _STEP, ("grains", "$(count(all))")),
+    # cylindrical triaxial cell (triaxial_cylinder.in.j2): radial stress from the staves
+    "cylinder_consolidated": _m(
+        "CYLINDER_CONSOLIDATED", _STEP, ("H0", "$(v_Zp-v_Zm)"), ("V0", "$(v_vol)"), ("R0", "$(v_Rmean)"),
+        ("srr", "$(v_srr)"), ("szz", "$(v_szz)"), ("grains", "$(count(all))"), ("mass_kg", "$(mass(all))"),
+    ),
 }

@@ -71,6 +71,7 @@ from regomech.engine.markers import MARKERS
 from regomech.engine.render import RenderedDeck, render_template
 from regomech.util import write_json_atomic, write_text_atomic
 from regomech.experiments.triaxial_report import cell_report, shear_curve
+from regomech.experiments import triaxial_cylinder as cyl
 
 
 __all__ = [
@@ -142,6 +143,13 @@ class CellPlan:
     rest_steps: int
     shear_steps: int
     expected_grains: int
+    cell: str = "cube"
+    staves: int = 0  # cylinder: number of staves
+    radius_m: float = 0.0  # cylinder: initial apothem of the stave polygon
+
+    @property
+    def history_columns(self) -> tuple[str, ...]:
+        return cyl.history_columns(self.staves) if self.cell == "cylinder" else HISTORY_COLUMNS
 
     @property
     def total_steps(self) -> int:
@@ -270,15 +278,27 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
     consolidation_steps = max(2, _ceil_to(tri.consolidation_s / dt, print_every))
     rest_steps = _ceil_to(REST_FRACTION * tri.consolidation_s / dt, print_every)
 
-    walls = _wall_rectangles(width, height)
-    ext_xy = WALL_OVERSIZE * 0.5 * width
+    cylinder = tri.cell == "cylinder"
+    n_staves = tri.cylinder.staves if cylinder else 0
+    radius = 0.5 * width
+    gap = INSERT_GAP_RADII * rmin
     ext_z = WALL_OVERSIZE * 0.5 * height
     margin = 0.05 * max(width, height) + 2.0 * rmax
+    if cylinder:
+        # staves around the axis (apothem = width/2); square platens cover the polygon's corners
+        staves = cyl.stave_rectangles(radius, height, n_staves, WALL_OVERSIZE)
+        ext_xy = WALL_OVERSIZE * radius / math.cos(math.pi / n_staves)
+        walls = {**staves, **{n: w for n, w in _wall_rectangles(2.0 * ext_xy / WALL_OVERSIZE, height).items() if n in ("zp", "zm")}}
+        v_cell = cyl.polygon_area(radius, n_staves) * height
+        v_ins = math.pi * (radius - gap) ** 2 * (height - 2 * gap)
+        ins = [-radius + gap, radius - gap] * 2 + [-0.5 * height + gap, 0.5 * height - gap]
+    else:
+        walls = _wall_rectangles(width, height)
+        ext_xy = WALL_OVERSIZE * 0.5 * width
+        ins = [-0.5 * width + gap, 0.5 * width - gap] * 2 + [-0.5 * height + gap, 0.5 * height - gap]
+        v_cell = width * width * height
+        v_ins = (width - 2 * gap) ** 2 * (height - 2 * gap)
     domain = [-ext_xy - margin, ext_xy + margin, -ext_xy - margin, ext_xy + margin, -ext_z - margin, ext_z + margin]
-    gap = INSERT_GAP_RADII * rmin
-    ins = [-0.5 * width + gap, 0.5 * width - gap] * 2 + [-0.5 * height + gap, 0.5 * height - gap]
-    v_cell = width * width * height
-    v_ins = (width - 2 * gap) ** 2 * (height - 2 * gap)
     phi0 = tri.initial_solid_fraction
     mass = phi0 * v_cell * grains.density_kgm3
     # the same seeds at every sigma3: each test starts from the same grain cloud, so the
@@ -308,6 +328,7 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
             "lateral_walls": [
                 {"id": n, "file": f"{n}.stl", "centre": walls[n]["centre"].tolist(), "axis": walls[n]["axis"].tolist()}
                 for n, _, _ in LATERAL_WALLS
+                if not cylinder
             ],
             "platens": [{"id": n, "file": f"{n}.stl", "centre": walls[n]["centre"].tolist()} for n, _, _ in PLATENS],
             "grain_layer": {
@@ -328,11 +349,32 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
             "rest_steps": rest_steps,
             "shear_steps": shear_steps,
             "history_file": HISTORY_FILE,
-            "history_columns": list(HISTORY_COLUMNS),
+            "history_columns": list(cyl.history_columns(n_staves) if cylinder else HISTORY_COLUMNS),
             "dump_file": DUMP_FILE,
         }
     )
-    deck = render_template("triaxial.in.j2", ctx, deck_name=DECK_NAME)
+    if cylinder:
+        names = cyl.stave_names(n_staves)
+        a = 2.0 * math.pi / n_staves
+        ctx.update(
+            {
+                "radius_m": radius,
+                "cos_a": math.cos(a),
+                "sin_a": math.sin(a),
+                "staves": [
+                    {
+                        "id": n, "file": f"{n}.stl", "centre": walls[n]["centre"].tolist(), "axis": walls[n]["axis"].tolist(),
+                        "next": names[(k + 1) % n_staves], "prev": names[k - 1],
+                        "index": k + 1, "next_index": (k + 1) % n_staves + 1, "prev_index": (k - 1) % n_staves + 1,
+                    }
+                    for k, n in enumerate(names)
+                ],
+                "ins_radius_m": radius - gap,
+                "ins_z": [-0.5 * height + gap, 0.5 * height - gap],
+            }
+        )
+    template = "triaxial_cylinder.in.j2" if cylinder else "triaxial.in.j2"
+    deck = render_template(template, ctx, deck_name=DECK_NAME)
     return CellPlan(
         index=index,
         sigma3_Pa=float(sigma3_Pa),
@@ -347,6 +389,9 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
         rest_steps=rest_steps,
         shear_steps=shear_steps,
         expected_grains=int(round(_grain_count(grains, mass))),
+        cell=tri.cell,
+        staves=n_staves,
+        radius_m=radius if cylinder else 0.0,
     )
 
 
@@ -368,8 +413,9 @@ def servo_record(study: Study, plans: list[CellPlan]) -> dict[str, Any]:
     tri = study.triaxial
     limits = check_servo(study)
     dt = limits["dt_s"]
-    return {
-        "law": SERVO_LAW,
+    out: dict[str, Any] = {
+        "cell": tri.cell,
+        "law": SERVO_LAW if tri.cell == "cube" else cyl.SERVO_LAW_CYLINDER,
         "lateral": {
             "kp": tri.servo.kp,
             "ki_per_s": tri.servo.ki,
@@ -397,6 +443,15 @@ def servo_record(study: Study, plans: list[CellPlan]) -> dict[str, Any]:
         "print_every_steps": plans[0].print_every if plans else None,
         "tests": [{"tag": p.tag, "sigma3_Pa": p.sigma3_Pa} for p in plans],
     }
+    if tri.cell == "cylinder":
+        out["cylinder"] = {
+            "staves": tri.cylinder.staves,
+            "radius_m": 0.5 * tri.sample_width_m,
+            "stave_width_factor": WALL_OVERSIZE,
+            "roundness_tolerance": tri.cylinder.roundness_tolerance,
+            "radial_stress_worst_band": tri.cylinder.radial_stress_worst_band,
+        }
+    return out
 
 
 # ---------------------------------------------------------------- registry API
@@ -414,13 +469,21 @@ def render(study: Study, out_dir: Path, ranks: int, bed_dir: Path | None = None)
     return written
 
 
-def _parse_screen(screen: Path) -> dict[str, Any]:
+def _parse_screen(screen: Path, cell: str = "cube") -> dict[str, Any]:
     out: dict[str, Any] = {}
     lines = screen.read_text(errors="replace").splitlines()
     if found := MARKERS["cell_inserted"].find_all(lines):
         out["inserted"] = int(found[-1]["grains"])
         out["mass_kg"] = float(found[-1]["mass_kg"])
-    if found := MARKERS["consolidated"].find_all(lines):
+    if cell == "cylinder":
+        if found := MARKERS["cylinder_consolidated"].find_all(lines):
+            c = found[-1]
+            out["consolidated"] = {
+                "step": int(c["step"]), "height_m": float(c["H0"]), "volume_m3": float(c["V0"]),
+                "radius_m": float(c["R0"]), "sigma_r_Pa": float(c["srr"]), "sigma_zz_Pa": float(c["szz"]),
+                "n": int(c["grains"]),
+            }
+    elif found := MARKERS["consolidated"].find_all(lines):
         c = found[-1]
         out["consolidated"] = {
             "step": int(c["step"]), "height_m": float(c["H0"]), "volume_m3": float(c["V0"]),
@@ -445,7 +508,7 @@ def read_history(plan: CellPlan, run_dir: Path) -> pd.DataFrame:
     log (not used here) carries the doubled setup rows. A repeated step would be such a
     setup row and is dropped.
     """
-    hist = read_fix_print(run_dir / HISTORY_FILE, expect=HISTORY_COLUMNS)
+    hist = read_fix_print(run_dir / HISTORY_FILE, expect=plan.history_columns)
     return hist.drop_duplicates("step", keep="first").reset_index(drop=True)
 
 
@@ -465,12 +528,16 @@ def _run_cell(
         progress=report if progress is not None else None,
         inputs={"study": study.model_dump(mode="json"), "step": "triaxial", "sigma3_Pa": plan.sigma3_Pa},
     )
-    screen = _parse_screen(result.screen)
+    screen = _parse_screen(result.screen, plan.cell)
     solid_volume = screen["mass_kg"] / study.grains.density_kgm3
     hist = read_history(plan, run_dir)
     hist.assign(time_s=hist["step"] * plan.dt_s).to_csv(run_dir / "history.csv", index=False, float_format="%.15g")
-    curve = shear_curve(hist, plan, study, solid_volume)
-    rep = cell_report(plan, study, hist, curve, screen, solid_volume, result.wall_s, run_dir)
+    if plan.cell == "cylinder":
+        curve = cyl.cylinder_curve(hist, plan, study, solid_volume)
+        rep = cyl.cylinder_report(plan, study, hist, curve, screen, solid_volume, result.wall_s, run_dir)
+    else:
+        curve = shear_curve(hist, plan, study, solid_volume)
+        rep = cell_report(plan, study, hist, curve, screen, solid_volume, result.wall_s, run_dir)
     final = read_dump(run_dir / DUMP_FILE)
     rep["overlap"] = record_and_check_overlap(
         cell_study(study), "triaxial", final[final["step"] == final["step"].max()], run_dir, max_types=1
@@ -525,6 +592,19 @@ def run(
                 f"({sh['lateral_stress_error_mean']:+.2%}), outside the band sigma3 x (1 +- "
                 f"{sh['lateral_stress_band']:g}) (triaxial.lateral_stress_band); tune triaxial.servo"
             )
+        if rep.get("cell") == "cylinder":
+            if not sh["worst_within_band"]:
+                problems.append(
+                    f"sigma3 = {rep['sigma3_Pa']:g} Pa: worst radial stress error during shear is "
+                    f"{sh['lateral_stress_error_max_abs']:.2%}, outside +-{sh['radial_stress_worst_band']:g} "
+                    f"(triaxial.cylinder.radial_stress_worst_band); tune triaxial.servo"
+                )
+            if not sh["round_within_tolerance"]:
+                problems.append(
+                    f"sigma3 = {rep['sigma3_Pa']:g} Pa: out-of-roundness during shear reached "
+                    f"{sh['out_of_roundness_max']:.2%}, above triaxial.cylinder.roundness_tolerance = "
+                    f"{sh['roundness_tolerance']:g}"
+                )
     if problems:
         raise EngineError(
             "triaxial tests failed their checks (curves in " + str(base / "curves.csv") + "):\n  " + "\n  ".join(problems),
@@ -545,6 +625,8 @@ def run(
         **summary,
         "tests": reports,
         "cell": {
+            "kind": study.triaxial.cell,
+            **({"staves": study.triaxial.cylinder.staves} if study.triaxial.cell == "cylinder" else {}),
             "sample_width_m": study.triaxial.sample_width_m,
             "sample_height_m": study.triaxial.sample_width_m * study.triaxial.height_to_width,
             "wall_friction": CELL_WALL_FRICTION,

@@ -287,9 +287,35 @@ class ServoGains(FrozenModel):
     vel_max_ms: Num = Field(0.1, gt=0.0, le=10.0)
 
 
+class CylinderCell(FrozenModel):
+    """The cylindrical cell (``triaxial.cell = "cylinder"``): a regular polygon of ``staves`` planar
+    servo staves around the specimen's axis, each servoing sigma3 x its current face area along its
+    outward normal; the diameter is ``triaxial.sample_width_m`` (twice the polygon's apothem)."""
+
+    staves: Int = Field(
+        12, ge=6, le=48, description="number of planar staves of the polygonal membrane (6 to 48; "
+        "12 makes a polygon whose area is 1.1 % above the inscribed circle's)"
+    )
+    roundness_tolerance: Num = Field(
+        0.15, gt=0.0, le=0.5, description="fail if the out-of-roundness during shear (spread of the staves' "
+        "radii about the polygon's best-fit centre / mean radius) exceeds this"
+    )
+    radial_stress_worst_band: Num = Field(
+        0.10, gt=0.0, le=1.0, description="fail if the worst radial-stress error of any history row "
+        "during shear (all staves together) leaves sigma3 x (1 +- this)"
+    )
+
+
 class TriaxialConfig(FrozenModel):
-    """A true-triaxial style cell with six planar walls: lateral walls servo sigma3 x face area,
-    the platens consolidate to sigma3 and then shear at a constant axial strain rate."""
+    """A servo triaxial cell: lateral walls (``cell = "cube"``: four planar walls of a prism;
+    ``"cylinder"``: the staves of a polygonal cylinder) servo sigma3 x face area, the platens
+    consolidate to sigma3 and then shear at a constant axial strain rate."""
+
+    cell: Literal["cube", "cylinder"] = Field(
+        "cube", description="cube: a square prism in six planar walls; cylinder: a polygonal cylinder of "
+        "servo staves (triaxial.cylinder)"
+    )
+    cylinder: CylinderCell = Field(default_factory=CylinderCell)
 
     confining_pressures_Pa: tuple[Annotated[Num, Field(ge=50.0, le=1e8)], ...] = Field(
         (5e3, 10e3, 20e3, 40e3), min_length=1, max_length=20
@@ -317,5 +343,14 @@ class TriaxialConfig(FrozenModel):
         if len(set(v)) != len(v):
             raise ValueError("confining pressures must be distinct")
         return tuple(sorted(v))
+
+    @model_validator(mode="after")
+    def _cylinder_table_needs_cylinder(self) -> "TriaxialConfig":
+        if self.cell != "cylinder" and "cylinder" in self.model_fields_set:
+            raise ValueError(
+                f"triaxial.cylinder is read only with triaxial.cell = 'cylinder' (cell = '{self.cell}'): "
+                "set cell = 'cylinder' or remove the [triaxial.cylinder] table"
+            )
+        return self
 
 
