@@ -161,7 +161,18 @@ def test_polygon_geometry_and_roundness() -> None:
 
 def test_cylinder_fields_validated_and_cube_is_the_default() -> None:
     d = copy.deepcopy(BASE)
-    assert study_from_dict(d).triaxial.cell == "cube"
+    cube = study_from_dict(d)
+    assert cube.triaxial.cell == "cube"
+    # dumps read back (as sweep cases are): a cube's dump carries no cylinder table, a cylinder's does
+    dumped = cube.model_dump(mode="json")
+    assert "cylinder" not in dumped["triaxial"] and study_from_dict(dumped) == cube
+    cylinder = make_study()
+    assert cylinder.model_dump(mode="json")["triaxial"]["cylinder"]["staves"] == STAVES
+    assert study_from_dict(cylinder.model_dump(mode="json")) == cylinder
+    # the cost estimate counts the cylinder's grains (polygon, not square, cross-section)
+    from regomech.experiments.cost import estimate_cost
+    ratio = estimate_cost(cylinder).steps[-1].grains / estimate_cost(cube).steps[-1].grains
+    assert ratio == pytest.approx(STAVES * math.tan(math.pi / STAVES) / 4)
     for update, field in (
         ({"cell": "cylinder", "cylinder": {"staves": 4}}, r"triaxial\.cylinder\.staves.*>= 6 and <= 48"),
         ({"cell": "cylinder", "cylinder": {"roundness_tolerance": 0.0}}, r"triaxial\.cylinder\.roundness_tolerance"),

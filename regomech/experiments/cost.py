@@ -134,7 +134,11 @@ def _simulated(study: Any, name: str) -> tuple[float, float, float]:
     if name == "triaxial":
         t = study.triaxial
         width = t.sample_width_m
-        n = width**3 * t.height_to_width * SOLID_FRACTION * _per_solid_m3(study.grains)
+        # cross-section: the cube's square, or the cylinder's stave polygon (apothem width/2)
+        section = width**2
+        if t.cell == "cylinder":
+            section = t.cylinder.staves * (0.5 * width) ** 2 * math.tan(math.pi / t.cylinder.staves)
+        n = section * width * t.height_to_width * SOLID_FRACTION * _per_solid_m3(study.grains)
         per_test = t.consolidation_s + t.max_axial_strain / t.axial_strain_rate_per_s
         return per_test * len(t.confining_pressures_Pa), n, 0.0
     if name == "testbed":

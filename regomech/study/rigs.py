@@ -353,4 +353,13 @@ class TriaxialConfig(FrozenModel):
             )
         return self
 
+    @model_serializer(mode="wrap")
+    def _omit_unused_cylinder(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        """Dumps leave the ``cylinder`` table out of a cube cell: it is refused there as an input
+        (a dump read back, as a sweep case is, must validate)."""
+        data: dict[str, Any] = handler(self)
+        if self.cell != "cylinder":
+            data.pop("cylinder", None)
+        return data
+
 
