@@ -3,7 +3,9 @@
 Specimens of ~450 grains (the grains of tests/test_triaxial.py in a 12-stave cylinder 75 mm
 across and as tall), consolidated frictionless, sheared at 0.5 /s to 15 % axial strain; two
 grain frictions (0.3, 0.7) at sigma3 = 5 and 20 kPa: four tests, about 15 s of CPU each on
-one core (LIGGGHTS 3.8.0).
+one core (LIGGGHTS 3.8.0; the file took 82 s, 54 s of CPU, on a shared 2-core machine).
+Measured: peak phi 32.0 deg (0.3) and 40.6 deg (0.7); radial-stress error mean +0.2 to +0.5 %,
+worst 0.9 to 5.9 %; out-of-roundness at most 7.0 to 10.4 %.
 """
 from __future__ import annotations
 
@@ -79,6 +81,9 @@ def test_cylinder_holds_sigma3_stays_round_and_loses_no_grains(high_mu: tuple[di
         # round: within the tolerance, and shear does not make it much less round
         assert sh["round_within_tolerance"] and sh["out_of_roundness_max"] < 0.15, sh["out_of_roundness_max"]
         assert sh["out_of_roundness_growth"] < 0.05, sh["out_of_roundness_growth"]
+        # the membrane stayed closed: every corner on both its staves, every grain inside
+        assert sh["corners_closed"] and sh["corner_margin_min_m"] > 0.25 * sh["stave_half_width_m"], sh["corner_margin_min_m"]
+        assert test["grains_outside_membrane"] == 0
         assert sh["final_axial_strain"] == pytest.approx(0.15, abs=0.005)
         assert 0 < sh["inertial_number_mean"] < 5e-3
 
@@ -135,7 +140,7 @@ def test_cylinder_render_writes_staves_around_the_axis(tmp_path: Path) -> None:
         pts = m.points
         assert np.allclose(pts @ n, radius)  # the stave lies in its plane n_k . x = R0
         tangential = pts @ np.array([-n[1], n[0], 0.0])
-        assert np.ptp(tangential) == pytest.approx(2 * triaxial.WALL_OVERSIZE * half_side)
+        assert np.ptp(tangential) == pytest.approx(2 * (half_side + cyl.STAVE_CORNER_ALLOWANCE * radius))
         tri = pts[m.cells_dict["triangle"][0]]
         normal = np.cross(tri[1] - tri[0], tri[2] - tri[0])
         assert float(normal @ n) < 0  # facing the specimen
@@ -154,9 +159,24 @@ def test_polygon_geometry_and_roundness() -> None:
     shifted = r0 + 0.002 * np.cos(t) - 0.001 * np.sin(t)
     mean, oor, offset = cyl.roundness(shifted[None, :])
     assert oor[0] == pytest.approx(0.0, abs=1e-12) and offset[0] == pytest.approx(math.hypot(0.002, 0.001))
+    # corners: a regular polygon leaves the whole allowance; a stave pulled in past it opens a gap
+    hw = cyl.stave_half_width(r0, n)
+    assert cyl.corner_margin(regular, hw)[0] == pytest.approx(hw - r0 * math.tan(math.pi / n))
+    dented = regular.copy()
+    dented[0, 0] -= 0.6 * r0
+    assert cyl.corner_margin(dented, hw)[0] < 0
+    pts = np.array([[0.0, 0.0, 0.0], [r0 * 1.01, 0.0, 0.0], [0.0, -0.99 * r0, 0.0]])
+    assert cyl.grains_outside(pts, regular[0]) == 1
     # an ellipse-like (mode 2) polygon is not
     oval = r0 * (1 + 0.05 * np.cos(2 * t))
     assert cyl.roundness(oval[None, :])[1][0] == pytest.approx(0.10)
+
+
+def test_staves_narrower_than_two_grains_refused() -> None:
+    # 75 mm across, largest grain 9 mm: 13 staves are 2.06 grains wide, 14 are 1.9
+    triaxial.plan_cell(make_study(cylinder={"staves": 13}), 1, 5000.0)
+    with pytest.raises(ConfigError, match=r"triaxial\.cylinder\.staves = 14: .*allowed range 6 to 13 staves"):
+        triaxial.plan_cell(make_study(cylinder={"staves": 14}), 1, 5000.0)
 
 
 def test_cylinder_fields_validated_and_cube_is_the_default() -> None:

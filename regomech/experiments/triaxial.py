@@ -9,6 +9,11 @@ lateral walls keep sigma3. The curves of all tests go to ``mohr_coulomb`` for c 
 The specimen is poured in its own cell (the fill's bed is not used): one soil atom type
 from ``study.grains`` / ``study.contact`` (bed layers are ignored) and one wall type.
 
+``triaxial.cell = "cylinder"`` replaces the four lateral walls by the servo staves of a
+polygonal cylinder (``triaxial_cylinder.in.j2``, law and measurements in
+:mod:`regomech.experiments.triaxial_cylinder`); the platens, phases and checks are the cube's,
+plus the cylinder's worst radial-stress band and out-of-roundness tolerance.
+
 Servo law
 ---------
 Lateral walls (``mesh/surface/stress/servo``, ``ctrlPV force``, LIGGGHTS' PID branch): with
@@ -94,6 +99,8 @@ CELL_WALL_FRICTION = 0.0
 # Each wall rectangle spans this multiple of the initial sample face, so walls overlap at the
 # box edges at every strain (lateral walls move out by a few % at most, platens only move in).
 WALL_OVERSIZE = 1.6
+# Cylinder: each stave at least this many of the largest grain diameters wide at the start.
+STAVE_MIN_GRAINS = 2.0
 # Platen servo gain: fraction of vel_max per 100 % stress error (consolidation and rest).
 PLATEN_GAIN = 1.0
 # Rest at sigma3 after consolidation (friction restored), as a fraction of consolidation_s.
@@ -272,6 +279,17 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
             f"triaxial.sample_width_m = {width:.4g} m holds fewer than 4 of the largest grains "
             f"(diameter {2 * rmax:.4g} m); use at least {8 * rmax:.4g} m"
         )
+    if tri.cell == "cylinder":
+        n_st, r0 = tri.cylinder.staves, 0.5 * width
+        side = 2.0 * r0 * math.tan(math.pi / n_st)
+        if side < STAVE_MIN_GRAINS * 2 * rmax:
+            n_ok = int(math.pi / math.atan(STAVE_MIN_GRAINS * rmax / r0))
+            raise ConfigError(
+                f"triaxial.cylinder.staves = {n_st}: each stave is {side:.4g} m wide at the start (sample_width_m = "
+                f"{width:.4g} m), under {STAVE_MIN_GRAINS:g} of the largest grains ({2 * rmax:.4g} m); narrower staves "
+                f"press in between grains (16 staves 1.7 grains wide left the specimen 15 % out of round); allowed "
+                f"range 6 to {n_ok} staves here, or a wider sample"
+            )
     rate = tri.axial_strain_rate_per_s
     print_every = max(1, int(round(tri.output_every_strain / (rate * dt))))
     shear_steps = _ceil_to(tri.max_axial_strain / (rate * dt), print_every)
@@ -287,8 +305,9 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
     if cylinder:
         # staves around the axis (apothem = width/2); square platens cover the polygon's corners
         staves = cyl.stave_rectangles(radius, height, n_staves, WALL_OVERSIZE)
-        ext_xy = WALL_OVERSIZE * radius / math.cos(math.pi / n_staves)
-        walls = {**staves, **{n: w for n, w in _wall_rectangles(2.0 * ext_xy / WALL_OVERSIZE, height).items() if n in ("zp", "zm")}}
+        platen = WALL_OVERSIZE * radius / math.cos(math.pi / n_staves)
+        walls = {**staves, **{n: w for n, w in _wall_rectangles(2.0 * platen / WALL_OVERSIZE, height).items() if n in ("zp", "zm")}}
+        ext_xy = max(platen, math.hypot(radius, cyl.stave_half_width(radius, n_staves)))
         v_cell = cyl.polygon_area(radius, n_staves) * height
         v_ins = math.pi * (radius - gap) ** 2 * (height - 2 * gap)
         ins = [-radius + gap, radius - gap] * 2 + [-0.5 * height + gap, 0.5 * height - gap]
@@ -539,6 +558,10 @@ def _run_cell(
         curve = shear_curve(hist, plan, study, solid_volume)
         rep = cell_report(plan, study, hist, curve, screen, solid_volume, result.wall_s, run_dir)
     final = read_dump(run_dir / DUMP_FILE)
+    if plan.cell == "cylinder":
+        last = final[final["step"] == final["step"].max()]
+        r_end = hist[[f"R{s}" for s in cyl.stave_names(plan.staves)]].to_numpy()[-1]
+        rep["grains_outside_membrane"] = cyl.grains_outside(last[["x_m", "y_m", "z_m"]].to_numpy(), r_end)
     rep["overlap"] = record_and_check_overlap(
         cell_study(study), "triaxial", final[final["step"] == final["step"].max()], run_dir, max_types=1
     )
@@ -598,6 +621,12 @@ def run(
                     f"sigma3 = {rep['sigma3_Pa']:g} Pa: worst radial stress error during shear is "
                     f"{sh['lateral_stress_error_max_abs']:.2%}, outside +-{sh['radial_stress_worst_band']:g} "
                     f"(triaxial.cylinder.radial_stress_worst_band); tune triaxial.servo"
+                )
+            if rep["grains_outside_membrane"] != 0 or not sh["corners_closed"]:
+                problems.append(
+                    f"sigma3 = {rep['sigma3_Pa']:g} Pa: the membrane opened: {rep['grains_outside_membrane']} grains "
+                    f"outside the staves at the end, smallest corner overlap {sh['corner_margin_min_m']:.3g} m "
+                    f"(stave half width {sh['stave_half_width_m']:.3g} m); try fewer triaxial.cylinder.staves"
                 )
             if not sh["round_within_tolerance"]:
                 problems.append(

@@ -8,9 +8,15 @@ the z axis, stave ``k`` in the plane ``n_k . x = r_k`` with the outward normal
 ``n_k = (cos t_k, sin t_k, 0)``, ``t_k = 2 pi k / N``, closed by two platens (as in the cube).
 Each stave is one LIGGGHTS ``mesh/surface/stress/servo`` wall with ``axis n_k``: a servo moves
 its mesh along that axis only, so ``r_k`` (its centre projected on ``n_k``) is the stave's
-whole state. The staves are ``WALL_OVERSIZE`` x the initial polygon side wide: neighbours
-cross each other outside the specimen at every radius the test reaches (meshes do not
-interact), so the membrane has no gap at the corners.
+whole state. Each stave reaches ``R0 (tan(pi/N) + STAVE_CORNER_ALLOWANCE)`` either side of its
+centre (``R0`` the initial apothem): neighbours cross each other outside the specimen (meshes
+do not interact), so the membrane has no gap at the corners while the corner, where the two
+planes meet, lies on both staves. The corner moves along a stave as the radii differ
+(``s = (r_(k+1) - r_k cos a) / sin a`` from the stave's centre) and as the specimen drifts;
+the smallest remaining overlap over the test is recorded and checked (``corner_margin_min_m``
+must stay positive), and the final grains are checked to lie inside every stave's plane.
+(The cube's 1.6 x the side was too narrow: 16 staves opened a corner gap during consolidation
+and lost grains.)
 
 Servo law: with ``F_k`` the grains' force on stave ``k`` along ``n_k`` and
 ``A_k = L_k H`` its face area in the current polygon, ``L_k = (r_(k+1) + r_(k-1) - 2 r_k cos a)
@@ -74,6 +80,15 @@ SERVO_LAW_CYLINDER = {
 }
 
 
+#: Tangential reach of a stave beyond the regular polygon's half side, in initial apothems.
+STAVE_CORNER_ALLOWANCE = 0.5
+
+
+def stave_half_width(radius_m: float, n: int) -> float:
+    """Half width of each stave rectangle (tangential reach from its centre)."""
+    return radius_m * (math.tan(math.pi / n) + STAVE_CORNER_ALLOWANCE)
+
+
 def stave_names(n: int) -> list[str]:
     return [f"w{k}" for k in range(n)]
 
@@ -94,7 +109,7 @@ def polygon_area(radius_m: float, n: int) -> float:
 
 def stave_rectangles(radius_m: float, height_m: float, n: int, oversize: float) -> dict[str, dict[str, Any]]:
     """Corners, normal hint (towards the specimen), outward axis and centre of the N staves."""
-    half_w = oversize * radius_m * math.tan(math.pi / n)
+    half_w = stave_half_width(radius_m, n)
     half_h = oversize * 0.5 * height_m
     out: dict[str, dict[str, Any]] = {}
     for name, t in zip(stave_names(n), stave_angles(n)):
@@ -112,6 +127,24 @@ def polygon_sides(r: np.ndarray) -> np.ndarray:
     n = r.shape[-1]
     a = 2.0 * math.pi / n
     return (np.roll(r, -1, axis=-1) + np.roll(r, 1, axis=-1) - 2.0 * r * math.cos(a)) / math.sin(a)
+
+
+def corner_margin(r: np.ndarray, half_width_m: float) -> np.ndarray:
+    """Smallest overlap left at any corner of each row of radii ``r``: the stave half width minus
+    the farthest corner's distance from a stave's centre (negative: a gap at that corner)."""
+    n = r.shape[-1]
+    a = 2.0 * math.pi / n
+    s_plus = (np.roll(r, -1, axis=-1) - r * math.cos(a)) / math.sin(a)
+    s_minus = (r * math.cos(a) - np.roll(r, 1, axis=-1)) / math.sin(a)
+    reach = np.maximum(np.abs(s_plus), np.abs(s_minus)).max(axis=-1)
+    return np.asarray(half_width_m - reach)
+
+
+def grains_outside(xyz: np.ndarray, r_final: np.ndarray) -> int:
+    """Grains whose centre lies outside any stave's plane ``n_k . x = r_k`` (leaked past the membrane)."""
+    t = stave_angles(r_final.shape[-1])
+    proj = xyz[:, 0:1] * np.cos(t) + xyz[:, 1:2] * np.sin(t)
+    return int(np.count_nonzero((proj > r_final).any(axis=1)))
 
 
 def roundness(r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -197,6 +230,7 @@ def cylinder_report(
     # roundness over the whole test (consolidation included) from every history row
     r_all = hist[[f"R{s}" for s in stave_names(plan.staves)]].to_numpy()
     _, oor_all, _ = roundness(r_all)
+    margin = corner_margin(r_all, stave_half_width(plan.radius_m, plan.staves))
     return {
         "tag": plan.tag,
         "cell": "cylinder",
@@ -245,6 +279,9 @@ def cylinder_report(
             "roundness_tolerance": tol,
             "round_within_tolerance": bool(oor_max <= tol),
             "centre_offset_max_m": float(np.max(curve["centre_offset_m"].to_numpy())),
+            "stave_half_width_m": stave_half_width(plan.radius_m, plan.staves),
+            "corner_margin_min_m": float(np.min(margin)),
+            "corners_closed": bool(np.min(margin) > 0.0),
             "radius_change": float(curve["radius_m"].iloc[-1] / curve["radius_m"].iloc[0] - 1.0),
             "final_axial_strain": float(curve["axial_strain"].iloc[-1]),
         },
