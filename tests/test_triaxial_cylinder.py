@@ -21,7 +21,7 @@ import pandas as pd
 import pytest
 
 from regomech.engine.liggghts import Engine
-from regomech.errors import ConfigError
+from regomech.errors import ConfigError, EngineError
 from regomech.experiments import triaxial
 from regomech.experiments import triaxial_cylinder as cyl
 from regomech.io.dump import read_dump
@@ -204,3 +204,30 @@ def test_cylinder_fields_validated_and_cube_is_the_default() -> None:
         d["triaxial"].update(update)
         with pytest.raises(ConfigError, match=field):
             study_from_dict(d)
+
+
+def test_failed_cylinder_checks_fail_the_run(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A test whose radial stress, roundness or membrane check failed makes run() raise, naming
+    the field of each band (the cells are replaced by fabricated results: no engine)."""
+    study = make_study()
+
+    def fake_cell(plan: Any, *args: Any) -> tuple[pd.DataFrame, dict[str, Any]]:
+        curve = pd.DataFrame({"sigma3_Pa": [plan.sigma3_Pa] * 3, "axial_strain": [0.0, 0.01, 0.02],
+                              "deviator_stress_Pa": [0.0, 1.0, 2.0], "volumetric_strain": [0.0, 0.0, 0.0]})
+        sh = {"within_band": True, "lateral_stress_error_mean": 0.0, "lateral_stress_band": 0.05,
+              "worst_within_band": plan.index != 1, "lateral_stress_error_max_abs": 0.2, "radial_stress_worst_band": 0.1,
+              "round_within_tolerance": plan.index != 2, "out_of_roundness_max": 0.3, "roundness_tolerance": 0.15,
+              "corners_closed": True, "corner_margin_min_m": 0.01, "stave_half_width_m": 0.03}
+        rep = {"cell": "cylinder", "sigma3_Pa": plan.sigma3_Pa, "lost_grains": 0, "inserted_grains": 400,
+               "grains_outside_membrane": 3 if plan.index == 2 else 0, "shear": sh}
+        return curve, rep
+
+    monkeypatch.setattr(triaxial, "_run_cell", fake_cell)
+    monkeypatch.setattr(triaxial, "plot_stress_strain", lambda *a, **k: None)
+    with pytest.raises(EngineError) as err:
+        triaxial.run(study, tmp_path, Engine.from_config(study.engine), None, tmp_path / "fill")
+    msg = str(err.value)
+    assert "sigma3 = 5000 Pa: worst radial stress error" in msg and "radial_stress_worst_band" in msg
+    assert "sigma3 = 20000 Pa: out-of-roundness" in msg and "roundness_tolerance" in msg
+    assert "sigma3 = 20000 Pa: the membrane opened: 3 grains outside" in msg
+    assert (tmp_path / "triaxial" / "curves.csv").is_file() and not (tmp_path / "triaxial" / "strength.json").exists()
