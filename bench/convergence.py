@@ -231,15 +231,15 @@ def study_hash(st: Study) -> str:
     return hashlib.sha1(st.model_dump_json().encode()).hexdigest()[:16]
 
 
-def wait_for_load(ours_just_ran: bool) -> None:
-    limit = MAX_LOAD + (1.0 if ours_just_ran else 0.0)
+def wait_for_load(ours_just_ran: bool, max_load: float = MAX_LOAD) -> None:
+    limit = max_load + (1.0 if ours_just_ran else 0.0)
     while (la := C.loadavg()[0]) > limit:
         print(f"  load average {la:.2f} > {limit:.1f}: waiting", flush=True)
         time.sleep(30)
 
 
 def ensemble_rows(ex: Ensemble, mode: str, n: int, resume: bool, budget_s: float | None,
-                  factors: tuple[float, ...] = ENSEMBLE_FACTORS) -> list[dict[str, Any]]:
+                  factors: tuple[float, ...] = ENSEMBLE_FACTORS, max_load: float = MAX_LOAD) -> list[dict[str, Any]]:
     """Run ``n`` replicates at each of ``factors`` x the automatic step, interleaved.
 
     With ``resume`` a run whose recorded quantities match its study (hash) is not rerun. With
@@ -265,7 +265,7 @@ def ensemble_rows(ex: Ensemble, mode: str, n: int, resume: bool, budget_s: float
                 row = json.loads(rec.read_text())
                 row["resumed"] = True
             else:
-                wait_for_load(ran)
+                wait_for_load(ran, max_load)
                 t0 = time.monotonic()
                 row = {"experiment": ex.name, "factor": f, "dt_s": f * auto, "replicate": k,
                        "start_gap_plus_um": gap * 1e6, "study_hash": h, "error": None}
@@ -373,6 +373,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--budget-s", type=float, default=None, help="per ensemble: start no replicate that would run past this")
     p.add_argument("--factors", default=",".join(f"{f:g}" for f in ENSEMBLE_FACTORS),
                    help="ensembles: step factors, largest first (default 1,0.5); each is compared with the next")
+    p.add_argument("--max-load", type=float, default=MAX_LOAD,
+                   help=f"ensembles: start a run only below this load average (default {MAX_LOAD}; the quantities do not depend on it)")
     args = p.parse_args(argv)
     ens_factors = tuple(float(x) for x in args.factors.split(","))
     if len(ens_factors) < 2 or list(ens_factors) != sorted(ens_factors, reverse=True) or min(ens_factors) <= 0:
@@ -412,7 +414,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n{name}: ensembles of {n} at {' and '.join(f'{f:g}' for f in ens_factors)} x the automatic step",
               flush=True)
         t0 = time.monotonic()
-        rows = ensemble_rows(ex, mode, n, args.resume, args.budget_s, ens_factors)
+        rows = ensemble_rows(ex, mode, n, args.resume, args.budget_s, ens_factors, args.max_load)
         by_pair = {}
         for f1, f2 in zip(ens_factors, ens_factors[1:]):
             comps = [compare(rows, q, f1, f2) for q in ex.quantities]
