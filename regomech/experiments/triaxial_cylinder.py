@@ -43,9 +43,8 @@ import numpy as np
 import pandas as pd
 
 from regomech.analysis.contact import inertial_number
-from regomech.errors import ParseError
 from regomech.study.models import Study
-from regomech.experiments.triaxial_report import CURVE_COLUMNS
+from regomech.experiments.triaxial_report import CURVE_COLUMNS, curve_columns, shear_rows
 
 if TYPE_CHECKING:  # the plan is made by regomech.experiments.triaxial, which imports this module
     from regomech.experiments.triaxial import CellPlan
@@ -161,12 +160,7 @@ def roundness(r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def cylinder_curve(hist: pd.DataFrame, plan: "CellPlan", study: Study, solid_volume_m3: float) -> pd.DataFrame:
     """Shear curve of one cylinder test (the cube's columns plus :data:`CYLINDER_COLUMNS`)."""
     s3 = plan.sigma3_Pa
-    tri = study.triaxial
-    h = hist[hist["step"] >= plan.shear_start_step].reset_index(drop=True)
-    if len(h) < 3 or int(h["step"].iloc[0]) != plan.shear_start_step:
-        raise ParseError(
-            f"history of test sigma3={s3:g} Pa has no row at the start of shear (step {plan.shear_start_step})"
-        )
+    h = shear_rows(hist, plan)
     names = stave_names(plan.staves)
     r = h[[f"R{s}" for s in names]].to_numpy()
     f = h[[f"F{s}" for s in names]].to_numpy()
@@ -176,37 +170,10 @@ def cylinder_curve(hist: pd.DataFrame, plan: "CellPlan", study: Study, solid_vol
     srr = f.sum(axis=1) / (sides.sum(axis=1) * lz)
     stave_err = np.abs(f / (sides * lz[:, None]) / s3 - 1.0).max(axis=1)
     szz = 0.5 * (h["Fzp"] + h["Fzm"]).to_numpy() / area
-    vol = area * lz
-    p = (szz + 2.0 * srr) / 3.0
     mean_r, oor, offset = roundness(r)
-    d_mean = 2.0 * study.grains.mean_radius_m()
-    rho = study.grains.density_kgm3
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inertial = np.where(p > 0, inertial_number(tri.axial_strain_rate_per_s, d_mean, rho, np.where(p > 0, p, 1.0)), np.nan)
-    return pd.DataFrame(
-        {
-            "sigma3_Pa": s3,
-            "time_s": h["step"].to_numpy() * plan.dt_s,
-            "axial_strain": 1.0 - lz / lz[0],
-            "volumetric_strain": 1.0 - vol / vol[0],
-            "sigma1_Pa": szz,
-            "sigma3_meas_Pa": srr,
-            "deviator_stress_Pa": szz - srr,
-            "mean_stress_Pa": p,
-            "void_ratio": vol / solid_volume_m3 - 1.0,
-            "inertial_number": inertial,
-            "lateral_stress_error": srr / s3 - 1.0,
-            "sigma_xx_Pa": np.nan,
-            "sigma_yy_Pa": np.nan,
-            "height_m": lz,
-            "volume_m3": vol,
-            "radius_m": mean_r,
-            "out_of_roundness": oor,
-            "centre_offset_m": offset,
-            "stave_stress_error_max_abs": stave_err,
-        },
-        columns=[*CURVE_COLUMNS, *CYLINDER_COLUMNS],
-    )
+    cols = curve_columns(h, plan, study, solid_volume_m3, lz, area * lz, szz, srr)
+    cols.update(radius_m=mean_r, out_of_roundness=oor, centre_offset_m=offset, stave_stress_error_max_abs=stave_err)
+    return pd.DataFrame(cols, columns=[*CURVE_COLUMNS, *CYLINDER_COLUMNS])
 
 
 def cylinder_report(

@@ -33,13 +33,7 @@ def shear_curve(
     (compression and contraction positive); stresses are wall forces over current face
     areas, opposite walls averaged; ``time_s`` is time since the start of the test.
     """
-    s3 = plan.sigma3_Pa
-    tri = study.triaxial
-    h = hist[hist["step"] >= plan.shear_start_step].reset_index(drop=True)
-    if len(h) < 3 or int(h["step"].iloc[0]) != plan.shear_start_step:
-        raise ParseError(
-            f"history of test sigma3={s3:g} Pa has no row at the start of shear (step {plan.shear_start_step})"
-        )
+    h = shear_rows(hist, plan)
     lx = (h["Xp"] - h["Xm"]).to_numpy()
     ly = (h["Yp"] - h["Ym"]).to_numpy()
     lz = (h["Zp"] - h["Zm"]).to_numpy()
@@ -47,33 +41,51 @@ def shear_curve(
     sxx = 0.5 * (h["Fxp"] + h["Fxm"]).to_numpy() / ax
     syy = 0.5 * (h["Fyp"] + h["Fym"]).to_numpy() / ay
     szz = 0.5 * (h["Fzp"] + h["Fzm"]).to_numpy() / az
-    vol = lx * ly * lz
-    s3m = 0.5 * (sxx + syy)
-    p = (szz + 2.0 * s3m) / 3.0
+    cols = curve_columns(h, plan, study, solid_volume_m3, lz, lx * ly * lz, szz, 0.5 * (sxx + syy))
+    cols.update(sigma_xx_Pa=sxx, sigma_yy_Pa=syy)
+    return pd.DataFrame(cols, columns=list(CURVE_COLUMNS))
+
+
+def shear_rows(hist: pd.DataFrame, plan: CellPlan) -> pd.DataFrame:
+    """The history rows from the start of shear on (ParseError if that row is missing)."""
+    h = hist[hist["step"] >= plan.shear_start_step].reset_index(drop=True)
+    if len(h) < 3 or int(h["step"].iloc[0]) != plan.shear_start_step:
+        raise ParseError(
+            f"history of test sigma3={plan.sigma3_Pa:g} Pa has no row at the start of shear (step {plan.shear_start_step})"
+        )
+    return h
+
+
+def curve_columns(
+    h: pd.DataFrame, plan: CellPlan, study: Study, solid_volume_m3: float,
+    height_m: np.ndarray, volume_m3: np.ndarray, sigma1_Pa: np.ndarray, sigma3_meas_Pa: np.ndarray,
+) -> dict[str, Any]:
+    """The :data:`CURVE_COLUMNS` of a cell of any shape from its height, volume and the two
+    measured principal stresses (``sigma_xx_Pa``, ``sigma_yy_Pa`` NaN: a cube sets them)."""
+    s3 = plan.sigma3_Pa
+    p = (sigma1_Pa + 2.0 * sigma3_meas_Pa) / 3.0
     d_mean = 2.0 * study.grains.mean_radius_m()
     rho = study.grains.density_kgm3
     with np.errstate(divide="ignore", invalid="ignore"):
-        inertial = np.where(p > 0, inertial_number(tri.axial_strain_rate_per_s, d_mean, rho, np.where(p > 0, p, 1.0)), np.nan)
-    return pd.DataFrame(
-        {
-            "sigma3_Pa": s3,
-            "time_s": h["step"].to_numpy() * plan.dt_s,
-            "axial_strain": 1.0 - lz / lz[0],
-            "volumetric_strain": 1.0 - vol / vol[0],
-            "sigma1_Pa": szz,
-            "sigma3_meas_Pa": s3m,
-            "deviator_stress_Pa": szz - s3m,
-            "mean_stress_Pa": p,
-            "void_ratio": vol / solid_volume_m3 - 1.0,
-            "inertial_number": inertial,
-            "lateral_stress_error": s3m / s3 - 1.0,
-            "sigma_xx_Pa": sxx,
-            "sigma_yy_Pa": syy,
-            "height_m": lz,
-            "volume_m3": vol,
-        },
-        columns=list(CURVE_COLUMNS),
-    )
+        inertial = np.where(p > 0, inertial_number(study.triaxial.axial_strain_rate_per_s, d_mean, rho,
+                                                   np.where(p > 0, p, 1.0)), np.nan)
+    return {
+        "sigma3_Pa": s3,
+        "time_s": h["step"].to_numpy() * plan.dt_s,
+        "axial_strain": 1.0 - height_m / height_m[0],
+        "volumetric_strain": 1.0 - volume_m3 / volume_m3[0],
+        "sigma1_Pa": sigma1_Pa,
+        "sigma3_meas_Pa": sigma3_meas_Pa,
+        "deviator_stress_Pa": sigma1_Pa - sigma3_meas_Pa,
+        "mean_stress_Pa": p,
+        "void_ratio": volume_m3 / solid_volume_m3 - 1.0,
+        "inertial_number": inertial,
+        "lateral_stress_error": sigma3_meas_Pa / s3 - 1.0,
+        "sigma_xx_Pa": np.nan,
+        "sigma_yy_Pa": np.nan,
+        "height_m": height_m,
+        "volume_m3": volume_m3,
+    }
 
 
 def cell_report(
