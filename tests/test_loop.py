@@ -1,8 +1,9 @@
 """The measured-data loop (regomech.calibration.loop) against the real engine, on the shipped synthetic datasets.
 
 The datasets (studies/measured/, made by make_datasets.py) hide an effect the sidecar does not
-declare; NAME.truth.json says which, and with what magnitude. The loop runs with the same base
-study (bed seed) as the generator. All loops of this module share one DEM cache, so the runs
+declare; NAME.truth.json says which, and with what magnitude. The data were made from another
+realisation of the soil than the loop's model (another bed seed, the declared size classes each
+split in two: make_datasets.py), so the loop never meets its own realisation. All loops of this module share one DEM cache, so the runs
 they have in common (the reference, the star design, the replicate, the candidates' design runs)
 run once. The candidate list is restricted per test to keep the module to a few minutes; the
 CLI default considers the whole catalogue.

@@ -72,8 +72,13 @@ def _triax(tmp: Path, csv: str = TRIAX_CSV, sidecar: str = TRIAX_SIDECAR) -> Pat
 
 
 # ---------------------------------------------------------------- good files
-@pytest.mark.parametrize("name", ["wheel_plain", "wheel_rig_torque", "wheel_compaction", "wheel_cohesion", "wheel_rolling",
-                                  "triax_rolling", "triax_plain", "triax_cohesion"])
+SHIPPED = ["wheel_plain", "wheel_rig_torque", "wheel_compaction", "wheel_cohesion", "wheel_rolling", "wheel_crust",
+           "triax_rolling", "triax_plain", "triax_cohesion", "pair_wheel", "pair_triax"]
+SHIPPED_SLIP = ["slip_plain"]
+BASE_OF_KIND = {"wheel": "base_wheel.toml", "triaxial": "base_triaxial.toml", "slip_curve": "base_testbed.toml"}
+
+
+@pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_datasets_load(name: str) -> None:
     m = load_measured(MEASURED / f"{name}.toml")
     assert m.name == name
@@ -94,10 +99,69 @@ def test_shipped_datasets_load(name: str) -> None:
         assert word not in text
 
 
+@pytest.mark.parametrize("name", SHIPPED_SLIP)
+def test_shipped_slip_curves_load(name: str) -> None:
+    m = load_measured(MEASURED / f"{name}.toml")
+    assert m.kind == "slip_curve" and m.name == name
+    assert m.free == {"contact.friction": (0.3, 0.7)}
+    assert m.study_path is not None and m.study_path.name == "base_testbed.toml"
+    assert len(m.frame) >= 3 and set(m.channels) >= {"drawbar_pull_N", "sinkage_m"}
+    side = tomllib.loads((MEASURED / f"{name}.toml").read_text())
+    assert "slip" not in side["conditions"].get("testbed", {})
+    assert all(spec.relative > 0 for spec in m.noise_spec.values())
+
+
+def _declared_mass_mean_radius(size: dict) -> float:
+    return float(sum(r * f for r, f in zip(size["radii_m"], size["mass_fractions"])))
+
+
+@pytest.mark.parametrize("name", SHIPPED + SHIPPED_SLIP)
+def test_shipped_datasets_are_not_the_models_realisation(name: str) -> None:
+    """No inverse crime (issue #15 item 9): every dataset is poured at a bed seed other than its model's
+    (and the loop's replicate, the model's + 1), from another grain realisation, and says so."""
+    from regomech.study.load import read_study_dict, study_from_dict
+
+    truth = __import__("json").loads((MEASURED / f"{name}.truth.json").read_text())
+    side = tomllib.loads((MEASURED / f"{name}.toml").read_text())
+    base = MEASURED / (side.get("study") or BASE_OF_KIND[truth["kind"]])
+    model_seed = study_from_dict(read_study_dict(base)).bed.seed
+    assert truth["inverse_crime"] is False
+    assert truth["model_bed_seed"] == model_seed
+    assert truth["data_bed_seed"] not in (model_seed, model_seed + 1)
+    assert truth["study"]["bed"]["seed"] == truth["data_bed_seed"]  # the run that made the data
+    assert "seed" not in side["conditions"].get("bed", {})  # never declared: the model keeps its own
+    # another grain realisation: the declared size law's classes, not the declared sizes themselves,
+    # with the same mass-weighted mean radius
+    declared = side["conditions"]["grains"]["size"]
+    poured = truth["study"]["grains"]["size"]
+    assert truth["realisation"]["grains"]["size"] == poured
+    assert sorted(poured["radii_m"]) != sorted(declared["radii_m"])
+    assert _declared_mass_mean_radius(poured) == pytest.approx(_declared_mass_mean_radius(declared), rel=1e-6)
+    # outputs hold relative paths only
+    assert not Path(side["data"]).is_absolute() and not Path(side.get("study", "x")).is_absolute()
+    assert str(REPO) not in (MEASURED / f"{name}.toml").read_text()
+
+
+def test_synthetic_refuses_the_models_seed() -> None:
+    from regomech.study.load import read_study_dict
+    from regomech.testing.synthetic import check_realisation
+
+    base = read_study_dict(MEASURED / "base_wheel.toml")
+    for seed in (21, 22):
+        with pytest.raises(ConfigError, match="prove nothing"):
+            check_realisation(base, {**base, "bed": {**base["bed"], "seed": seed}})
+    assert check_realisation(base, {**base, "bed": {**base["bed"], "seed": 7001}}) == {"model_bed_seed": 21,
+                                                                                        "data_bed_seed": 7001}
+
+
 def test_noise_declared_or_estimated_and_said_so() -> None:
     declared = load_measured(MEASURED / "wheel_rig_torque.toml")
-    assert declared.noise == {"torque_Nm": 0.01, "sinkage_m": 0.0002}
-    assert set(declared.noise_source.values()) == {"declared"}
+    # relative noise (issue #15 item 9): torque 5 mN m + 5 %, sinkage 0.1 mm + 1 %, as make_datasets.py declares
+    assert declared.noise_spec["torque_Nm"].absolute == 0.005 and declared.noise_spec["torque_Nm"].relative == 0.05
+    assert declared.noise_spec["sinkage_m"].absolute == 0.0001 and declared.noise_spec["sinkage_m"].relative == 0.01
+    t = declared.frame["torque_Nm"].to_numpy()
+    np.testing.assert_allclose(declared.noise_sigma("torque_Nm"), np.sqrt(0.005 ** 2 + (0.05 * t) ** 2))
+    assert all(s.startswith("declared") and "relative" in s for s in declared.noise_source.values())
     est = load_measured(MEASURED / "wheel_plain.toml")
     assert all("estimated" in s for s in est.noise_source.values())
     assert 0 < est.noise["sinkage_m"] < 0.002 and 0 < est.noise["torque_Nm"] < 0.1
