@@ -26,6 +26,7 @@ from regomech.calibration import effects as fx
 from regomech.study.load import read_study_dict, study_from_dict
 from regomech.calibration.compare import Comparison
 from regomech.calibration.evaluator import Evaluator
+from regomech.calibration.criteria import MIN_ERROR_DROP
 from regomech.calibration.loop import run_loop
 from regomech.calibration.measured import load_measured
 
@@ -175,7 +176,10 @@ def test_rig_friction_torque_is_attributed_to_the_rig(rig: dict[str, Any]) -> No
     assert all(e["kind"] == "apparatus" for e in rig["effects_added"]), "a soil effect took the rig's torque"
     assert rig["effects_added"][0]["kind"] == "apparatus"
     assert _value(rig, "rig_friction_torque", "T_rig_Nm") == pytest.approx(t, rel=RIG_TORQUE_REL_TOL)
-    assert rig["final_error"] <= 0.5 * rig["baseline_error"]
+    # data from another bed keeps the realisation floor the model cannot remove (the null case,
+    # wheel_plain, ends at error 0.12): the rig torque removes at least the loop's own
+    # significance share of the error, not the half an inverse-crime dataset allowed
+    assert rig["final_error"] <= (1.0 - MIN_ERROR_DROP) * rig["baseline_error"]
     # the rig torque needs no DEM run of its own
     cand = next(c for c in rig["rounds"][0]["candidates"] if c["name"] == "rig_friction_torque")
     assert cand["dem_runs"] <= 1 and cand["delta_bic"] < -10
