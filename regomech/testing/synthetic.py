@@ -287,11 +287,11 @@ def synthesize_slip_curve(
             d = get_effect(e_name).study(d, effects[e_name])
             for p, v in effects[e_name].items():
                 dem_params[f"{e_name}:{p}"] = float(v)
-    requests = []
+    requests: list[tuple[dict[str, float], dict[str, Any], str]] = []
     for slip, beta in points:
-        p = copy.deepcopy(d)
-        p["testbed"]["slip"], p["testbed"]["slip_angle_deg"] = float(slip), float(beta)
-        requests.append(({**dem_params, "slip": float(slip), "slip_angle_deg": float(beta)}, p,
+        point = copy.deepcopy(d)
+        point["testbed"]["slip"], point["testbed"]["slip_angle_deg"] = float(slip), float(beta)
+        requests.append(({**dem_params, "slip": float(slip), "slip_angle_deg": float(beta)}, point,
                          f"synthetic:{name}:slip={slip:g},angle={beta:g}"))
     runs = evaluator.evaluate(requests)
     bad = [r for r in runs if not r.ok]
