@@ -157,3 +157,41 @@ def test_a_second_segfault_is_a_failure(engine: Engine, tmp_path: Path) -> None:
     assert "Segmentation fault" in (info.value.excerpt or "")
     prov = json.loads((deck.parent / "provenance.json").read_text())
     assert len(prov["segfault_reruns"]) == 1 and prov["returncode"] == -11
+
+
+def _teardown_reporting_liggghts(tmp_path: Path, engine: Engine, report: str) -> Engine:
+    """The real LIGGGHTS, then ``report`` printed as a helper process would at teardown, exit 0:
+    what the rare crash of sessions 4 and 5 looked like (the deck had finished)."""
+    wrapper = tmp_path / "liggghts-teardown"
+    wrapper.write_text(
+        "#!/bin/sh\n"
+        'case " $* " in *" -in "*)\n'
+        f'  "{engine.resolved_executable()}" "$@" || exit $?\n'
+        f"  printf '%s\\n' {report}\n"
+        "  exit 0;;\n"
+        "esac\n"
+        f'exec "{engine.resolved_executable()}" "$@"\n'
+    )
+    wrapper.chmod(0o755)
+    return Engine(executable=str(wrapper))
+
+
+OMPI_REPORT = ("'[vm:04207] *** Process received signal ***' '[vm:04207] Signal: Segmentation fault (11)' "
+               "'[vm:04207] Signal code: Address not mapped (1)' '[vm:04207] *** End of error message ***'")
+
+
+def test_a_crash_report_after_a_finished_deck_is_a_warning(engine: Engine, tmp_path: Path) -> None:
+    eng = _teardown_reporting_liggghts(tmp_path, engine, OMPI_REPORT)
+    deck = _write(tmp_path, TINY_DECK.format(steps=200))
+    res = eng.run(deck)
+    assert res.returncode == 0
+    assert any("after LIGGGHTS finished its deck" in w for w in res.warnings)
+    prov = json.loads((deck.parent / "provenance.json").read_text())
+    assert any("Segmentation fault" in line for line in prov["teardown_crash"])
+
+
+def test_a_crash_report_with_other_problems_still_fails(engine: Engine, tmp_path: Path) -> None:
+    eng = _teardown_reporting_liggghts(tmp_path, engine, OMPI_REPORT + " 'Segmentation fault'")
+    deck = _write(tmp_path, TINY_DECK.format(steps=200))
+    with pytest.raises(EngineError, match="problems in its output"):
+        eng.run(deck)

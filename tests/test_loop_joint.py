@@ -141,5 +141,6 @@ def test_offsets_on_either_measurement_are_confounded(pair: list[Path], tmp_path
     s = run_loop(ms, bases, tmp_path / "out", evaluator=RecordedEvaluator(tmp_path / "c"),  # type: ignore[arg-type]
                  candidates=["drawbar_pull_offset"], study_source=sources)
     (c,) = s["confounded"]
-    assert c["effects"] == ["drawbar_pull_offset@straight", "drawbar_pull_offset@yawed"]
+    # both named (in the order of their BIC, which the recorded reference curve decides)
+    assert sorted(c["effects"]) == ["drawbar_pull_offset@straight", "drawbar_pull_offset@yawed"]
     assert s["effects_added"] == [] and "no measurement kind separates them" in c["message"]

@@ -70,7 +70,7 @@ def test_resume_after_a_kill_runs_only_the_unfinished_runs(engine: Any, tmp_path
     assert res.returncode == 0, res.stderr[-3000:]
     err = res.stderr
     assert f"resuming on {cache}: {len(done)} run(s) done" in err
-    assert f"{len(done)} from the cache" in err  # batch 1 asked again for all six, ran only the others
+    assert f"{len(done)} from the cache" in err, err  # batch 1 asked again for all six, ran only the others
     after = _records(cache)
     for cid, rec in done.items():  # read back, not run again
         assert after[cid]["finished_at"] == rec["finished_at"] and after[cid]["attempts"] == rec["attempts"]

@@ -121,16 +121,21 @@ def test_free_spin_inputs_checked_at_validation() -> None:
         _study(drive="towed", slip=0.3)
 
 
-def test_free_spin_fields_keep_prescribed_slip_case_ids() -> None:
+def test_free_spin_fields_and_case_ids() -> None:
+    """The drive fields are part of a testbed case's identity, and of nothing else's: a case ID
+    hashes only the rig tables its steps read (regomech.study.identity)."""
     from regomech.study.identity import case_id
 
     plain = _study()
-    assert "drive" not in plain.model_dump(mode="json")["testbed"]  # IDs from before the field stay
+    assert plain.model_dump(mode="json")["testbed"]["drive"] == "slip"
     assert case_id(_study(drive="slip")) == case_id(plain)
     towed = _study(drive="towed")
     assert case_id(towed) != case_id(plain)
     assert study_from_dict(towed.model_dump(mode="json")).testbed.drive == "towed"
-    assert "slip" not in towed.model_dump(mode="json")["testbed"]
+    assert "slip" not in towed.model_dump(mode="json")["testbed"]  # an outcome of a free spin, not an input
+    # a study that does not run the testbed keeps its ID whatever the testbed table says
+    fill_only = plain.model_copy(update={"steps": ("fill",)})
+    assert case_id(fill_only) == case_id(towed.model_copy(update={"steps": ("fill",)}))
 
 
 def test_slip_curve_takes_measured_slip_of_free_spin_points() -> None:

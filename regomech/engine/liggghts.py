@@ -295,6 +295,12 @@ class Engine:
                 run_dir=str(run_dir),
             )
         bad = scan_for_problems(log, screen, allow_patterns)
+        teardown = _teardown_crash_report(rc, bad)
+        if teardown:
+            # LIGGGHTS exited 0, so its deck ran to the end; the report is OpenMPI's, of a helper
+            # process (the singleton's orted) dying at teardown, after every output was written
+            _note_teardown_crash(run_dir / "provenance.json", teardown)
+            bad = []
         if rc != 0 or bad:
             what = f"exit code {rc}" if rc != 0 else "problems in its output"
             raise EngineError(
@@ -302,7 +308,8 @@ class Engine:
                 excerpt=failure_excerpt(log, screen),
                 run_dir=str(run_dir),
             )
-        warn = tuple(
+        warn = ((f"WARNING: an OpenMPI helper process reported a crash after LIGGGHTS finished its deck "
+                 f"(exit 0; {len(teardown)} report line(s) kept in provenance.json, teardown_crash)",) if teardown else ()) + tuple(
             f"WARNING: LIGGGHTS died of a segmentation fault (exit {c['returncode']}) after {c['wall_s']:.1f} s "
             f"and was run again; its output is kept as {', '.join(c['kept'])}"
             for c in crashes
@@ -337,6 +344,31 @@ class Engine:
                 raise
         rc = proc.returncode if proc.returncode is not None else -9
         return rc, time.monotonic() - t0, timed_out
+
+
+#: OpenMPI's signal report: every line prefixed "[host:pid]" (its handler's format)
+_OMPI_REPORT_RE = re.compile(r"^\[[^\]\s]+:\d+\] ")
+
+
+def _teardown_crash_report(returncode: int, bad: Sequence[str]) -> list[str]:
+    """The problem lines, if they are only OpenMPI's signal report and LIGGGHTS itself exited 0.
+
+    Seen about once in 150 runs on Debian's build (sessions 4 and 5): the deck finishes, prints
+    its last ``run 0`` statistics, and a "[host:pid] Signal: Segmentation fault" report follows
+    while the exit status is 0. LIGGGHTS exits 0 only at the end of its input, so the run is
+    complete; any other problem line, or a non-zero exit, is still a failure."""
+    if returncode != 0 or not bad or not all(_OMPI_REPORT_RE.match(line) for line in bad):
+        return []
+    return list(bad)
+
+
+def _note_teardown_crash(provenance: Path, lines: list[str]) -> None:
+    try:
+        record = json.loads(provenance.read_text())
+    except (OSError, ValueError):
+        return
+    record["teardown_crash"] = lines[:20]
+    _write_provenance(provenance, record)
 
 
 def _died_of_segfault(returncode: int, screen: Path) -> bool:
