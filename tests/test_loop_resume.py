@@ -79,5 +79,9 @@ def test_resume_after_a_kill_runs_only_the_unfinished_runs(engine: Any, tmp_path
     summary = json.loads((out / "loop" / "summary.json").read_text())
     assert summary["dem_runs_cached"] == len(done)
     assert summary["dem_runs"] == summary["dem_evaluations"] - len(done)
-    assert summary["cost"]["by_effect"]["baseline"]["cached"] + summary["cost"]["by_effect"].get(
-        "rolling_resistance", {}).get("cached", 0) == len(done)
+    # the ledger counts requests: every resumed run is a cached request, and so is a later request
+    # of this loop for a run it already made (a confirming fit on a design point, data-dependent)
+    cached = summary["cost"]["by_effect"]["baseline"]["cached"] + summary["cost"]["by_effect"].get(
+        "rolling_resistance", {}).get("cached", 0)
+    assert cached >= len(done)
+    assert sum(g["runs"] for g in summary["cost"]["by_effect"].values()) == summary["dem_runs"]
