@@ -149,7 +149,8 @@ class TestbedConfig(FrozenModel):
     )
     travel_m: Num = Field(
         0.15, gt=0.0, le=50.0, description="carriage travel while driving (default 0.15 m: the reference wheel is "
-        "steady from 0.05 m at slip 0.2 and from 0.075 m at slip 0.5; bench/testbed_cost.py)"
+        "steady from 0.05 m at slip 0.2 and from 0.075 m at slip 0.5 in a 7 cm bed, bench/testbed_cost.py; in the "
+        "10 cm bed of studies/single_wheel_testbed.toml 8 of its 10 points still drift at 0.15 m)"
     )
     start_gap_m: Num = Field(0.002, ge=0.0, le=0.5, description="gap between the lowest grouser and the bed surface at the start")
     wall_margin_diameters: Num = Field(
