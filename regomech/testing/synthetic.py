@@ -72,6 +72,22 @@ def check_realisation(base: Mapping[str, Any], gen: Mapping[str, Any]) -> dict[s
     return {"model_bed_seed": model_seed, "data_bed_seed": data_seed}
 
 
+
+def _data_study(
+    base: Mapping[str, Any], conditions: Mapping[str, Any], realisation: Mapping[str, Any] | None,
+    effects: Mapping[str, Any],
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The study that makes the data (base, then the declared conditions, then the generator-only
+    realisation) and its checked seeds; the effects' names are checked against the catalogue."""
+    for e in effects:
+        get_effect(e)
+    d = deep_merge(dict(base), conditions)
+    seeds: dict[str, Any] = {}
+    if realisation is not None:
+        d = deep_merge(d, realisation)
+        seeds = check_realisation(base, d)
+    return d, seeds
+
 def synthesize(
     base: Mapping[str, Any],
     kind: str,
@@ -107,16 +123,10 @@ def synthesize(
     study key (relative to ``out_dir``). Returns the paths and the truth.
     """
     effects = dict(effects or {})
-    for e in effects:
-        get_effect(e)
     rng = np.random.default_rng(seed)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    d = deep_merge(dict(base), conditions)
-    seeds: dict[str, Any] = {}
-    if realisation is not None:
-        d = deep_merge(d, realisation)
-        seeds = check_realisation(base, d)
+    d, seeds = _data_study(base, conditions, realisation, effects)
     specs = noise_specs(noise)
     compare = dict(compare or {})
     if kind == "wheel":
@@ -265,16 +275,10 @@ def synthesize_slip_curve(
     (sidecar forms, e.g. ``{absolute = 0.05, relative = "5%"}``) is added to the mean and declared.
     """
     effects = dict(effects or {})
-    for e in effects:
-        get_effect(e)
     rng = np.random.default_rng(seed)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    d = deep_merge(dict(base), conditions)
-    seeds: dict[str, Any] = {}
-    if realisation is not None:
-        d = deep_merge(d, realisation)
-        seeds = check_realisation(base, d)
+    d, seeds = _data_study(base, conditions, realisation, effects)
     specs = noise_specs(noise)
     d.pop("sweep", None)
     d["steps"] = ["fill", "testbed"]
