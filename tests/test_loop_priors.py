@@ -192,3 +192,15 @@ def test_a_joint_effect_is_fitted_around_a_run_that_has_it(tmp_path: Path) -> No
     both = add("s1", {"bed_compaction:pour_friction": 0.2, **crust}, "screen:crust")
     assert joint_anchor(lp, comp, ["bed_compaction", "crust"]) is both
     assert joint_anchor(lp, design, ["crust"]) is design
+
+
+def test_the_dry_run_plan_lists_priors_and_ties(tmp_path: Path) -> None:
+    """``regomech loop --dry-run`` shows what the loop will believe before any run: each prior and tie."""
+    from regomech.calibration.plan import plan_loop
+
+    m = _measurement(tmp_path, '[priors]\n"contact.rolling_friction" = { value = 0.1, sd = 0.05 }\n'
+                               '[ties]\n"walls.friction" = "contact.friction"\n')
+    plan = plan_loop(m, read_study_dict(STUDY), candidates=["rolling_resistance"], model_noise=False)
+    (name,) = plan["measurements"]
+    assert any(p.startswith("contact.rolling_friction = 0.1 +- 0.05") for p in plan["priors"][name])
+    assert plan["ties"][name] == ["contact.wall_friction = contact.friction"]  # the alias, resolved

@@ -53,6 +53,8 @@ def plan_loop(
         "skipped_points": lp.skipped_points,
         "free": {s.key: [s.lo, s.hi] for s in lp.free},
         "shared": {s.key: [lp.legs[i].name for i in lp.free_legs[s.key]] for s in lp.free},
+        "priors": {leg.name: [pr.describe() for pr in leg.m.priors.priors.values()] for leg in lp.legs},
+        "ties": {leg.name: [t.describe() for t in leg.m.priors.tie_list] for leg in lp.legs},
         "candidates": [e.name for e in lp.cands],
         "not_applicable": lp.not_applicable,
         "runs": runs,

@@ -86,6 +86,9 @@ class Tie:
     to: str
     factor: float = 1.0
 
+    def describe(self) -> str:
+        return f"{self.field} = {self.to}" if self.factor == 1.0 else f"{self.field} = {self.factor:g} x {self.to}"
+
 
 @dataclass(frozen=True)
 class Priors:

@@ -168,6 +168,10 @@ def _dry_run(args: argparse.Namespace, candidates: list[str] | None) -> int:
           + (", ".join(f"{k} [{lo:g}, {hi:g}]" + (" shared" if k in shared else "") for k, (lo, hi) in plan["free"].items())
              or "none")
           + f"; candidates {', '.join(plan['candidates']) or 'none'}")
+    for name in plan["measurements"]:
+        for what_, items in (("prior", plan["priors"][name]), ("tie", plan["ties"][name])):
+            for item in items:
+                print(f"{what_} ({name}): {item}")
     for note in plan["notes"]:
         print(f"note: {note}")
     for sk in plan["skipped_points"]:
