@@ -204,3 +204,18 @@ def test_the_dry_run_plan_lists_priors_and_ties(tmp_path: Path) -> None:
     (name,) = plan["measurements"]
     assert any(p.startswith("contact.rolling_friction = 0.1 +- 0.05") for p in plan["priors"][name])
     assert plan["ties"][name] == ["contact.wall_friction = contact.friction"]  # the alias, resolved
+
+
+def test_an_effect_parameter_prior_is_charged_while_the_effect_is_off(tmp_path: Path) -> None:
+    """A drawbar-pull offset believed 0.5 +- 0.25 N: the baseline (no offset, so 0 N) pays
+    ((0 - 0.5) / 0.25)^2 = 4; the effect at its prior's value pays nothing. Leaving a believed
+    apparatus effect out is not free."""
+    m = _measurement(tmp_path, '[priors]\n"drawbar_pull_offset:offset_N" = { value = 0.5, sd = 0.25 }\n')
+    lp = _loop(m, ["drawbar_pull_offset"])
+    (e,) = lp.cands
+    ref = lp.reference_params()
+    assert e.key("offset_N") not in ref
+    assert lp.penalty(ref) == pytest.approx(4.0)
+    assert lp.penalty({**ref, e.key("offset_N"): 0.5}) == pytest.approx(0.0)
+    assert lp.penalty({**ref, e.key("offset_N"): 1.0}) == pytest.approx(4.0)
+    assert _loop(_measurement(tmp_path), ["drawbar_pull_offset"]).penalty(ref) == 0.0  # no prior: as before

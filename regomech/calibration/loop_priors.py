@@ -43,12 +43,25 @@ def effect_start(lp: LoopRun, e: Effect, study_dict: Mapping[str, Any]) -> dict[
 
 
 def prior_penalty(lp: LoopRun, params: Mapping[str, float]) -> float:
-    """The priors' chi-square of a loop parameter vector; 0.0 without priors (numbers as before)."""
+    """The priors' chi-square of a loop parameter vector; 0.0 without priors (numbers as before).
+
+    An effect's own parameter with a prior (``effect:param``, e.g. a rig torque of 0.1 +- 0.02 N m)
+    is charged also while the effect is off, at its off value: a model without the rig torque
+    contradicts that prior as much as one with it at 0 does, so leaving the effect out must not
+    look free. That term is the prior's untruncated Gaussian (finite), so a prior whose bounds
+    exclude the off value still lets the baseline be scored."""
     total = 0.0
     for k, x in params.items():
         pr = key_prior(k, lp.legs, lp.priors)
         if pr is not None:
             total += pr.penalty(float(x))
+    for e in lp.cands:
+        for p in e.params:
+            k = e.key(p.name)
+            pr = key_prior(k, lp.legs, lp.priors)
+            if k in params or pr is None or ":" not in pr.field or pr.fixed:
+                continue
+            total += ((p.off_value(lp.leg_of(e).model) - pr.value) / pr.sd) ** 2
     return total
 
 
