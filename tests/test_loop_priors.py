@@ -219,3 +219,11 @@ def test_an_effect_parameter_prior_is_charged_while_the_effect_is_off(tmp_path: 
     assert lp.penalty({**ref, e.key("offset_N"): 0.5}) == pytest.approx(0.0)
     assert lp.penalty({**ref, e.key("offset_N"): 1.0}) == pytest.approx(4.0)
     assert _loop(_measurement(tmp_path), ["drawbar_pull_offset"]).penalty(ref) == 0.0  # no prior: as before
+
+
+def test_fixing_an_effect_parameter_away_from_its_off_value_is_refused(tmp_path: Path) -> None:
+    """A fixed effect parameter drops the effect, so a fixed rig offset of 0.3 N would be ignored
+    without a word: refused, naming the key, the off value and the way out."""
+    with pytest.raises(ConfigError, match=r"drawbar_pull_offset:offset_N.*fixing .* at 0.3 is not supported.*off value 0"):
+        _measurement(tmp_path, '[priors]\n"drawbar_pull_offset:offset_N" = { value = 0.3, fixed = true }\n')
+    _measurement(tmp_path, '[priors]\n"drawbar_pull_offset:offset_N" = { value = 0.0, fixed = true }\n')  # at off: fine

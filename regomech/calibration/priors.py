@@ -185,7 +185,26 @@ def _read_prior(key: str, spec: Any, source: str) -> Prior:
         raise ConfigError(f"{where}: value {value:g} must lie within [lo, hi] = [{lo:g}, {hi:g}]")
     if lo == hi and sd > 0:
         raise ConfigError(f"{where}: lo = hi = {lo:g} leaves no room for sd = {sd:g}")
-    return Prior(_field_name(key, where), value, sd, lo, hi)
+    name = _field_name(key, where)
+    if sd == 0.0 and ":" in name:
+        _check_fixed_effect_param(name, value, where)
+    return Prior(name, value, sd, lo, hi)
+
+
+def _check_fixed_effect_param(name: str, value: float, where: str) -> None:
+    """A fixed ``effect:param`` removes its effect from the candidates, so the model holds the
+    effect's off value; fixing it anywhere else would be silently ignored, and is refused."""
+    eff, par = name.split(":", 1)
+    if eff not in CATALOGUE:
+        return  # _check_target names the unknown effect
+    try:
+        p = CATALOGUE[eff].param(par)
+    except ConfigError:
+        return
+    if not callable(p.off) and value != float(p.off):
+        raise ConfigError(f"{where}: fixing {name} at {value:g} is not supported: a fixed effect parameter takes "
+                          f"the effect out of the loop, which then holds its off value {float(p.off):g}; "
+                          f"fix it only at {float(p.off):g}, or give a tight sd (a prior keeps the effect a candidate)")
 
 
 def _read_tie(key: str, spec: Any, source: str) -> Tie:
