@@ -86,6 +86,15 @@ def high_friction_run(engine: Engine, tmp_path_factory: pytest.TempPathFactory) 
     return _run(make_study(contact={"friction": 0.8}), engine, tmp_path_factory.mktemp("triax_mu08"))
 
 
+#: Two-sphere clumps of aspect 1.5, radii volume-equivalent to the base's spheres.
+CLUMPS = {"kind": "multisphere", "n_spheres": 2, "aspect_ratio": 1.5}
+
+
+@pytest.fixture(scope="module")
+def clump_run(engine: Engine, tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
+    return _run(make_study(grains={"shape": CLUMPS}), engine, tmp_path_factory.mktemp("triax_clumps"))
+
+
 @pytest.fixture(scope="module")
 def cohesive_run(engine: Engine, tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
     # SJKR pulls contacts in: about 28 % mean overlap at 20 kPa (regomech.study.timestep), accepted explicitly
@@ -192,6 +201,29 @@ def test_sjkr_cohesion_gives_a_cohesion_intercept(
     assert all(t["lost_grains"] == 0 for t in coh["tests"])
 
 
+@pytest.mark.engine
+def test_clumps_complete_the_cell_and_are_stronger_than_spheres(
+    base_run: tuple[dict[str, Any], Path], clump_run: tuple[dict[str, Any], Path]
+) -> None:
+    """Elongated grains interlock: at the same grain friction a clump specimen (aspect 1.5) is
+    stronger than spheres of equal volume (measured 43.6 against 35.1 deg). Grain counts are
+    clumps, not spheres, and the solid volume is the clumps' (mass(all) is the bodies' mass)."""
+    spheres, clumps = base_run[0], clump_run[0]
+    assert clumps["friction_angle_peak_deg"] > spheres["friction_angle_peak_deg"] + 3.0, (
+        spheres["friction_angle_peak_deg"], clumps["friction_angle_peak_deg"])
+    for t in clumps["tests"]:
+        assert t["lost_grains"] == 0
+        assert 0.5 * t["expected_grains"] < t["n_grains"] <= t["expected_grains"] * 1.05, t
+    cell = json.loads((clump_run[1] / "s1_5000" / "cell.json").read_text())
+    hist = (clump_run[1] / "s1_5000" / "screen.txt").read_text()
+    assert f"CELL_INSERTED grains {2 * cell['n_grains']} " in hist  # the deck counted spheres
+    # the solid fraction (from the clumps' volume) is physical: 0.76 measured at 20 kPa, above
+    # the spheres' 0.72 (elongated grains pack denser) and a nominal figure: these soft grains
+    # overlap ~13 % of a radius, so the sum of grain volumes counts the overlaps twice
+    for s in clumps["states"]:
+        assert 0.2 < 1.0 / (1.0 + s["critical_void_ratio"]) < 0.80
+
+
 # ---------------------------------------------------------------- no engine needed
 class _NoRunEngine(Engine):
     """An engine that fails the test if anything tries to run."""
@@ -265,10 +297,16 @@ def test_render_writes_decks_and_walls_without_running(tmp_path: Path) -> None:
     assert servo["axial_strain_rate_per_s"] == 0.5 and servo["wall_friction"] == 0.0
 
 
-def test_clumps_refused() -> None:
-    study = make_study(grains={"shape": {"kind": "multisphere", "n_spheres": 2, "aspect_ratio": 1.5}})
-    with pytest.raises(ConfigError, match=r"grains\.shape"):
-        triaxial.plan_triaxial(study)
+@pytest.mark.parametrize("cell", [{"cell": "cube"}, {"cell": "cylinder", "cylinder": {"staves": 10}}])
+def test_clump_cell_is_planned_with_the_multisphere_integrator(cell: dict[str, Any]) -> None:
+    """Clumps in either cell: the deck pours particletemplate/multisphere grains and integrates
+    them with fix multisphere, and the plan knows the deck's count(all) counts 2 spheres per grain."""
+    study = make_study(grains={"shape": CLUMPS}, triaxial=cell)
+    plan = triaxial.plan_triaxial(study)[0]
+    assert plan.spheres_per_grain == 2
+    text = plan.deck.text
+    assert "particletemplate/multisphere" in text and "multisphere allow_group_and_set yes" in text
+    assert "nve/sphere" not in text
 
 
 def test_cell_materials_have_smooth_walls() -> None:

@@ -259,7 +259,8 @@ CATALOGUE: dict[str, Effect] = {
             params=(Param("aspect_ratio", "-", 1.1, 1.8, aspect_start, "clump length / width", design=(0.5, 0.9),
                           start_field="grains.shape.aspect_ratio"),),
             apply=apply_elongated,
-            not_for={"triaxial": "the triaxial cell refuses clumps for now (regomech.experiments.triaxial)"},
+            not_for={"triaxial": "not offered on triaxial data yet: clumps run in the cell, but a clump cell costs about 1.4x "
+                      "a sphere cell and no triaxial loop case has been checked with this effect"},
         ),
         Effect(
             name="bed_compaction",

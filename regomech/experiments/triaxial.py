@@ -35,6 +35,7 @@ import numpy as np
 import pandas as pd
 
 from regomech.study.models import Study
+from regomech.study.soil import ClumpShape
 from regomech.experiments.decks import common_context
 from regomech.engine.liggghts import Engine, ProgressCallback
 from regomech.errors import ConfigError, EngineError, ParseError
@@ -120,6 +121,7 @@ class CellPlan:
     cell: str = "cube"
     staves: int = 0  # cylinder: number of staves
     radius_m: float = 0.0  # cylinder: initial apothem of the stave polygon
+    spheres_per_grain: int = 1  # multisphere clumps: the deck's count(all) counts spheres
 
     @property
     def history_columns(self) -> tuple[str, ...]:
@@ -174,12 +176,6 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
     dt = limits["dt_s"]
     width = tri.sample_width_m
     height = tri.height_to_width * width
-    if grains.shape.kind != "sphere":
-        raise ConfigError(
-            "grains.shape: the triaxial cell supports spheres only for now (with multisphere clumps "
-            "the deck's count() and mass() are per sphere, so grain counts and the solid volume are "
-            "not verified); use shape = { kind = \"sphere\" } with rolling resistance as a shape proxy"
-        )
     rmin, rmax = grains.min_radius_m(), grains.max_radius_m()
     if width < 4 * 2 * rmax:
         raise ConfigError(
@@ -318,6 +314,7 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
         cell=tri.cell,
         staves=n_staves,
         radius_m=radius if cylinder else 0.0,
+        spheres_per_grain=grains.shape.n_spheres if isinstance(grains.shape, ClumpShape) else 1,
     )
 
 
@@ -349,7 +346,9 @@ def render(study: Study, out_dir: Path, ranks: int, bed_dir: Path | None = None)
     return written
 
 
-def _parse_screen(screen: Path, cell: str = "cube") -> dict[str, Any]:
+def _parse_screen(screen: Path, cell: str = "cube", spheres_per_grain: int = 1) -> dict[str, Any]:
+    """The deck's marker lines; grain counts in grains (a clump of n spheres is one grain: the
+    deck's count(all) counts spheres, and a partly counted clump counts as lost)."""
     out: dict[str, Any] = {}
     lines = screen.read_text(errors="replace").splitlines()
     if found := MARKERS["cell_inserted"].find_all(lines):
@@ -375,6 +374,11 @@ def _parse_screen(screen: Path, cell: str = "cube") -> dict[str, Any]:
     for key in ("inserted", "consolidated", "final_n"):
         if key not in out:
             raise ParseError(f"{screen}: the deck's {key.upper()} line is missing (run incomplete?)")
+    if spheres_per_grain > 1:
+        out["inserted_spheres"] = out["inserted"]
+        out["inserted"] //= spheres_per_grain
+        out["consolidated"]["n"] //= spheres_per_grain
+        out["final_n"] //= spheres_per_grain
     return out
 
 
@@ -408,7 +412,7 @@ def _run_cell(
         progress=report if progress is not None else None,
         inputs={"study": study.model_dump(mode="json"), "step": "triaxial", "sigma3_Pa": plan.sigma3_Pa},
     )
-    screen = _parse_screen(result.screen, plan.cell)
+    screen = _parse_screen(result.screen, plan.cell, plan.spheres_per_grain)
     solid_volume = screen["mass_kg"] / study.grains.density_kgm3
     hist = read_history(plan, run_dir)
     hist.assign(time_s=hist["step"] * plan.dt_s).to_csv(run_dir / "history.csv", index=False, float_format="%.15g")
