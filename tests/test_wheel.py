@@ -187,6 +187,33 @@ def test_time_scaling_compares_rates_through_the_same_angle(engine: Engine, bed_
         ts = pd.read_csv(tmp_path / "time_scaling" / k / "wheel" / "timeseries.csv")
         revs.append(ts["wheel_angle_rad"].iloc[-1])
     assert revs[0] == pytest.approx(revs[1], rel=0.02)
+    # per wheel angle: both runs fill every bin, k = 1 against itself changes nothing, and the
+    # chosen factor is the largest safe one (k = 2 here only if its changes are within tolerance)
+    bins = pd.read_csv(tmp_path / "time_scaling" / "per_angle.csv")
+    assert set(bins["factor"]) == {1.0, 2.0}
+    assert (bins.groupby("factor")["bin"].nunique() == study.time_scaling.angle_bins).all()
+    assert (bins["samples"] > 0).all()
+    assert one["torque_per_angle_change"] == 0.0 and one["sinkage_per_angle_change"] == 0.0
+    assert two["torque_per_angle_change"] > 0.0
+    expect_two = (two["torque_per_angle_change"] <= study.time_scaling.torque_tolerance
+                  and two["sinkage_per_angle_change"] <= study.time_scaling.sinkage_tolerance)
+    assert two["safe"] is expect_two and comp["chosen_factor"] == (2.0 if expect_two else 1.0)
+    assert (tmp_path / "time_scaling" / "per_angle.png").is_file()
+
+
+def test_time_scaling_at_factor_one_is_the_plain_dig(bed_dir: Path, tmp_path: Path) -> None:
+    """k = 1 renders the very deck of the plain dig: the reference of the comparison is the
+    study's own run, not an approximation of it."""
+    from regomech.experiments import time_scaling as timescale
+
+    study = _study(spin_rate_rads=2.0, dig_s=0.4)
+    plain = wheel_step.render(study, tmp_path / "plain", 1, bed_dir)
+    scaled = wheel_step.render(timescale.scaled_study(study, 1.0), tmp_path / "x1", 1, bed_dir)
+    deck = next(p for p in plain if p.suffix == ".in")
+    deck1 = next(p for p in scaled if p.suffix == ".in")
+    assert deck.read_text() == deck1.read_text()
+    twice = wheel_step.render(timescale.scaled_study(study, 2.0), tmp_path / "x2", 1, bed_dir)
+    assert next(p for p in twice if p.suffix == ".in").read_text() != deck.read_text()
 
 
 def test_quasi_static_arm_carries_the_weight(engine: Engine, bed_dir: Path, tmp_path: Path) -> None:

@@ -65,8 +65,10 @@ class TimeScalingConfig(FrozenModel):
     same number of revolutions, to show whether a DEM speed-up changes torque and sinkage."""
 
     factors: tuple[Annotated[Num, Field(gt=0.0, le=1000.0)], ...] = Field((1.0, 4.0), min_length=2, max_length=8)
-    torque_tolerance: Num = Field(0.15, gt=0.0, le=1.0, description="relative change deemed safe")
-    sinkage_tolerance: Num = Field(0.25, gt=0.0, le=1.0)
+    torque_tolerance: Num = Field(0.05, gt=0.0, le=1.0, description="torque change per wheel angle deemed safe "
+                                  "(mean |T_k - T_1| over the angle bins / mean T_1)")
+    sinkage_tolerance: Num = Field(0.10, gt=0.0, le=1.0, description="sinkage change per wheel angle deemed safe")
+    angle_bins: int = Field(8, ge=2, le=200, description="wheel-angle bins over which the runs are compared")
 
     @field_validator("factors")
     @classmethod
