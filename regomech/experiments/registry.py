@@ -127,7 +127,7 @@ register(Experiment("wheel", "regomech.experiments.wheel", needs_bed=True, summa
                     study_tables=("wheel",), description="a wheel digging in place on a pivoting arm (Knuth et al. 2012)"))
 register(Experiment("triaxial", "regomech.experiments.triaxial", needs_bed=False, summary_file="triaxial/strength.json",
                     table_file="triaxial/curves.csv", templates=("triaxial.in.j2",), stress_scale="triaxial",
-                    study_tables=("triaxial",), description="servo triaxial cell and Mohr-Coulomb fit"))
+                    study_tables=("triaxial",), description="servo triaxial cell (poured, or a core from the bed) and Mohr-Coulomb fit"))
 register(Experiment("time_scaling", "regomech.experiments.time_scaling", needs_bed=True,
                     summary_file="time_scaling/comparison.json", templates=("wheel_dig.in.j2",), stress_scale="wheel",
                     study_tables=("wheel", "time_scaling"), description="the dig at 1x and k x the spin rate over the same revolutions"))

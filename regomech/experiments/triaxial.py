@@ -7,7 +7,9 @@ isotropically to sigma3, then sheared at a constant axial strain rate while the 
 lateral walls keep sigma3. The curves of all tests go to ``mohr_coulomb`` for c and phi.
 
 The specimen is poured in its own cell (the fill's bed is not used): one soil atom type
-from ``study.grains`` / ``study.contact`` (bed layers are ignored) and one wall type.
+from ``study.grains`` / ``study.contact`` (bed layers are ignored) and one wall type. With
+``triaxial.specimen = "core"`` (cylinder cell only) it is instead a cylinder of grains cut out of
+the study's filled bed, positions kept (:mod:`regomech.experiments.triaxial_core`).
 
 ``triaxial.cell = "cylinder"`` replaces the four lateral walls by the servo staves of a
 polygonal cylinder (``triaxial_cylinder.in.j2``, law and measurements in
@@ -56,6 +58,7 @@ from regomech.engine.render import RenderedDeck, render_template
 from regomech.util import write_json_atomic, write_text_atomic
 from regomech.experiments.triaxial_report import cell_report, shear_curve
 from regomech.experiments import triaxial_cylinder as cyl
+from regomech.experiments import triaxial_core as core_mod
 from regomech.experiments.triaxial_servo import (
     CELL_WALL_FRICTION,
     PLATEN_GAIN,
@@ -120,6 +123,8 @@ class CellPlan:
     cell: str = "cube"
     staves: int = 0  # cylinder: number of staves
     radius_m: float = 0.0  # cylinder: initial apothem of the stave polygon
+    domain: tuple[float, ...] = ()  # the simulation box (xlo xhi ylo yhi zlo zhi)
+    specimen: str = "poured"
 
     @property
     def history_columns(self) -> tuple[str, ...]:
@@ -174,6 +179,10 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
     dt = limits["dt_s"]
     width = tri.sample_width_m
     height = tri.height_to_width * width
+    cored = tri.specimen == "core"
+    if cored:  # the cell starts around the core's grains: apothem R + r_max, platens +-(H/2 + r_max)
+        r_start, height = core_mod.cell_envelope(study)
+        width = 2.0 * r_start
     if grains.shape.kind != "sphere":
         raise ConfigError(
             "grains.shape: the triaxial cell supports spheres only for now (with multisphere clumps "
@@ -181,9 +190,9 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
             "not verified); use shape = { kind = \"sphere\" } with rolling resistance as a shape proxy"
         )
     rmin, rmax = grains.min_radius_m(), grains.max_radius_m()
-    if width < 4 * 2 * rmax:
+    if tri.sample_width_m < 4 * 2 * rmax:
         raise ConfigError(
-            f"triaxial.sample_width_m = {width:.4g} m holds fewer than 4 of the largest grains "
+            f"triaxial.sample_width_m = {tri.sample_width_m:.4g} m holds fewer than 4 of the largest grains "
             f"(diameter {2 * rmax:.4g} m); use at least {8 * rmax:.4g} m"
         )
     if tri.cell == "cylinder":
@@ -227,6 +236,10 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
     domain = [-ext_xy - margin, ext_xy + margin, -ext_xy - margin, ext_xy + margin, -ext_z - margin, ext_z + margin]
     phi0 = tri.initial_solid_fraction
     mass = phi0 * v_cell * grains.density_kgm3
+    if cored:  # an estimate until the core is cut (its record has the count); bed solid fraction ~0.6
+        mass = core_mod.EXPECTED_SOLID_FRACTION * math.pi * (0.5 * tri.sample_width_m) ** 2 * (
+            tri.height_to_width * tri.sample_width_m) * grains.density_kgm3
+    expected = int(round(_grain_count(grains, mass)))
     # the same seeds at every sigma3: each test starts from the same grain cloud, so the
     # tests differ by their confining pressure only (less scatter in the fit)
     seeds = seed_primes(study.bed.seed, 3 + len(grains.bins()))
@@ -277,6 +290,9 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
             "history_file": HISTORY_FILE,
             "history_columns": list(cyl.history_columns(n_staves) if cylinder else HISTORY_COLUMNS),
             "dump_file": DUMP_FILE,
+            "core": None if not cored else {
+                "data_file": core_mod.CORE_DATA, "bed": "fill/bed.json",
+            },
         }
     )
     if cylinder:
@@ -314,10 +330,12 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
         consolidation_steps=consolidation_steps,
         rest_steps=rest_steps,
         shear_steps=shear_steps,
-        expected_grains=int(round(_grain_count(grains, mass))),
+        expected_grains=expected,
         cell=tri.cell,
         staves=n_staves,
         radius_m=radius if cylinder else 0.0,
+        domain=tuple(domain),
+        specimen=tri.specimen,
     )
 
 
@@ -326,25 +344,39 @@ def plan_triaxial(study: Study, ranks: int = 1) -> list[CellPlan]:
     return [plan_cell(study, k + 1, s3, ranks) for k, s3 in enumerate(study.triaxial.confining_pressures_Pa)]
 
 
-def _write_cell(plan: CellPlan, run_dir: Path) -> list[Path]:
+def _write_cell(plan: CellPlan, run_dir: Path, core: core_mod.Core | None = None) -> list[Path]:
     run_dir.mkdir(parents=True, exist_ok=True)
     written = [plan.deck.write(run_dir)]
     for name, (corners, hint) in plan.walls.items():
         written.append(write_rectangle_stl(run_dir / name, corners, hint))
+    if core is not None:
+        written.append(core_mod.write_core_data(core, plan, run_dir / core_mod.CORE_DATA, 2))
     return written
+
+
+def _take_core(study: Study, bed_dir: Path | None) -> core_mod.Core | None:
+    """The core of a ``specimen = "core"`` study (None for a poured one)."""
+    if study.triaxial.specimen != "core":
+        return None
+    if bed_dir is None or not (Path(bed_dir) / "bed.json").is_file():
+        raise EngineError(f"triaxial.specimen = 'core' needs the study's filled bed; none in {bed_dir}")
+    return core_mod.take_core(study, Path(bed_dir))
 
 
 # ---------------------------------------------------------------- registry API
 def render(study: Study, out_dir: Path, ranks: int, bed_dir: Path | None = None) -> list[Path]:
     """Write the deck and wall STLs of every confining pressure into ``out_dir/triaxial/<tag>/``.
 
-    ``bed_dir`` is unused: the cell pours its own specimen.
+    A poured cell does not use ``bed_dir``; a core (``specimen = "core"``) is cut from it and
+    written as ``core.data`` when the bed has been filled (else the decks only).
     """
     base = Path(out_dir) / STEP_DIR
     plans = plan_triaxial(study, ranks)
+    filled = bed_dir is not None and (Path(bed_dir) / "bed.json").is_file()
+    core = _take_core(study, bed_dir) if filled else None
     written: list[Path] = []
     for plan in plans:
-        written.extend(_write_cell(plan, base / plan.tag))
+        written.extend(_write_cell(plan, base / plan.tag, core))
     written.append(write_json_atomic(base / "servo.json", servo_record(study, plans)))
     return written
 
@@ -394,9 +426,9 @@ def read_history(plan: CellPlan, run_dir: Path) -> pd.DataFrame:
 
 def _run_cell(
     plan: CellPlan, study: Study, run_dir: Path, engine: Engine,
-    progress: ProgressCallback | None, offset: int, grand_total: int,
+    progress: ProgressCallback | None, offset: int, grand_total: int, core: core_mod.Core | None = None,
 ) -> tuple[pd.DataFrame, dict[str, Any]]:
-    deck = _write_cell(plan, run_dir)[0]
+    deck = _write_cell(plan, run_dir, core)[0]
 
     def report(done: int, total: int) -> None:
         if progress is not None:
@@ -426,6 +458,9 @@ def _run_cell(
     rep["overlap"] = record_and_check_overlap(
         cell_study(study), "triaxial", final[final["step"] == final["step"].max()], run_dir, max_types=1
     )
+    if core is not None:
+        rep["expected_grains"] = core.record["n_grains"]
+        rep["specimen"] = "core"
     write_json_atomic(run_dir / "cell.json", rep)
     return curve, rep
 
@@ -450,13 +485,16 @@ def run(
         engine = dataclasses.replace(engine, ranks=1)
     plans = plan_triaxial(study, engine.ranks)
     base.mkdir(parents=True, exist_ok=True)
+    core = _take_core(study, bed_dir)
+    if core is not None:
+        write_json_atomic(base / core_mod.CORE_RECORD, core.record)
     write_json_atomic(base / "servo.json", servo_record(study, plans))
     grand_total = sum(p.total_steps for p in plans)
     curves: list[pd.DataFrame] = []
     reports: list[dict[str, Any]] = []
     offset = 0
     for plan in plans:
-        curve, rep = _run_cell(plan, study, base / plan.tag, engine, progress, offset, grand_total)
+        curve, rep = _run_cell(plan, study, base / plan.tag, engine, progress, offset, grand_total, core)
         offset += plan.total_steps
         curves.append(curve)
         reports.append(rep)
@@ -516,6 +554,7 @@ def run(
         "tests": reports,
         "cell": {
             "kind": study.triaxial.cell,
+            "specimen": study.triaxial.specimen,
             **({"staves": study.triaxial.cylinder.staves} if study.triaxial.cell == "cylinder" else {}),
             "sample_width_m": study.triaxial.sample_width_m,
             "sample_height_m": study.triaxial.sample_width_m * study.triaxial.height_to_width,
@@ -525,6 +564,7 @@ def run(
         },
         "servo": "servo.json",
         "curves": "curves.csv",
+        **({"core": core.record, "core_record": core_mod.CORE_RECORD} if core is not None else {}),
     }
     write_json_atomic(base / "strength.json", out)
     return json.loads((base / "strength.json").read_text())

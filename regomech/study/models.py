@@ -28,7 +28,14 @@ from regomech.study.timestep import (
 
 from regomech.study.base import FrozenModel
 from regomech.study.soil import Bed, Contact, Grains, check_cohesion, check_pair_cohesion
-from regomech.study.rigs import TestbedConfig, TimeScalingConfig, TriaxialConfig, WheelConfig, check_testbed_fits
+from regomech.study.rigs import (
+    TestbedConfig,
+    TimeScalingConfig,
+    TriaxialConfig,
+    WheelConfig,
+    check_testbed_fits,
+    core_fit_problems,
+)
 
 
 GRAVITY_PRESETS_MS2: dict[str, float] = {"earth": 9.81, "mars": 3.71, "moon": 1.62}
@@ -191,6 +198,14 @@ class Study(FrozenModel):
     def _testbed_fits(self) -> "Study":
         if "testbed" in self.steps:
             check_testbed_fits(self)
+        return self
+
+    @model_validator(mode="after")
+    def _core_fits(self) -> "Study":
+        if "triaxial" in self.steps and self.triaxial.specimen == "core":
+            problems = core_fit_problems(self)
+            if problems:
+                raise ValueError("; ".join(problems))
         return self
 
     # ----- derived quantities

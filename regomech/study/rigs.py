@@ -307,6 +307,23 @@ class CylinderCell(FrozenModel):
     )
 
 
+class CoreSpec(FrozenModel):
+    """Where the core is taken from the study's filled bed (``triaxial.specimen = "core"``): a
+    vertical cylinder ``triaxial.sample_width_m`` across and ``height_to_width`` x that tall, its
+    grains chosen by their centres (a grain whose centre lies inside is in the core)."""
+
+    centre_x_m: Num = Field(0.0, ge=-10.0, le=10.0, description="core axis x in the bed (the bed's centre is 0)")
+    centre_y_m: Num = Field(0.0, ge=-10.0, le=10.0, description="core axis y in the bed (the bed's centre is 0)")
+    base_height_m: Num | None = Field(
+        None, ge=0.0, le=10.0, description="height of the core's bottom above the bed floor (default: "
+        "clearance_grains largest-grain diameters)"
+    )
+    clearance_grains: Num = Field(
+        3.0, ge=2.0, le=20.0, description="least distance from the core to the bed's side walls, floor and "
+        "surface, in largest-grain diameters (the packing is ordered within about 2-3 diameters of a wall)"
+    )
+
+
 class TriaxialConfig(FrozenModel):
     """A servo triaxial cell: lateral walls (``cell = "cube"``: four planar walls of a prism;
     ``"cylinder"``: the staves of a polygonal cylinder) servo sigma3 x face area, the platens
@@ -317,6 +334,11 @@ class TriaxialConfig(FrozenModel):
         "servo staves (triaxial.cylinder)"
     )
     cylinder: CylinderCell = Field(default_factory=CylinderCell)
+    specimen: Literal["poured", "core"] = Field(
+        "poured", description="poured: a loose cloud poured into the cell and consolidated; core: a cylinder "
+        "of grains taken out of the study's filled bed (triaxial.core), positions kept (cell = 'cylinder')"
+    )
+    core: CoreSpec = Field(default_factory=CoreSpec)
 
     confining_pressures_Pa: tuple[Annotated[Num, Field(ge=50.0, le=1e8)], ...] = Field(
         (5e3, 10e3, 20e3, 40e3), min_length=1, max_length=20
@@ -352,15 +374,84 @@ class TriaxialConfig(FrozenModel):
                 f"triaxial.cylinder is read only with triaxial.cell = 'cylinder' (cell = '{self.cell}'): "
                 "set cell = 'cylinder' or remove the [triaxial.cylinder] table"
             )
+        if self.specimen != "core" and "core" in self.model_fields_set:
+            raise ValueError(
+                f"triaxial.core is read only with triaxial.specimen = 'core' (specimen = '{self.specimen}'): "
+                "set specimen = 'core' or remove the [triaxial.core] table"
+            )
+        if self.specimen == "core" and self.cell != "cylinder":
+            raise ValueError(
+                f"triaxial.cell = '{self.cell}': a core (triaxial.specimen = 'core') is cut as a cylinder and "
+                "tested in the cylindrical cell; set cell = 'cylinder'"
+            )
         return self
 
     @model_serializer(mode="wrap")
     def _omit_unused_cylinder(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        """Dumps leave the ``cylinder`` table out of a cube cell: it is refused there as an input
-        (a dump read back, as a sweep case is, must validate)."""
+        """Dumps leave the ``cylinder`` table out of a cube cell and the ``core`` table (and the
+        default ``specimen = "poured"``) out of a poured specimen: they are refused there as inputs
+        (a dump read back, as a sweep case is, must validate), and a poured study's case ID stays
+        what it was before cores existed."""
         data: dict[str, Any] = handler(self)
         if self.cell != "cylinder":
             data.pop("cylinder", None)
+        if self.specimen != "core":
+            data.pop("core", None)
+            data.pop("specimen", None)
         return data
+
+
+def core_placement(study: "Study") -> tuple[float, float, float]:
+    """(core base height, core height, clearance) in metres, from ``triaxial`` and the grains."""
+    tri = study.triaxial
+    clearance = tri.core.clearance_grains * 2.0 * study.grains.max_radius_m()
+    base = clearance if tri.core.base_height_m is None else tri.core.base_height_m
+    return base, tri.height_to_width * tri.sample_width_m, clearance
+
+
+def core_fit_problems(study: "Study", surface_height_m: float | None = None) -> list[str]:
+    """Why the core of ``study`` does not fit its bed (empty if it does), each naming the field and
+    its allowed range. The surface is ``bed.fill_height_m`` before the fill, the measured surface
+    (``fill/bed.json`` ``surface_height_m``) once it has run."""
+    tri, bed = study.triaxial, study.bed
+    radius = 0.5 * tri.sample_width_m
+    base, height, clear = core_placement(study)
+    problems = []
+    if bed.layers:
+        problems.append(
+            f"bed.layers: a core is taken from a bed of one material (the cell has one grain type); this bed has "
+            f"{len(bed.layers)} layers"
+        )
+    for name, centre, size in (("x", tri.core.centre_x_m, bed.length_m), ("y", tri.core.centre_y_m, bed.width_m)):
+        room = 0.5 * size - radius - clear
+        if room < 0.0:
+            problems.append(
+                f"triaxial.sample_width_m = {tri.sample_width_m:.4g} m: the core and its clearance of "
+                f"triaxial.core.clearance_grains = {tri.core.clearance_grains:g} largest-grain diameters "
+                f"({clear:.4g} m) to each wall need a bed at least {2 * (radius + clear):.4g} m along {name} "
+                f"(it is {size:.4g} m); allowed sample_width_m <= {max(0.0, size - 2 * clear):.4g} m"
+            )
+        elif abs(centre) > room * (1.0 + 1e-12):
+            problems.append(
+                f"triaxial.core.centre_{name}_m = {centre:.4g} m puts the core within {clear:.4g} m "
+                f"(clearance_grains = {tri.core.clearance_grains:g} diameters) of a side wall; allowed range "
+                f"{-room:.4g} to {room:.4g} m"
+            )
+    surface = bed.fill_height_m if surface_height_m is None else surface_height_m
+    what = "bed.fill_height_m" if surface_height_m is None else "the filled bed's measured surface"
+    top_room = surface - clear - height
+    if top_room < clear:
+        problems.append(
+            f"triaxial.height_to_width = {tri.height_to_width:g}: a core {height:.4g} m tall with {clear:.4g} m "
+            f"clearance below and above needs a bed at least {height + 2 * clear:.4g} m deep ({what} is "
+            f"{surface:.4g} m)"
+        )
+    elif not (clear * (1.0 - 1e-12) <= base <= top_room * (1.0 + 1e-12)):
+        problems.append(
+            f"triaxial.core.base_height_m = {base:.4g} m: the core ({height:.4g} m tall) must stay "
+            f"{clear:.4g} m (clearance_grains = {tri.core.clearance_grains:g} diameters) above the floor and below "
+            f"the surface ({what}: {surface:.4g} m); allowed range {clear:.4g} to {top_room:.4g} m"
+        )
+    return problems
 
 
