@@ -125,6 +125,7 @@ class CellPlan:
     radius_m: float = 0.0  # cylinder: initial apothem of the stave polygon
     domain: tuple[float, ...] = ()  # the simulation box (xlo xhi ylo yhi zlo zhi)
     specimen: str = "poured"
+    atom_types: int = 2  # grain and wall types of the deck (a core's data file declares them)
 
     @property
     def history_columns(self) -> tuple[str, ...]:
@@ -336,6 +337,7 @@ def plan_cell(study: Study, index: int, sigma3_Pa: float, ranks: int = 1) -> Cel
         radius_m=radius if cylinder else 0.0,
         domain=tuple(domain),
         specimen=tri.specimen,
+        atom_types=mat.n_types,
     )
 
 
@@ -350,7 +352,7 @@ def _write_cell(plan: CellPlan, run_dir: Path, core: core_mod.Core | None = None
     for name, (corners, hint) in plan.walls.items():
         written.append(write_rectangle_stl(run_dir / name, corners, hint))
     if core is not None:
-        written.append(core_mod.write_core_data(core, plan, run_dir / core_mod.CORE_DATA, 2))
+        written.append(core_mod.write_core_data(core, plan, run_dir / core_mod.CORE_DATA, plan.atom_types))
     return written
 
 
