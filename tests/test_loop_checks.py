@@ -102,8 +102,9 @@ def test_dry_run_lists_the_first_batch_and_runs_nothing(guard: Path, tmp_path: P
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     assert "inputs valid; free contact.friction [0.3, 0.7]" in captured.out
-    assert "batch 1: 8 DEM run(s)" in captured.out
-    for role in ("reference", "baseline-design", "replicate", "design:rolling_resistance", "design:bed_compaction"):
+    assert "batch 1: 10 DEM run(s)" in captured.out  # the default 3 replicates (bed seed + 1 .. + 3)
+    for role in ("reference", "baseline-design", "replicate", "replicate-2", "replicate-3", "design:rolling_resistance",
+                 "design:bed_compaction"):
         assert role in captured.out
     assert "core-hours" in captured.out and "nothing was run" in captured.out
     assert not guard.exists() and not (tmp_path / "out").exists()

@@ -229,6 +229,7 @@ def _cli(argv: list[str]) -> int:
     (["--executor", "slurm", "--mem", "lots"], "--mem"),
     (["--executor", "slurm", "--poll", "0"], "--poll"),
     (["--jobs", "0"], "--jobs = 0"),
+    (["--replicates", "0"], "--replicates = 0"),
 ])
 def test_cli_loop_refuses_bad_executor_options(extra: list[str], message: str, tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str],

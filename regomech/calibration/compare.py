@@ -15,6 +15,7 @@ from regomech.errors import ConfigError, EngineError
 from regomech.calibration.measured import Measured
 from regomech.util import get_dotted
 from regomech.calibration.evaluator import RunOutput
+from regomech.calibration.realisations import SMOOTH_BINS, VAR_FLOOR_FRACTION, realisation_variance
 
 
 # ---------------------------------------------------------------- aligning model output
@@ -230,18 +231,20 @@ class Comparison:
     def set_run_noise(self, frame: pd.DataFrame) -> None:
         """The model's own noise from one run's output (none for binned series; see PointComparison)."""
 
-    def set_model_noise(self, y_ref: np.ndarray, y_rep: np.ndarray) -> None:
-        """Model noise from a replicate (bed seed + 1): mean square bin difference per series."""
-        d = y_rep - y_ref
+    def set_model_noise(self, y_ref: np.ndarray, *y_reps: np.ndarray) -> None:
+        """Model noise from replicates of the reference at other bed seeds: per bin, 2 x the
+        realisations' variance, smoothed within each series
+        (:func:`~regomech.calibration.realisations.realisation_variance`)."""
+        ys = [y_ref, *y_reps]
+        v = realisation_variance(ys, [slice(s.offset, s.offset + len(s.meas)) for s in self.series])
+        self.model_var = v
         info: dict[str, Any] = {}
         for s in self.series:
-            ds = d[s.offset:s.offset + len(s.meas)]
-            v = float(np.mean(ds**2))
-            self.model_var[s.offset:s.offset + len(s.meas)] = v
-            info.setdefault(s.channel, []).append(math.sqrt(v))
+            info.setdefault(s.channel, []).append(math.sqrt(float(np.mean(v[s.offset:s.offset + len(s.meas)]))))
         self.model_noise = {
-            "method": "replicate: RMS difference of the bins of two DEM runs differing only in bed.seed",
+            "method": f"replicates: {len(ys)} DEM realisations differing only in bed.seed (the reference and "
+                      f"{len(y_reps)} replicate(s)); per bin 2 x their variance (ddof 1), smoothed over "
+                      f"{SMOOTH_BINS} bins, floored at {VAR_FLOOR_FRACTION:g} x the series mean",
+            "realisations": len(ys),
             "per_channel": {c: float(np.mean(v)) for c, v in info.items()},
         }
-
-

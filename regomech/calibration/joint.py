@@ -164,9 +164,9 @@ class JointComparison(Comparison):
             leg.comp.set_run_noise(f)
         self._refresh()
 
-    def set_model_noise(self, y_ref: np.ndarray, y_rep: np.ndarray) -> None:
+    def set_model_noise(self, y_ref: np.ndarray, *y_reps: np.ndarray) -> None:
         for i, leg in enumerate(self.legs):
-            leg.comp.set_model_noise(self.part(i, y_ref), self.part(i, y_rep))
+            leg.comp.set_model_noise(self.part(i, y_ref), *(self.part(i, y) for y in y_reps))
         self._refresh()
 
 

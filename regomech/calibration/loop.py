@@ -19,18 +19,18 @@ leg against one measurement (:mod:`regomech.calibration.measured`) and predicts 
 
 3. **Likelihood.** Residual bins are Gaussian with variance ``sigma_noise^2 / n_bin + s_model^2``:
    the declared measurement noise (or one estimated from the high-frequency part of the signal,
-   said so in the report) averaged over the bin's samples, plus the **model noise** -- the mean
-   square difference of the bins of two DEM runs that differ only in the bed seed (one replicate
-   run). It is the error floor of a model with the right physics, since a real soil and the DEM
-   bed are different realisations. ``chi2`` sums over all bins; ``BIC = chi2 + k ln n``
+   said so in the report) averaged over the bin's samples, plus the **model noise** -- per bin, 2 x
+   the variance of the reference and its ``replicates`` (default 3) at bed seeds + 1 .. + N
+   (:mod:`regomech.calibration.realisations`). It is the error floor of a model with the right
+   physics, since a real soil and the DEM bed are different realisations. ``chi2`` sums over all bins; ``BIC = chi2 + k ln n``
    (``k`` fitted parameters, ``n`` bins).
 
 4. **Calibration** of the declared ``[free]`` parameters, with few DEM runs: a star design (the
    reference at mid-range, then 10 % and 90 % of each range), an output-space surrogate (each bin's
    model value as a quadratic in each parameter, additive over parameters), a bounded fit of the
    surrogate (grid, then L-BFGS-B from scipy), and one confirming DEM run at the optimum. The
-   calibrated baseline is the best DEM-evaluated run. Parameter uncertainties are
-   ``sqrt(diag(2 H^-1))`` of the chi2 Hessian on the surrogate (Delta chi2 = 1).
+   calibrated baseline is the best DEM-evaluated run. Parameter intervals: a profile likelihood
+   through the noise and a bootstrap over the seeds (:mod:`regomech.calibration.uncertainty`).
 
 5. **Attribution.** Each candidate effect of :mod:`regomech.calibration.effects` that applies to the test is
    given its design runs at the reference (:meth:`~regomech.calibration.effects.Effect.design_points`:
@@ -111,6 +111,7 @@ from regomech.calibration.surrogate import (
 )
 from regomech.calibration.report import report_markdown, summary_dict, write_plots
 from regomech.calibration.uncertainty import uncertainties
+from regomech.calibration.realisations import DEFAULT_REPLICATES, is_replicate, replicate_index, replicate_role
 from regomech.calibration.attribution import decide, evaluate_candidate
 
 __all__ = ["DELTA_BIC_MAX", "MIN_ERROR_DROP", "Comparison", "Evaluator", "RunOutput", "model_study_dict", "run_loop", "loop_from_files"]
@@ -134,7 +135,8 @@ class LoopState:
 class LoopRun:
     def __init__(self, measured: Measured | Sequence[Measured], base: Mapping[str, Any] | Sequence[Mapping[str, Any]],
                  evaluator: Evaluator, candidates: Sequence[str] | None, log: Callable[[str], None],
-                 max_rounds: int, model_noise: bool, sources: Sequence[str] = ()) -> None:
+                 max_rounds: int, model_noise: bool, sources: Sequence[str] = (),
+                 replicates: int = DEFAULT_REPLICATES) -> None:
         ms = [measured] if isinstance(measured, Measured) else list(measured)
         bases = [base] * len(ms) if isinstance(base, Mapping) else list(base)
         self.legs = [Leg(m, b, model_study_dict(b, m), comparison_for(m), src)
@@ -145,6 +147,8 @@ class LoopRun:
         self.log = log
         self.max_rounds = max_rounds
         self.use_replicate = model_noise
+        self.n_replicates = max(1, int(replicates)) if model_noise else 0  # bed seed + 1 .. + N
+        self.realisations: list[np.ndarray] = []  # bin vectors of the reference and its replicates
         self.model = self.legs[0].model
         self.kind = "+".join(m.kind for m in ms)
         self.comp: Comparison = JointComparison(self.legs) if self.joint else self.legs[0].comp
@@ -213,8 +217,8 @@ class LoopRun:
                 d = get_effect(name).study(d, by_eff[name])
         if self.legs[leg].m.priors.tie_list:
             d = apply_ties(d, self.legs[leg].m.priors)
-        if role == "replicate":
-            d.setdefault("bed", {})["seed"] = int(get_dotted(d, "bed.seed", 12345)) + 1
+        if replicate_index(role):
+            d.setdefault("bed", {})["seed"] = int(get_dotted(d, "bed.seed", 12345)) + replicate_index(role)
         return d
 
     def cases(self, params: Mapping[str, float], role: str) -> tuple[dict[str, float], list[LegCases]]:
@@ -297,7 +301,7 @@ class LoopRun:
         return Score(run, chi2, k, self.comp.size, self.comp.errors(yo), fitted, yo)
 
     def family(self, dem_effects: set[str]) -> list[RunOutput]:
-        return [r for r in self.runs if r.ok and r.role != "replicate" and set(r.effects) == dem_effects]
+        return [r for r in self.runs if r.ok and not is_replicate(r.role) and set(r.effects) == dem_effects]
 
     def best(self, runs: Sequence[RunOutput], output_effects: Sequence[str], k: int) -> Score | None:
         scores = [self.score(r, output_effects, k) for r in runs if r.case_id in self.vectors]
@@ -354,8 +358,7 @@ class LoopRun:
         for s in self.free:
             for frac in DESIGN_FRACTIONS:
                 reqs.append(({**ref, s.key: snap_to_grid(s.lo + frac * (s.hi - s.lo), s.lo, s.hi)}, "baseline-design"))
-        if self.use_replicate:
-            reqs.append((dict(ref), "replicate"))
+        reqs += [(dict(ref), replicate_role(k)) for k in range(1, self.n_replicates + 1)]
         designs: dict[str, list[dict[str, float]]] = {}
         for e in self.cands:
             if not e.needs_dem:
@@ -379,7 +382,7 @@ class LoopRun:
             log(f"  point skipped: slip {sk['slip']:g}, slip angle {sk['slip_angle_deg']:g} deg (line {sk['line']}): {sk['reason']}")
         reqs, designs = self.batch1_requests(ref)
         log(f"batch 1: reference, {len(self.free) * len(DESIGN_FRACTIONS)} design run(s) of the free parameters, "
-            f"{'1 replicate, ' if self.use_replicate else ''}{sum(len(v) for v in designs.values())} candidate design run(s)")
+            f"{self.n_replicates} replicate(s), {sum(len(v) for v in designs.values())} candidate design run(s)")
         outs = self.run(reqs)
         reference = outs[0]
         if not reference.ok:
@@ -389,12 +392,14 @@ class LoopRun:
             self.comp.set_leg_noise(frames)
         else:
             self.comp.set_run_noise(frames[0])
-        if self.use_replicate:
-            rep = next(o for o in outs if o.role == "replicate")
-            if rep.ok and rep.case_id in self.vectors:
-                self.comp.set_model_noise(self.vectors[reference.case_id], self.vectors[rep.case_id])
+        if self.n_replicates:
+            reps = [o for o in outs if is_replicate(o.role)]
+            self.realisations = [self.vectors[o.case_id] for o in [reference, *reps] if o.ok and o.case_id in self.vectors]
+            if len(self.realisations) > 1:
+                self.comp.set_model_noise(*self.realisations)
             else:
-                self.comp.model_noise = {"method": f"replicate failed ({rep.reason}); model noise 0", "per_channel": {}}
+                self.comp.model_noise = {"method": f"replicates failed ({'; '.join(o.reason for o in reps)}); model "
+                                                   "noise 0", "per_channel": {}}
         # batch 2: confirm the baseline fit and every candidate's joint fit
         k0 = len(self.free)
         fits: dict[str, dict[str, Any]] = {}
@@ -532,6 +537,7 @@ def run_loop(
     predict: bool = True,
     max_rounds: int = MAX_ROUNDS,
     model_noise: bool = True,
+    replicates: int = DEFAULT_REPLICATES,
     jobs: int | None = None,
     log: Callable[[str], None] | None = None,
     study_source: str | Sequence[str] = "",
@@ -554,7 +560,7 @@ def run_loop(
     out.mkdir(parents=True, exist_ok=True)
     ev = evaluator or Evaluator(out / "runs", jobs=jobs, log=log)
     counts0 = dict(ev.counts)
-    lp = LoopRun(ms, bases, ev, candidates, log, max_rounds, model_noise, sources)
+    lp = LoopRun(ms, bases, ev, candidates, log, max_rounds, model_noise, sources, replicates)
     res = lp.execute()
     baseline: LoopState = res["baseline"]
     final: LoopState = res["final"]

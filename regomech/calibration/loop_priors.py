@@ -24,6 +24,7 @@ from regomech.calibration.criteria import snap_to_grid
 from regomech.calibration.effects import Effect
 from regomech.calibration.evaluator import RunOutput
 from regomech.calibration.joint import key_prior
+from regomech.calibration.realisations import is_replicate
 from regomech.calibration.surrogate import differing_params
 
 if TYPE_CHECKING:  # the loop calls these; they only read its state
@@ -65,7 +66,7 @@ def joint_anchor(lp: LoopRun, anchor: RunOutput, effects: Sequence[str]) -> RunO
             continue
         keys = {e.key(p.name) for p in e.params}
         want = set(anchor.effects) | {name}
-        usable = [r for r in lp.runs if r.ok and r.case_id in lp.vectors and r.role != "replicate"]
+        usable = [r for r in lp.runs if r.ok and r.case_id in lp.vectors and not is_replicate(r.role)]
         anchor = next((r for r in usable if set(r.effects) == want and differing_params(anchor, r) <= keys),
                       next((r for r in usable if r.role == f"design:{name}"), anchor))
     return anchor

@@ -8,6 +8,7 @@ from regomech.calibration.criteria import MAX_ROUNDS
 from regomech.calibration.evaluator import Evaluator
 from regomech.calibration.loop import LoopRun, _as_lists, _check
 from regomech.calibration.measured import Measured
+from regomech.calibration.realisations import DEFAULT_REPLICATES
 from regomech.errors import ConfigError
 from regomech.study.load import study_from_dict
 
@@ -21,6 +22,7 @@ def plan_loop(
     candidates: Sequence[str] | None = None,
     model_noise: bool = True,
     ranks: int = 1,
+    replicates: int = DEFAULT_REPLICATES,
 ) -> dict[str, Any]:
     """What ``regomech loop --dry-run`` shows: every input checked (sidecars, studies, ``[free]``
     bounds, unit slips), and the first batch of DEM runs with each run's estimated cost. Runs
@@ -30,7 +32,8 @@ def plan_loop(
     ms, bases = _as_lists(measured, base)
     _check(ms, bases, candidates)
     # no evaluator: the dry run only builds requests, it never runs one
-    lp = LoopRun(ms, bases, cast(Evaluator, None), candidates, lambda msg: None, MAX_ROUNDS, model_noise)
+    lp = LoopRun(ms, bases, cast(Evaluator, None), candidates, lambda msg: None, MAX_ROUNDS, model_noise,
+                 replicates=replicates)
     reqs, _ = lp.batch1_requests(lp.reference_params())
     runs: list[dict[str, Any]] = []
     for params, role in reqs:

@@ -103,18 +103,21 @@ class PointComparison(Comparison):
             "per_channel": {c: math.sqrt(float(np.mean(v))) for c, v in info.items()},
         }
 
-    def set_model_noise(self, y_ref: np.ndarray, y_rep: np.ndarray) -> None:
-        """A replicate (bed seed + 1): its mean-square difference per series replaces the steady se^2 where larger."""
-        d = y_rep - y_ref
+    def set_model_noise(self, y_ref: np.ndarray, *y_reps: np.ndarray) -> None:
+        """Replicates (bed seed + 1 ..): 2 x the realisations' variance (ddof 1), averaged per series,
+        replaces the steady se^2 where larger (with one replicate: its mean-square difference)."""
+        ys = np.vstack([y_ref, *y_reps])
+        var = 2.0 * np.var(ys, axis=0, ddof=1)
         info: dict[str, list[float]] = {}
         for s in self.series:
             sl = slice(s.offset, s.offset + len(s.meas))
-            v = float(np.mean(d[sl] ** 2))
+            v = float(np.mean(var[sl]))
             self.model_var[sl] = np.maximum(self.model_var[sl], v)
             info.setdefault(s.channel, []).extend(self.model_var[sl].tolist())
         self.model_noise = {
-            "method": "max of the model's steady-state se^2 (reference run) and the replicate's mean-square "
-                      "difference (bed.seed + 1) per channel and slip angle",
+            "method": "max of the model's steady-state se^2 (reference run) and 2 x the variance of "
+                      f"{len(ys)} realisations (bed.seed + 0..{len(ys) - 1}) per channel and slip angle",
+            "realisations": len(ys),
             "per_channel": {c: math.sqrt(float(np.mean(v))) for c, v in info.items()},
         }
 

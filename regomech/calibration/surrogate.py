@@ -15,6 +15,7 @@ from regomech.util import get_dotted
 from regomech.calibration.criteria import same_value
 from regomech.calibration.evaluator import RunOutput
 from regomech.calibration.compare import Comparison
+from regomech.calibration.realisations import is_replicate
 
 
 # ---------------------------------------------------------------- parameters and surrogate
@@ -53,6 +54,7 @@ class Increment:
         self.x0 = float(np.mean(self.xs))
         self.sx = float(np.ptp(self.xs)) or 1.0
         self.coef = np.polyfit((self.xs - self.x0) / self.sx, np.asarray(dys), deg)  # (deg+1, nbins)
+        self.dys = np.asarray(dys, dtype=float)  # the levels' mean differences (leave-one-out)
 
     def __call__(self, v: float) -> np.ndarray:
         u = (float(v) - self.x0) / self.sx
@@ -84,7 +86,7 @@ def build_increments(runs: Sequence[RunOutput], vectors: Mapping[str, np.ndarray
                      anchor: RunOutput) -> dict[str, Increment]:
     """For each key, the star family (a base run and runs differing from it in that key only) with the
     most points (ties: the base nearest the anchor)."""
-    usable = [r for r in runs if r.ok and r.role != "replicate" and r.case_id in vectors]
+    usable = [r for r in runs if r.ok and not is_replicate(r.role) and r.case_id in vectors]
     out: dict[str, Increment] = {}
     for key in keys:
         best: tuple[int, int, RunOutput, list[RunOutput]] | None = None

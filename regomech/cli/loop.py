@@ -1,7 +1,8 @@
 """``regomech loop``: calibrate a model against a measurement, attribute the residual, report.
 
     regomech loop MEASURED.toml --study STUDY.toml --out DIR [--other OTHER.toml] [--other-study S.toml]
-                  [--candidates a,b,...] [--jobs N] [--cache DIR] [--resume] [--max-rounds N] [--no-predict] [-q]
+                  [--candidates a,b,...] [--jobs N] [--cache DIR] [--resume] [--max-rounds N] [--replicates N]
+                  [--no-predict] [-q]
                   [--executor local|slurm [--partition P] [--time T] [--mem M] [--max-parallel N] ...]
     regomech loop --measured A.toml --measured B.toml [--study DEFAULT.toml] --out DIR ...
 
@@ -26,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from regomech.calibration.effects import CATALOGUE
+from regomech.calibration.realisations import DEFAULT_REPLICATES
 from regomech.cli.sweep import _exit_on_sigterm, add_executor_arguments
 from regomech.errors import RegomechError
 
@@ -55,6 +57,7 @@ def cmd_loop(args: argparse.Namespace) -> int:
     summary = loop_from_files(
         paths if len(paths) > 1 else paths[0], args.study, out, other_path=args.other, other_study_path=args.other_study,
         evaluator=ev, candidates=candidates, max_rounds=args.max_rounds, predict=not args.no_predict, log=log,
+        replicates=args.replicates,
     )
     if not args.quiet:
         added = ", ".join(
@@ -82,6 +85,9 @@ def _executor(args: argparse.Namespace) -> Any:
 
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"regomech loop: --jobs = {args.jobs} is out of range: at least 1 core slot")
+    if getattr(args, "replicates", 1) < 1:
+        raise ConfigError(f"regomech loop: --replicates = {args.replicates} is out of range: at least 1 replicate "
+                          "(2 or more to sample the realisation scatter's correlation)")
     if args.executor != "slurm":
         return LoopExecutor("local", jobs=args.jobs)
     if args.max_parallel is not None and args.max_parallel < 1:
@@ -157,7 +163,8 @@ def _dry_run(args: argparse.Namespace, candidates: list[str] | None) -> int:
     from regomech.calibration.measured import load_measured
 
     ms, bases, sources = load_inputs(_measured_paths(args), args.study)
-    plan = plan_loop(ms if len(ms) > 1 else ms[0], bases if len(ms) > 1 else bases[0], candidates=candidates)
+    plan = plan_loop(ms if len(ms) > 1 else ms[0], bases if len(ms) > 1 else bases[0], candidates=candidates,
+                     replicates=args.replicates)
     if args.other is not None:
         load_measured(args.other)
     if args.other_study is not None:
@@ -215,6 +222,9 @@ def add_subcommands(subparsers: Any) -> None:
                         "runs left unfinished run again, runs still queued in Slurm are waited for "
                         "(refused when the cache holds no runs)")
     p.add_argument("--max-rounds", type=int, default=3, help="effects added at most (default 3)")
+    p.add_argument("--replicates", type=int, default=DEFAULT_REPLICATES, metavar="N",
+                   help="replicate runs of the reference at bed seeds + 1 .. + N: the model's realisation scatter "
+                        f"and the seed bootstrap of the intervals (default {DEFAULT_REPLICATES})")
     p.add_argument("--no-predict", action="store_true", help="do not run the other test")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     p.add_argument("--dry-run", action="store_true",

@@ -1,0 +1,130 @@
+"""The model's realisation scatter: replicate runs with other bed seeds, and what they say per bin.
+
+DEM reproduces the statistics of a test, not its grain-by-grain realisation, and a real soil (or a
+dataset poured on another bed) is one more realisation. The loop therefore runs its reference
+``N`` more times at bed seeds ``seed + 1 .. seed + N`` (``--replicates N``, default
+:data:`DEFAULT_REPLICATES`): ``N + 1`` realisations of one model. From them:
+
+- each bin's **model variance** (:func:`realisation_variance`): ``2 s^2``, ``s^2`` the bins' sample
+  variance (ddof 1) over the realisations, doubled because a residual is the difference of two
+  realisations (the model's and the data's); smoothed by a running mean over
+  :data:`SMOOTH_BINS` bins of its series (``s^2`` from a handful of runs scatters from bin to bin)
+  and floored at :data:`VAR_FLOOR_FRACTION` of the series' mean (a bin where the few runs happen to
+  agree is not exact). With one replicate this is the old estimate, the replicate's squared
+  difference, only smoothed per bin instead of averaged over the series.
+- the **pair differences** ``y_i - y_j`` (:func:`pair_differences`): each one a draw of the
+  model-minus-data realisation error with its correlation across bins (a denser bed raises the
+  torque over the whole dig), which per-bin variances cannot carry; the seed bootstrap of
+  :mod:`regomech.calibration.uncertainty` refits on each.
+- the surrogate's own error (:func:`loo_variance`): leave-one-out residuals of each increment at
+  its interior design levels.
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+__all__ = ["DEFAULT_REPLICATES", "SMOOTH_BINS", "VAR_FLOOR_FRACTION", "replicate_role", "replicate_index",
+           "is_replicate", "realisation_variance", "pair_differences", "loo_residuals", "loo_variance",
+           "smooth_per_series"]
+
+#: replicate runs of the reference with other bed seeds (N + 1 realisations in all)
+DEFAULT_REPLICATES = 3
+#: running-mean width (bins) of the per-bin variances within a series
+SMOOTH_BINS = 5
+#: a bin's variance is at least this fraction of its series' mean
+VAR_FLOOR_FRACTION = 0.25
+REPLICATE = "replicate"
+
+
+def replicate_role(k: int) -> str:
+    """The role of replicate ``k`` (1-based; bed seed + k): ``replicate``, ``replicate-2``, ..."""
+    if k < 1:
+        raise ValueError(f"replicate index must be >= 1, got {k}")
+    return REPLICATE if k == 1 else f"{REPLICATE}-{k}"
+
+
+def replicate_index(role: str) -> int:
+    """``k`` of a replicate role (its bed seed offset); 0 for any other role."""
+    if role == REPLICATE:
+        return 1
+    head, sep, tail = role.partition("-")
+    return int(tail) if head == REPLICATE and sep and tail.isdigit() else 0
+
+
+def is_replicate(role: str) -> bool:
+    """True for a replicate run (kept out of the surrogate and the scoring)."""
+    return replicate_index(role) > 0
+
+
+def smooth_per_series(v: np.ndarray, slices: Iterable[slice], window: int = SMOOTH_BINS,
+                      floor_fraction: float = VAR_FLOOR_FRACTION) -> np.ndarray:
+    """``v`` smoothed by a running mean of ``window`` bins within each series (edges: the bins
+    there are), and floored at ``floor_fraction`` of the series' mean."""
+    out = np.array(v, dtype=float)
+    half = max(0, int(window) // 2)
+    for sl in slices:
+        part = out[sl]
+        if part.size == 0:
+            continue
+        c = np.concatenate([[0.0], np.cumsum(part)])
+        idx = np.arange(part.size)
+        lo, hi = np.maximum(0, idx - half), np.minimum(part.size, idx + half + 1)
+        sm = (c[hi] - c[lo]) / (hi - lo)
+        out[sl] = np.maximum(sm, floor_fraction * float(np.mean(part)))
+    return out
+
+
+def realisation_variance(ys: Sequence[np.ndarray], slices: Iterable[slice], window: int = SMOOTH_BINS,
+                         floor_fraction: float = VAR_FLOOR_FRACTION) -> np.ndarray:
+    """Per bin: 2 x the sample variance (ddof 1) of the realisations ``ys`` (two or more bin
+    vectors of one model at other bed seeds), smoothed within each series (:func:`smooth_per_series`)."""
+    if len(ys) < 2:
+        raise ValueError(f"a realisation variance needs two realisations at least, got {len(ys)}")
+    arr = np.vstack([np.asarray(y, dtype=float) for y in ys])
+    return smooth_per_series(2.0 * np.var(arr, axis=0, ddof=1), slices, window, floor_fraction)
+
+
+def pair_differences(ys: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """``y_i - y_j`` for every pair i < j of the realisations: draws of the model-minus-data
+    realisation error, correlated across bins as the runs are."""
+    return [np.asarray(ys[i], dtype=float) - np.asarray(ys[j], dtype=float)
+            for i in range(len(ys)) for j in range(i + 1, len(ys))]
+
+
+def loo_residuals(xs: np.ndarray, dys: np.ndarray) -> list[np.ndarray]:
+    """Leave-one-out residuals of a polynomial increment (degree <= 2, as the surrogate's) at its
+    interior levels: the level left out, predicted by the fit through the others, minus its runs'
+    mean. End levels are skipped (that would be an extrapolation); fewer than 3 levels: none."""
+    xs = np.asarray(xs, dtype=float)
+    dys = np.asarray(dys, dtype=float)
+    out: list[np.ndarray] = []
+    if len(xs) < 3:
+        return out
+    x0, sx = float(np.mean(xs)), float(np.ptp(xs)) or 1.0
+    for i in range(1, len(xs) - 1):
+        keep = np.arange(len(xs)) != i
+        deg = min(2, int(keep.sum()) - 1)
+        coef = np.polyfit((xs[keep] - x0) / sx, dys[keep], deg)
+        u = (xs[i] - x0) / sx
+        pred = (u ** np.arange(deg, -1, -1)) @ coef
+        out.append(pred - dys[i])
+    return out
+
+
+def loo_variance(levels: Iterable[tuple[np.ndarray, np.ndarray]], size: int, slices: Iterable[slice],
+                 window: int = SMOOTH_BINS) -> tuple[np.ndarray, int]:
+    """The surrogate's own error variance per bin: summed over its increments ``(xs, dys)`` (the
+    surrogate is additive), the mean square leave-one-out residual at the interior levels
+    (:func:`loo_residuals`), smoothed within each series (no floor). Returns it and the number of
+    leave-one-out points behind it (0: no increment had an interior level; variance zero)."""
+    total = np.zeros(size)
+    n = 0
+    sl = list(slices)
+    for xs, dys in levels:
+        res = loo_residuals(xs, dys)
+        if res:
+            total += np.mean(np.vstack(res) ** 2, axis=0)
+            n += len(res)
+    return (smooth_per_series(total, sl, window, 0.0) if n else total), n
