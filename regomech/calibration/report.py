@@ -83,13 +83,19 @@ def _ident(u: Mapping[str, Any]) -> dict[str, Any]:
     """A parameter's identifiability, as summarised: not identifiable with its range (no sigma), or its profile interval."""
     if u.get("identifiable") is False:
         return {"identifiable": False, "range": u.get("range"), "note": u.get("note")}
-    return {"identifiable": True, "profile_interval": u.get("profile_interval")} if "identifiable" in u else {}
+    if "identifiable" not in u:
+        return {}
+    return {"identifiable": True, "interval": u.get("interval"), "profile_interval": u.get("profile_interval"),
+            **({"note": u["note"]} if u.get("note") else {})}
 
 
 def _sigma_text(v: Mapping[str, Any]) -> str:
     if v.get("identifiable") is False:
         lo, hi = v["range"]
         return f"not identifiable from this data (could be anywhere in [{lo:.4g}, {hi:.4g}])"
+    iv = v.get("interval")
+    if iv:
+        return f"[{iv[0]:.4g}, {iv[1]:.4g}]" + (" (bounded by the range)" if v.get("note") else "")
     return fmt_value(v.get("sigma"))
 
 
@@ -385,7 +391,7 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
         L.append("\nA prior's value is the model's and its effect's start; its chi-square ((x - value) / sd)^2 is in "
                  "every chi2 and BIC above; fixed (sd = 0) or tied fields are no candidates.\n")
     L.append("## Calibrated parameters\n")
-    L.append("| parameter | value | 1 sigma | bounds | baseline |\n|---|---|---|---|---|")
+    L.append("| parameter | value | 68 % interval | bounds | baseline |\n|---|---|---|---|---|")
     for k, v in s["free_parameters"].items():
         L.append(f"| {k} | {fmt_value(v['value'])} | {_sigma_text(v)} | {v['bounds']} | {fmt_value(v['baseline_value'])} |")
     for e in s["effects_added"]:
@@ -398,12 +404,19 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
         L.append("| parameter | " + " | ".join(names) + " |\n|---|" + "---|" * len(names))
         for k, share in s["constrained_by"].items():
             L.append(f"| {k} | " + " | ".join(f"{share.get(n, 0.0):.0%}" for n in names) + " |")
-    L.append("\nA parameter whose profile (chi2 along it, the others re-fitted, variance = noise + model noise) "
-             "rises by less than 1 across its range is not identifiable from this data: its range is given, never a "
-             "sigma.\n")
-    L.append("\nUncertainties: chi2 curvature on the surrogate (Delta chi2 = 1); None = not identified (flat). They are "
-             "statistical: the surrogate is smooth where DEM runs scatter, so a weakly identified parameter (a flat "
-             "error) can be further off than its sigma says.\n")
+    st = next((u["statistics"] for u in s["uncertainties"].values() if "statistics" in u), None)
+    L.append("\nIntervals (68 %): the profile likelihood on the surrogate (chi2 along the parameter, the others "
+             "re-fitted; variance = noise + the realisation scatter of the bed seeds + the surrogate's leave-one-out "
+             "error), within Delta chi2 < 1 x the Birge factor max(1, chi2/dof), combined in quadrature with a "
+             "bootstrap over the bed seeds (every parameter re-fitted with each difference of two realisations "
+             "added to the model; Student-t factor for the few seeds). A parameter whose profile rises by less than "
+             "the threshold across its range, or whose interval fills it, is not identifiable from this data: its "
+             "range is given, never a sigma."
+             + (f" Here: {st['realisations']} realisations, {st['seed_refits']} seed refits, chi2/dof "
+                f"{st['chi2_min']:.4g}/{st['dof']} (Birge factor {st['birge_factor']:.3g}), surrogate RMS error "
+                f"{st['surrogate_rms_error']:.3g} ({st['surrogate_loo_points']} leave-one-out points)." if st else "")
+             + " The seeds sample the bed, not a model discrepancy such as another grain realisation: the Birge "
+             "factor is the only allowance for that.\n")
     L.append("## Candidates\n")
     L.append("| round | effect | error | drop | delta BIC | explained | DEM runs | status |\n|---|---|---|---|---|---|---|---|")
     for r in s["rounds"]:
