@@ -118,7 +118,7 @@ def _declared_mass_mean_radius(size: dict) -> float:
 @pytest.mark.parametrize("name", SHIPPED + SHIPPED_SLIP)
 def test_shipped_datasets_are_not_the_models_realisation(name: str) -> None:
     """No inverse crime (issue #15 item 9): every dataset is poured at a bed seed other than its model's
-    (and the loop's replicate, the model's + 1), from another grain realisation, and says so."""
+    (and the loop's replicates, the model's + 1 .. + 3), from another grain realisation, and says so."""
     from regomech.study.load import read_study_dict, study_from_dict
 
     truth = __import__("json").loads((MEASURED / f"{name}.truth.json").read_text())
@@ -127,7 +127,7 @@ def test_shipped_datasets_are_not_the_models_realisation(name: str) -> None:
     model_seed = study_from_dict(read_study_dict(base)).bed.seed
     assert truth["inverse_crime"] is False
     assert truth["model_bed_seed"] == model_seed
-    assert truth["data_bed_seed"] not in (model_seed, model_seed + 1)
+    assert truth["data_bed_seed"] not in range(model_seed, model_seed + 4)  # the model's and its replicates'
     assert truth["study"]["bed"]["seed"] == truth["data_bed_seed"]  # the run that made the data
     assert "seed" not in side["conditions"].get("bed", {})  # never declared: the model keeps its own
     # another grain realisation: the declared size law's classes, not the declared sizes themselves,
@@ -147,7 +147,7 @@ def test_synthetic_refuses_the_models_seed() -> None:
     from regomech.testing.synthetic import check_realisation
 
     base = read_study_dict(MEASURED / "base_wheel.toml")
-    for seed in (21, 22):
+    for seed in (21, 22, 23, 24):  # the model's and its three default replicates'
         with pytest.raises(ConfigError, match="prove nothing"):
             check_realisation(base, {**base, "bed": {**base["bed"], "seed": seed}})
     assert check_realisation(base, {**base, "bed": {**base["bed"], "seed": 7001}}) == {"model_bed_seed": 21,

@@ -19,8 +19,8 @@ free parameters with their bounds); the injected effects and the true values go 
 No inverse crime: the data are made from another realisation of the soil than the model's. The
 ``realisation`` overrides (e.g. ``{"bed": {"seed": ...}, "grains": {"size": ...}}``) are merged
 over the generator's study only, after the declared conditions, and never reach the sidecar; a
-realisation with the model's own bed seed (or the loop's replicate seed, the model's + 1) is
-refused. With the right effect and parameters the model then reproduces the data only up to the
+realisation with the model's own bed seed (or one of the loop's default replicate seeds, the
+model's + 1 .. + ``DEFAULT_REPLICATES``) is refused. With the right effect and parameters the model then reproduces the data only up to the
 added noise *and* the DEM scatter between two realisations of the same soil, as a laboratory's
 data would be. ``NAME.truth.json`` records the model's and the data's bed seeds and the
 realisation. (``realisation=None`` keeps the old same-seed behaviour for unit tests of the loop's
@@ -46,7 +46,8 @@ from regomech.util import deep_merge, get_dotted, set_dotted, write_json_atomic,
 
 __all__ = ["synthesize", "synthesize_slip_curve", "QUANTUM", "noise_specs", "check_realisation", "REPLICATE_SEED_OFFSET"]
 
-#: the loop's model-noise replicate runs at the model's bed seed + 1 (regomech.calibration.loop)
+#: the loop's first model-noise replicate is at the model's bed seed + 1, the others at + 2 .. +
+#: DEFAULT_REPLICATES (regomech.calibration.realisations)
 REPLICATE_SEED_OFFSET = 1
 
 # sensor resolution (quantisation) per channel, SI
@@ -60,15 +61,17 @@ def noise_specs(noise: Mapping[str, Any]) -> dict[str, NoiseSpec]:
 
 def check_realisation(base: Mapping[str, Any], gen: Mapping[str, Any]) -> dict[str, int]:
     """The model's and the data's bed seeds; ConfigError if the data would be made from the model's
-    own bed seed or the loop's replicate seed (the model's + 1): an inverse crime."""
+    own bed seed or one of the loop's default replicate seeds (the model's + 1 .. + 3): an inverse crime."""
+    from regomech.calibration.realisations import DEFAULT_REPLICATES
     from regomech.errors import ConfigError
     from regomech.study.load import study_from_dict
 
     model_seed = int(study_from_dict(copy.deepcopy(dict(base))).bed.seed)
     data_seed = int(get_dotted(gen, "bed.seed", model_seed))
-    if data_seed in (model_seed, model_seed + REPLICATE_SEED_OFFSET):
-        raise ConfigError(f"synthetic data at bed seed {data_seed}: the model's bed seed is {model_seed} (its replicate "
-                          f"{model_seed + REPLICATE_SEED_OFFSET}); data made from the model's own realisation prove nothing")
+    reps = [model_seed + REPLICATE_SEED_OFFSET + k for k in range(DEFAULT_REPLICATES)]
+    if data_seed == model_seed or data_seed in reps:
+        raise ConfigError(f"synthetic data at bed seed {data_seed}: the model's bed seed is {model_seed} (its replicates "
+                          f"{', '.join(map(str, reps))}); data made from the model's own realisation prove nothing")
     return {"model_bed_seed": model_seed, "data_bed_seed": data_seed}
 
 
