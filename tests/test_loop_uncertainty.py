@@ -16,7 +16,7 @@ from regomech.calibration.compare import Comparison
 from regomech.calibration.loop import LoopRun
 from regomech.calibration.measured import load_measured
 from regomech.calibration.realisations import (
-    DEFAULT_REPLICATES, SMOOTH_BINS, is_replicate, loo_residuals, loo_variance, pair_differences,
+    DEFAULT_REPLICATES, SMOOTH_BINS, deviations, is_replicate, loo_residuals, loo_variance, pair_differences,
     realisation_variance, replicate_index, replicate_role, smooth_per_series,
 )
 from regomech.calibration.surrogate import fit_bounded
@@ -159,6 +159,22 @@ def test_pair_differences_of_n_realisations() -> None:
 
 
 # ---------------------------------------------------------------- the seed bootstrap
+def test_deviations_carry_one_realisations_variance_and_its_correlation() -> None:
+    rng = np.random.default_rng(5)
+    n = 30
+    # each bed shifts the whole curve (correlated) plus a little bin noise; true single-run variance 1 + 0.01
+    ys = [np.full(n, rng.normal()) + 0.1 * rng.normal(size=n) for _ in range(2000)]
+    devs = deviations(ys)
+    assert len(devs) == 2000
+    np.testing.assert_allclose(np.var(np.vstack(devs), axis=0), 1.01, rtol=0.1)
+    c = np.corrcoef(np.vstack(devs)[:, 0], np.vstack(devs)[:, -1])[0, 1]
+    assert c > 0.9  # first and last bin move together, as the beds made them
+    two = deviations(ys[:2])
+    np.testing.assert_allclose(two[0], (ys[0] - ys[1]) / np.sqrt(2.0))  # sqrt(2/1) x half the difference
+    with pytest.raises(ValueError):
+        deviations(ys[:1])
+
+
 def test_seed_bootstrap_sees_a_correlated_realisation_error_that_bin_variances_hide() -> None:
     """Model y = p * g on n bins; the realisations differ by a whole-curve offset (a denser bed). The
     per-bin variance makes the curvature interval shrink as 1/sqrt(n); refitting on each difference

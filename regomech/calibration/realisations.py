@@ -12,10 +12,10 @@ dataset poured on another bed) is one more realisation. The loop therefore runs 
   and floored at :data:`VAR_FLOOR_FRACTION` of the series' mean (a bin where the few runs happen to
   agree is not exact). With one replicate this is the old estimate, the replicate's squared
   difference, only smoothed per bin instead of averaged over the series.
-- the **pair differences** ``y_i - y_j`` (:func:`pair_differences`): each one a draw of the
-  model-minus-data realisation error with its correlation across bins (a denser bed raises the
+- the **deviations** ``(y_i - mean) sqrt(R / (R - 1))`` (:func:`deviations`, variance ``s^2``):
+  draws of one run's realisation error with its correlation across bins (a denser bed raises the
   torque over the whole dig), which per-bin variances cannot carry; the seed bootstrap of
-  :mod:`regomech.calibration.uncertainty` refits on each.
+  :mod:`regomech.calibration.uncertainty` gives the data, the anchor and every design run one each.
 - the surrogate's own error (:func:`loo_variance`): leave-one-out residuals of each increment at
   its interior design levels.
 """
@@ -26,7 +26,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 __all__ = ["DEFAULT_REPLICATES", "SMOOTH_BINS", "VAR_FLOOR_FRACTION", "replicate_role", "replicate_index",
-           "is_replicate", "realisation_variance", "pair_differences", "loo_residuals", "loo_variance",
+           "is_replicate", "realisation_variance", "pair_differences", "deviations", "loo_residuals", "loo_variance",
            "smooth_per_series"]
 
 #: replicate runs of the reference with other bed seeds (N + 1 realisations in all)
@@ -91,6 +91,16 @@ def pair_differences(ys: Sequence[np.ndarray]) -> list[np.ndarray]:
     realisation error, correlated across bins as the runs are."""
     return [np.asarray(ys[i], dtype=float) - np.asarray(ys[j], dtype=float)
             for i in range(len(ys)) for j in range(i + 1, len(ys))]
+
+
+def deviations(ys: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Each realisation's deviation from their mean, scaled by sqrt(R / (R - 1)) so that each has the
+    variance of one realisation's error (``s^2``, ddof 1); correlated across bins as the runs are."""
+    if len(ys) < 2:
+        raise ValueError(f"deviations need two realisations at least, got {len(ys)}")
+    arr = np.vstack([np.asarray(y, dtype=float) for y in ys])
+    scale = np.sqrt(len(ys) / (len(ys) - 1.0))
+    return [scale * (row - arr.mean(axis=0)) for row in arr]
 
 
 def loo_residuals(xs: np.ndarray, dys: np.ndarray) -> list[np.ndarray]:

@@ -13,9 +13,12 @@ Per parameter, two parts, combined:
    (a model discrepancy the seeds do not sample, e.g. another grain realisation).
 2. **Bootstrap over the seeds** -- a realisation error is correlated across bins (a denser bed
    raises the whole torque curve), which independent per-bin variances count as many independent
-   bins. So every difference of two realisations (both signs) is added to the model and all
-   parameters are re-fitted; ``sigma_seed`` is the RMS shift of the estimate, times the Student-t
-   factor for 68 % with (realisations - 1) degrees of freedom.
+   bins. In each of :data:`BOOTSTRAP_DRAWS` draws the data, the anchor run and every design run
+   behind the surrogate get a realisation error of their own (a deviation of one of the N + 1
+   realisations from their mean, random sign: :func:`~regomech.calibration.realisations.deviations`;
+   a design run at other parameters is another bed), the surrogate is rebuilt and all parameters
+   re-fitted; ``sigma_seed`` is the RMS shift of the estimate, times the Student-t factor for 68 %
+   with (realisations - 1) degrees of freedom.
 
 The interval's half-widths are the profile's (from the estimate) and ``sigma_seed`` in quadrature,
 clipped to the range. A parameter whose profile rises by less than ``T`` across its range (flat
@@ -32,16 +35,17 @@ import numpy as np
 from scipy.stats import t as student_t
 
 from regomech.calibration.joint import JointComparison, constraint_shares
-from regomech.calibration.realisations import loo_variance, pair_differences
+from regomech.calibration.realisations import deviations, is_replicate, loo_variance
 from regomech.calibration.surrogate import PSpec, Surrogate, build_increments, fit_bounded, param_value
 
 if TYPE_CHECKING:  # the loop calls this; this only reads its state
     from regomech.calibration.loop import LoopRun, LoopState
 
 __all__ = ["uncertainties", "profile", "assess", "profile_interval", "birge_factor", "seed_sigma", "t_factor",
-           "PROFILE_POINTS", "DELTA_CHI2_IDENTIFIED", "NOT_IDENTIFIABLE", "METHOD"]
+           "PROFILE_POINTS", "BOOTSTRAP_DRAWS", "DELTA_CHI2_IDENTIFIED", "NOT_IDENTIFIABLE", "METHOD"]
 
 PROFILE_POINTS = 25
+BOOTSTRAP_DRAWS = 32
 DELTA_CHI2_IDENTIFIED = 1.0
 NOT_IDENTIFIABLE = "not identifiable from this data"
 ONE_SIGMA = 0.8413447460685429  # the upper quantile of a 68.3 % two-sided interval
@@ -148,6 +152,30 @@ def _objective(lp: LoopRun, sur: Surrogate, specs: Sequence[PSpec], fixed: Mappi
     return f
 
 
+def _seed_bootstrap(lp: LoopRun, state: LoopState, keys: Sequence[str], usable: Sequence[PSpec],
+                    fixed: Mapping[str, float], var: np.ndarray, bounds: Sequence[tuple[float, float]],
+                    u_fit: np.ndarray, reals: Sequence[np.ndarray], n: int = BOOTSTRAP_DRAWS) -> list[np.ndarray]:
+    """Re-fitted estimates, one per draw: the data, the anchor and every design run each shifted by a
+    realisation error drawn from ``reals``' deviations (random sign), the surrogate rebuilt."""
+    if len(reals) < 2:
+        return []
+    devs = deviations(reals)
+    rng = np.random.default_rng(0)  # the same draws on a rerun
+    runs = [r for r in lp.runs if r.ok and not is_replicate(r.role) and r.case_id in lp.vectors]
+    ids = sorted({r.case_id for r in runs})
+
+    def draw() -> np.ndarray:
+        return float(rng.choice([-1.0, 1.0])) * devs[int(rng.integers(len(devs)))]
+
+    out = []
+    for _ in range(n):
+        vecs = {cid: lp.vectors[cid] + draw() for cid in ids}
+        inc = build_increments(runs, vecs, keys, state.anchor)
+        sur = Surrogate(state.anchor, vecs[state.anchor.case_id] - draw(), inc)  # minus: the data's own realisation
+        out.append(fit_bounded(_objective(lp, sur, usable, fixed, var), bounds, u_fit.tolist())[0])
+    return out
+
+
 def uncertainties(lp: LoopRun, state: LoopState) -> dict[str, Any]:
     """Per parameter: value, interval (or not identifiable, with its range), the parts behind it
     (module doc) and, in a joint loop, each measurement's share of its Fisher information."""
@@ -176,11 +204,7 @@ def uncertainties(lp: LoopRun, state: LoopState) -> dict[str, Any]:
     scale = birge_factor(chi2_min, dof)
     threshold = DELTA_CHI2_IDENTIFIED * scale
     reals = list(getattr(lp, "realisations", []))
-    draws = []
-    for d in pair_differences(reals):
-        for sign in (1.0, -1.0):
-            f_d = _objective(lp, Surrogate(state.anchor, y_anchor + sign * d, inc), usable, fixed, var)
-            draws.append(fit_bounded(f_d, bounds, u_fit.tolist())[0])
+    draws = _seed_bootstrap(lp, state, keys, usable, fixed, var, bounds, u_fit, reals)
     sig_seed = seed_sigma(draws, u_fit)
     tf = t_factor(len(reals)) if sig_seed is not None else 0.0
     parts = {"chi2_min": chi2_min, "dof": dof, "birge_factor": scale, "threshold_delta_chi2": threshold,
