@@ -42,6 +42,7 @@ recorded results).
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import math
@@ -80,13 +81,43 @@ def rel(a: float, b: float) -> float:
     return (a - b) / b if b else float("nan")
 
 
-def triaxial_rows(factors: list[float], pressures: list[float]) -> list[dict[str, Any]]:
-    base = C.study({**RIG, "triaxial": {**RIG["triaxial"], "confining_pressures_Pa": pressures}})
+#: the shipped cylindrical cell (its own grains and pressures)
+CYLINDER: dict[str, Any] = C.read_study_dict(C.STUDIES / "triaxial_cylinder.toml")
+
+
+def _variant(base: dict[str, Any], contact: dict[str, Any] | None = None, triaxial: dict[str, Any] | None = None,
+             drop: tuple[str, ...] = ()) -> dict[str, Any]:
+    d = copy.deepcopy(base)
+    d["contact"].update(contact or {})
+    d["triaxial"].update(triaxial or {})
+    for k in drop:
+        d["triaxial"].pop(k, None)
+    return d
+
+
+#: probes that say where a cell's step dependence comes from: (rig, pressures or None for the rig's own)
+CELL_PROBES: dict[str, tuple[dict[str, Any], list[float] | None]] = {
+    # the shipped cylinder: 12 staves, dense (frictionless) consolidation, epsd2 rolling 0.1
+    "cylinder": (CYLINDER, None),
+    # the same without rolling resistance: is it the rolling model?
+    "cylinder_no_rolling": (_variant(CYLINDER, {"rolling_model": "off", "rolling_friction": 0.0}), None),
+    # the soft rig with the cylinder's epsd2 rolling resistance, in the cube
+    "cube_rolling": (_variant(RIG, {"rolling_model": "epsd2", "rolling_friction": 0.1}), [10000.0, 40000.0]),
+    # the cylinder study's grains and dense preparation in the cube: is it the cell?
+    "cube_dense": (_variant(CYLINDER, triaxial={"cell": "cube"}, drop=("cylinder",)), None),
+}
+
+
+def triaxial_rows(factors: list[float], pressures: list[float] | None, rig: dict[str, Any] = RIG,
+                  name: str = "triaxial") -> list[dict[str, Any]]:
+    """One triaxial run per step factor of ``rig`` (at ``pressures``, or the rig's own)."""
+    tri = {**rig["triaxial"], **({"confining_pressures_Pa": pressures} if pressures else {})}
+    base = C.study({**{k: v for k, v in rig.items() if k != "sweep"}, "triaxial": tri})
     auto = base.dt_s("triaxial")
     rows = []
     for f in factors:
         st = at_step(base, f * auto)
-        out = C.OUT / "convergence" / f"triaxial_{f:g}"
+        out = C.OUT / "convergence" / f"{name}_{f:g}"
         err = None
         try:
             triaxial.run(st, out, C.make_engine(1, rusage=False), None, out / "fill")
@@ -99,7 +130,7 @@ def triaxial_rows(factors: list[float], pressures: list[float]) -> list[dict[str
         c = pd.read_csv(curves)
         for s3, g in c.groupby("sigma3_Pa"):
             i5 = (g["axial_strain"] - 0.05).abs().idxmin()
-            rows.append({"experiment": "triaxial", "factor": f, "dt_s": f * auto, "sigma3_Pa": float(s3),
+            rows.append({"experiment": name, "factor": f, "dt_s": f * auto, "sigma3_Pa": float(s3),
                          "q5_Pa": float(g.loc[i5, "deviator_stress_Pa"]), "qpeak_Pa": float(g["deviator_stress_Pa"].max()),
                          "void_ratio_consolidated": float(g["void_ratio"].iloc[0]), "error": err})
     return rows
@@ -366,9 +397,27 @@ def ensemble_table(ex: Ensemble, comps: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def report_cell(name: str, result: str, rows: list[dict[str, Any]], mode: str, mach: dict[str, Any],
+                factors: list[float]) -> None:
+    """Mark a cell's rows against its smallest step, print the table and verdict, save ``result``."""
+    mark(rows, ["q5_Pa", "qpeak_Pa", "void_ratio_consolidated"], "sigma3_Pa")
+    print(C.table(rows, [("sigma3_Pa", "sigma3 (Pa)", ".0f"), ("factor", "x auto", ""), ("dt_s", "dt (s)", ".3g"),
+                         ("q5_Pa", "q at 5 % (Pa)", ".0f"), ("q5_Pa_vs_smallest", "vs smallest", "+.3f"),
+                         ("qpeak_Pa", "peak q (Pa)", ".0f"), ("qpeak_Pa_vs_smallest", "vs smallest", "+.3f"),
+                         ("void_ratio_consolidated", "e after consolidation", ".4f"),
+                         ("void_ratio_consolidated_vs_smallest", "vs smallest", "+.4f"), ("converged", "within 2 %", "")]))
+    bad = sorted({r["factor"] for r in rows if not r.get("converged")})
+    verdict = {"not_converged_factors": bad, "auto_converged": 1.0 not in bad and 0.5 not in bad}
+    print(f"{name}: automatic step {'converged' if verdict['auto_converged'] else 'NOT converged'} "
+          f"within {BAND:.0%} (factors outside the band: {bad or 'none'})")
+    C.write_results(result, {"mode": mode, "machine": mach, "band": BAND, "factors": factors,
+                             name: rows, "verdict": {name: verdict}, "loadavg_at_end": C.loadavg()}, mode)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = C.mode_from_argv(argv, __doc__.splitlines()[0])
-    p.add_argument("--only", choices=("triaxial", "wheel", "testbed"), help="run one experiment; keep the others' recorded results")
+    p.add_argument("--only", choices=("triaxial", *CELL_PROBES, "wheel", "testbed"),
+                   help="run one experiment; keep the others' recorded results")
     p.add_argument("--resume", action="store_true", help="reuse ensemble runs already recorded for the same study")
     p.add_argument("--budget-s", type=float, default=None, help="per ensemble: start no replicate that would run past this")
     p.add_argument("--factors", default=",".join(f"{f:g}" for f in ENSEMBLE_FACTORS),
@@ -387,20 +436,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.only in (None, "triaxial"):
         print(f"triaxial: factors of the automatic step {factors}", flush=True)
         pressures = [10000.0, 40000.0] if mode == "quick" else [10000.0, 20000.0, 40000.0]
-        tri = triaxial_rows(factors, pressures)
-        mark(tri, ["q5_Pa", "qpeak_Pa", "void_ratio_consolidated"], "sigma3_Pa")
-        print(C.table(tri, [("sigma3_Pa", "sigma3 (Pa)", ".0f"), ("factor", "x auto", ""), ("dt_s", "dt (s)", ".3g"),
-                            ("q5_Pa", "q at 5 % (Pa)", ".0f"), ("q5_Pa_vs_smallest", "vs smallest", "+.3f"),
-                            ("qpeak_Pa", "peak q (Pa)", ".0f"), ("qpeak_Pa_vs_smallest", "vs smallest", "+.3f"),
-                            ("void_ratio_consolidated", "e after consolidation", ".4f"),
-                            ("void_ratio_consolidated_vs_smallest", "vs smallest", "+.4f"), ("converged", "within 2 %", "")]))
-        bad = sorted({r["factor"] for r in tri if not r.get("converged")})
-        verdict = {"not_converged_factors": bad, "auto_converged": 1.0 not in bad and 0.5 not in bad}
-        print(f"triaxial: automatic step {'converged' if verdict['auto_converged'] else 'NOT converged'} "
-              f"within {BAND:.0%} (factors outside the band: {bad or 'none'})")
-        C.write_results("convergence", {"mode": mode, "machine": mach, "band": BAND, "factors": factors,
-                                        "triaxial": tri, "verdict": {"triaxial": verdict},
-                                        "loadavg_at_end": C.loadavg()}, mode)
+        report_cell("triaxial", "convergence", triaxial_rows(factors, pressures), mode, mach, factors)
+    for name, (rig, pressures) in CELL_PROBES.items():
+        if args.only == name or (args.only is None and name == "cylinder"):
+            print(f"{name}: factors of the automatic step {factors}", flush=True)
+            report_cell(name, f"convergence_{name}", triaxial_rows(factors, pressures, rig, name), mode, mach, factors)
     names = [n for n in ENSEMBLES if args.only in (None, n)]
     if not names:
         return 0
