@@ -20,6 +20,7 @@ Results: bench/results/testbed_cost[_quick].json.
 """
 from __future__ import annotations
 
+import math
 import statistics
 import sys
 import time
@@ -129,12 +130,167 @@ def predict(radius_m: float, travel_m: float, speed_ms: float, us_pps: float, se
     }
 
 
+# ------------------------------------------------------------------ sweep directories: drift per travel
+
+BLOCK_TAIL = 5  # the late trend: block means of the last half of a 10-block drive
+
+
+def _engine_steps(log: Path) -> int:
+    """Steps the engine ran (the sum of its ``Loop time ... for N steps`` lines)."""
+    if not log.is_file():
+        return 0
+    return sum(int(m.group(3)) for m in map(C._LOOP.match, log.read_text(errors="replace").splitlines()) if m)
+
+
+def point_row(case_dir: Path) -> dict[str, Any]:
+    """One testbed point of a sweep directory: cost, steady flag, where the window starts, and each
+    drift channel's drift per metre of travel (the drift test's slope over its window, and the slope
+    over the last half of the drive) against its standard error."""
+    import json
+
+    import numpy as np
+    import pandas as pd
+
+    from regomech.analysis.steady_state import block_slope
+
+    tb_dir = case_dir / "testbed"
+    s = json.loads((tb_dir / "steady.json").read_text())
+    study = json.loads((case_dir / "study.json").read_text())
+    case = json.loads((case_dir / "case.json").read_text())
+    tb, bed = study["testbed"], study["bed"]
+    v = float(tb["carriage_speed_ms"])
+    ts = pd.read_csv(tb_dir / "timeseries.csv")
+    drive = ts[ts["phase"] == "drive"].reset_index(drop=True)
+    n = int(tb["n_blocks"])
+    t = drive["time_s"].to_numpy()
+    edges = np.linspace(t[0], t[-1] + 1e-12, n + 1)
+    block = np.clip(np.searchsorted(edges, t, side="right") - 1, 0, n - 1)
+    centres_m = (0.5 * (edges[:-1] + edges[1:]) - t[0]) * v
+    radii = study["grains"]["size"].get("radii_m") or [study["grains"]["size"].get("radius_m")]
+    d_mean = 2 * sum(r * f for r, f in zip(radii, study["grains"]["size"].get("mass_fractions", [1.0])))
+    steps = _engine_steps(tb_dir / "log.liggghts")
+    row: dict[str, Any] = {
+        "case_id": case_dir.name, "slip": tb["slip"], "slip_angle_deg": tb["slip_angle_deg"],
+        "travel_m": tb["travel_m"], "carriage_speed_ms": v, "bed_length_m": bed["length_m"],
+        "grains": s.get("n_grains"), "dt_s": s["dt_s"], "steps": steps,
+        "wall_s": s.get("wall_s"), "run_s": case.get("run_s"),
+        "us_per_particle_step": (s["wall_s"] / (s["n_grains"] * steps) * 1e6) if steps and s.get("wall_s") else None,
+        "steady": s["steady"], "window_blocks": s["window_blocks"],
+        "steady_from_travel_m": (s["window_s"][0] - t[0]) * v,
+        "drifting": [c for c, d in s["drift"].items() if d["drifts"]],
+        "inertial_number": s["inertial_number"], "grain_to_grouser_ratio": d_mean / tb["geometry"]["grouser_height_m"],
+        "drawbar_pull_N": s["drawbar_pull_N"], "drawbar_pull_N_se": s["drawbar_pull_N_se"],
+        "torque_Nm": s["torque_Nm"], "torque_Nm_se": s["torque_Nm_se"], "sinkage_m": s["sinkage_m"],
+        "started_at": case.get("started_at"), "finished_at": case.get("finished_at"),
+        "channels": {},
+    }
+    for c, d in s["drift"].items():
+        means = np.array([drive[c].to_numpy()[block == b].mean() for b in range(n)])
+        late, late_se = block_slope(centres_m[-BLOCK_TAIL:], means[-BLOCK_TAIL:])
+        row["channels"][c] = {
+            "window_drift_per_m": d["slope_per_s"] / v, "window_drift_se_per_m": d["slope_se_per_s"] / v,
+            "first_block_z": d["first_block_z"], "drifts": d["drifts"],
+            "late_drift_per_m": late, "late_drift_se_per_m": late_se,
+            "block_means": [float(x) for x in means], "block_centres_travel_m": [float(x) for x in centres_m],
+        }
+    return row
+
+
+def sweep_rows(out_dir: Path) -> list[dict[str, Any]]:
+    """Every finished testbed point of a sweep directory (``regomech sweep --out DIR``)."""
+    rows = []
+    for case_dir in sorted((Path(out_dir) / "cases").iterdir()):
+        if (case_dir / "testbed" / "steady.json").is_file():
+            rows.append({"sweep": Path(out_dir).name, **point_row(case_dir)})
+    return sorted(rows, key=lambda r: (r["sweep"], r["slip_angle_deg"], r["slip"]))
+
+
+def print_runs(rows: list[dict[str, Any]]) -> None:
+    """Cost and steadiness of each point, then each channel's drift per metre of travel."""
+    print(C.table(rows, [
+        ("sweep", "sweep", ""), ("slip", "i", ".3g"), ("slip_angle_deg", "beta", ".3g"),
+        ("travel_m", "travel (m)", ".3g"), ("carriage_speed_ms", "v (m/s)", ".3g"), ("bed_length_m", "bed (m)", ".3g"),
+        ("grains", "grains", "d"), ("steps", "steps", "d"), ("wall_s", "wall (s)", ".0f"),
+        ("us_per_particle_step", "us/p-step", ".3g"), ("steady", "steady", ""),
+        ("steady_from_travel_m", "window from (m)", ".3g"), ("inertial_number", "I", ".2g"),
+        ("drawbar_pull_N", "DP (N)", ".3g"), ("torque_Nm", "T (N m)", ".3g"), ("sinkage_m", "sinkage (m)", ".3g"),
+    ]))
+    drift_rows = []
+    for r in rows:
+        for c, d in r["channels"].items():
+            drift_rows.append({"sweep": r["sweep"], "slip": r["slip"], "slip_angle_deg": r["slip_angle_deg"], "channel": c, **d})
+    print("\ndrift per metre of travel (channel units / m): over the steady test's window, and over the last half")
+    print(C.table(drift_rows, [
+        ("sweep", "sweep", ""), ("slip", "i", ".3g"), ("slip_angle_deg", "beta", ".3g"), ("channel", "channel", ""),
+        ("window_drift_per_m", "window", ".3g"), ("window_drift_se_per_m", "se", ".2g"), ("first_block_z", "first z", ".2g"),
+        ("drifts", "drifts", ""), ("late_drift_per_m", "last half", ".3g"), ("late_drift_se_per_m", "se", ".2g"),
+    ]))
+
+
+def criterion_rates(n_runs: int = 400, seed: int = 14) -> list[dict[str, Any]]:
+    """How often the package's drift test (regomech.analysis.steady_state, 10 blocks, at least 4,
+    drift_t 2, three channels) calls a drive unsteady when it is stationary white noise after a
+    start-up ramp over a fraction of the drive (false rejections), and how often it catches a
+    channel that keeps drifting over the whole drive (power). No engine: 300 samples per drive,
+    as a testbed drive writes."""
+    import numpy as np
+    import pandas as pd
+
+    from regomech.analysis.steady_state import steady_state
+
+    rng = np.random.default_rng(seed)
+    chans = ["a", "b", "c"]
+    t = np.arange(300) * 0.005
+    out = []
+    cases = [("stationary after a ramp", f, 0.0) for f in (0.0, 0.3, 0.4, 0.5, 0.6)]
+    cases += [("steady half, then a drift of 1 block sd per block in one channel", 0.0, 1.0),
+              ("steady half, then a drift of 0.5 block sd per block in one channel", 0.0, 0.5)]
+    block_sd = 1.0 / math.sqrt(30.0)  # white noise of unit sd, 30 samples a block
+    for label, frac, drift in cases:
+        unsteady = 0
+        named = 0
+        for _ in range(n_runs):
+            cols = {c: rng.normal(size=t.size) for c in chans}
+            k = int(frac * t.size)
+            for c in chans:
+                cols[c][:k] += np.linspace(5.0, 0.0, k)
+            if drift:
+                late = t >= t[t.size // 2]
+                cols["a"][late] += drift * block_sd * (t[late] - t[t.size // 2]) / (t[-1] / 10)
+            s = steady_state(pd.DataFrame({"time_s": t, **cols}), 10, 4, 2.0, chans, chans)
+            unsteady += not s["steady"]
+            named += bool(s["drift"]["a"]["drifts"]) and not s["steady"]
+        out.append({"case": label, "ramp_fraction": frac, "drift_block_sd_per_block": drift,
+                    "unsteady_fraction": unsteady / n_runs, "drifting_channel_named_fraction": named / n_runs,
+                    "runs": n_runs})
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = C.mode_from_argv(argv, __doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true",
                         help="only the chosen default: reference grains, 0.15 m travel, at --slip (results: testbed_cost_check)")
     parser.add_argument("--slip", type=float, default=None, help="slip of the measured cases (default: the study's, 0.2)")
+    parser.add_argument("--runs", nargs="+", type=Path, default=None,
+                        help="no engine run: analyse finished sweep directories (probes, the reference sweep)")
+    parser.add_argument("--name", default="testbed_cost_runs", help="with --runs: results file name")
+    parser.add_argument("--criterion", action="store_true",
+                        help="no engine run: false-rejection rate and power of the steady-state drift test")
     args = parser.parse_args(argv)
+    if args.criterion:
+        crit = criterion_rates()
+        print(C.table(crit, [("case", "drive", ""), ("ramp_fraction", "ramp (of drive)", ".2g"),
+                             ("unsteady_fraction", "called unsteady", ".3f"),
+                             ("drifting_channel_named_fraction", "drifting channel named", ".3f"), ("runs", "runs", "d")]))
+        C.write_results("testbed_cost_criterion", {"mode": "criterion", "rates": crit}, "criterion")
+        return 0
+    if args.runs:
+        m = C.machine()
+        print(C.machine_line(m), flush=True)
+        rows = [r for d in args.runs for r in sweep_rows(d)]
+        print_runs(rows)
+        C.write_results(args.name, {"machine": m, "mode": "runs", "sweeps": [str(d.resolve()) for d in args.runs], "points": rows}, "runs")
+        return 0
     mode = "check" if args.check else "quick" if args.quick else "full" if args.full else "default"
     if mode == "check":
         cases = [(0.004, 0.15)]
