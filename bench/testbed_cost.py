@@ -179,6 +179,7 @@ def point_row(case_dir: Path) -> dict[str, Any]:
         "steady_from_travel_m": (s["window_s"][0] - t[0]) * v,
         "drifting": [c for c, d in s["drift"].items() if d["drifts"]],
         "inertial_number": s["inertial_number"], "grain_to_grouser_ratio": d_mean / tb["geometry"]["grouser_height_m"],
+        "grain_radius_m": min(radii), "grouser_height_m": tb["geometry"]["grouser_height_m"],
         "drawbar_pull_N": s["drawbar_pull_N"], "drawbar_pull_N_se": s["drawbar_pull_N_se"],
         "torque_Nm": s["torque_Nm"], "torque_Nm_se": s["torque_Nm_se"], "sinkage_m": s["sinkage_m"],
         "started_at": case.get("started_at"), "finished_at": case.get("finished_at"),
@@ -225,6 +226,27 @@ def print_runs(rows: list[dict[str, Any]]) -> None:
         ("window_drift_per_m", "window", ".3g"), ("window_drift_se_per_m", "se", ".2g"), ("first_block_z", "first z", ".2g"),
         ("drifts", "drifts", ""), ("late_drift_per_m", "last half", ".3g"), ("late_drift_se_per_m", "se", ".2g"),
     ]))
+
+
+def scaled_costs(rows: list[dict[str, Any]], radii_m: tuple[float, ...] = (0.004, 0.003, 0.0025)) -> list[dict[str, Any]]:
+    """Wall time of one point of the measured bed, travel and speed with other grains (radii r and
+    1.25 r), at the points' median cost per particle-step: grains x (r0 / r)^3 and steps x r0 / r
+    (the automatic step is Rayleigh-governed, proportional to r). An extrapolation, not a run."""
+    out = []
+    for travel, v in sorted({(r["travel_m"], r["carriage_speed_ms"]) for r in rows}):
+        pts = [r for r in rows if (r["travel_m"], r["carriage_speed_ms"]) == (travel, v) and r["us_per_particle_step"]]
+        if not pts:
+            continue
+        us = statistics.median(r["us_per_particle_step"] for r in pts)
+        n0, steps0 = pts[0]["grains"], pts[0]["steps"]
+        r0, h = pts[0]["grain_radius_m"], pts[0]["grouser_height_m"]
+        for r in radii_m:
+            k = r0 / r
+            n, steps = int(n0 * k ** 3), int(steps0 * k)
+            out.append({"travel_m": travel, "carriage_speed_ms": v, "grain_radius_m": r,
+                        "grain_to_grouser_ratio": 2.25 * r / h, "grains": n, "steps": steps,
+                        "us_per_particle_step": us, "predicted_wall_s": us * 1e-6 * n * steps})
+    return out
 
 
 def criterion_rates(n_runs: int = 400, seed: int = 14) -> list[dict[str, Any]]:
@@ -289,7 +311,14 @@ def main(argv: list[str] | None = None) -> int:
         print(C.machine_line(m), flush=True)
         rows = [r for d in args.runs for r in sweep_rows(d)]
         print_runs(rows)
-        C.write_results(args.name, {"machine": m, "mode": "runs", "sweeps": [str(d.resolve()) for d in args.runs], "points": rows}, "runs")
+        scaled = scaled_costs(rows)
+        print("\npredicted wall time of one point with other grains (same bed, travel, speed; median measured cost):")
+        print(C.table(scaled, [("travel_m", "travel (m)", ".3g"), ("carriage_speed_ms", "v (m/s)", ".3g"),
+                               ("grain_radius_m", "r (m)", ".4g"), ("grain_to_grouser_ratio", "d/h", ".2g"),
+                               ("grains", "grains", "d"), ("steps", "steps", "d"),
+                               ("us_per_particle_step", "us/p-step", ".3g"), ("predicted_wall_s", "wall (s)", ".0f")]))
+        C.write_results(args.name, {"machine": m, "mode": "runs", "sweeps": [str(d.resolve()) for d in args.runs],
+                                    "points": rows, "other_grain_sizes": scaled}, "runs")
         return 0
     mode = "check" if args.check else "quick" if args.quick else "full" if args.full else "default"
     if mode == "check":
