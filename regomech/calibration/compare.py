@@ -24,6 +24,10 @@ def model_frame(run: RunOutput, measured: Measured) -> pd.DataFrame:
     curve: one row per point, ``row`` its measured row, with each channel's steady ``_se``)."""
     if run.raw is None:
         raise EngineError(f"run {run.case_id} has no output")
+    if measured.states_only:  # a published number: the run's summary, not its curves
+        from regomech.calibration.states_only import states_frame
+
+        return states_frame(run, measured)
     align = MODEL_FRAMES.get(measured.kind)
     if align is None:
         raise ConfigError(f"no model output alignment for a {measured.kind!r} measurement")

@@ -36,7 +36,7 @@ The sidecar (``NAME.toml``)
 ::
 
     kind = "wheel"                      # or "triaxial", "slip_curve"
-    data = "wheel_rig.csv"              # relative to the sidecar
+    data = "wheel_rig.csv"              # relative to the sidecar (none: [states] alone, states_only)
     study = "base_wheel.toml"           # optional: the loop's base study for this measurement,
                                         # relative to the sidecar (else regomech loop --study)
     description = "MER wheel, JSC-1A, dig in place"
@@ -203,7 +203,7 @@ class EffectOptions(_M):
 
 class Sidecar(_M):
     kind: Kind
-    data: str = Field(..., min_length=1)
+    data: str | None = Field(None, min_length=1, description="the CSV; none: [states] alone (states_only)")
     study: str | None = Field(None, min_length=1, description="base study of the loop, relative to the sidecar")
     name: str | None = Field(None, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
     description: str = ""
@@ -270,6 +270,7 @@ class Measured:
     states: tuple[ScalarState, ...] = ()  # scalar states as data ([states])
     study_path: Path | None = None  # the sidecar's own base study (``study = "..."``), resolved
     priors: Priors = field(default_factory=Priors)  # [priors] and [ties], validated
+    states_only: bool = False  # no curve: the data are [states] (regomech.calibration.states_only)
 
     @property
     def x_column(self) -> str:
@@ -278,12 +279,12 @@ class Measured:
     @property
     def group_column(self) -> str | None:
         """The column whose values are the groups (None: one group)."""
-        return GROUP_COLUMN.get(self.kind)
+        return None if self.states_only else GROUP_COLUMN.get(self.kind)
 
     @property
     def groups(self) -> list[float]:
         """Triaxial: the confining pressures; slip curve: the slip angles; wheel: one group (0.0). Sorted."""
-        if self.kind == "triaxial":
+        if self.kind == "triaxial" and not self.states_only:
             return sorted(float(s) for s in self.frame["sigma3_Pa"].unique())
         if self.kind == "slip_curve":
             return sorted(float(b) for b in self.frame["slip_angle_deg"].unique())
@@ -446,6 +447,29 @@ def load_measured(path: str | Path) -> Measured:
 
     sp = Path(path)
     side = _read_sidecar(sp)
+    errors = []
+    for name in side.free:
+        try:
+            check_field_name(name)
+        except ConfigError as err:
+            errors.append(str(err).replace("sweep.parameters", "free"))
+    if errors:
+        raise ConfigError(f"{sp}: invalid [free]\n  " + "\n  ".join(errors))
+    flat_cond = flatten(side.conditions)
+    both = [k for k in side.free if k in flat_cond or any(k.startswith(c + ".") for c in flat_cond)]
+    if both:
+        raise ConfigError(f"{sp}: {', '.join(both)} is both a known condition and a free parameter")
+    _check_conditions(sp, side.conditions, side.kind)
+    priors = read_priors(side.priors, side.ties, source=str(sp))
+    for name in side.free:  # a free field is fitted: a prior may pull it, a fix or a tie contradicts it
+        p = priors.prior(name)
+        if (p is not None and p.fixed) or name in priors.ties:
+            raise ConfigError(f"{sp}: free.{name} is {'fixed by its prior' if name not in priors.ties else 'tied'}: "
+                              "a free parameter is fitted (give it sd > 0, or leave it out of [free])")
+    if side.data is None:  # a published number, not a curve
+        from regomech.calibration.states_only import states_only_measured
+
+        return states_only_measured(sp, side, priors)
     data_path = (sp.parent / side.data).resolve() if not Path(side.data).is_absolute() else Path(side.data)
     specs = side.noise_specs()
     slip: SlipChannels | None = None
@@ -469,25 +493,6 @@ def load_measured(path: str | Path) -> Measured:
     for c in side.noise:
         if c not in measured_cols:
             raise ConfigError(f"{sp}: noise.{c}: {data_path.name} has no column {c!r}")
-    errors = []
-    for name in side.free:
-        try:
-            check_field_name(name)
-        except ConfigError as err:
-            errors.append(str(err).replace("sweep.parameters", "free"))
-    if errors:
-        raise ConfigError(f"{sp}: invalid [free]\n  " + "\n  ".join(errors))
-    flat_cond = flatten(side.conditions)
-    both = [k for k in side.free if k in flat_cond or any(k.startswith(c + ".") for c in flat_cond)]
-    if both:
-        raise ConfigError(f"{sp}: {', '.join(both)} is both a known condition and a free parameter")
-    _check_conditions(sp, side.conditions, side.kind)
-    priors = read_priors(side.priors, side.ties, source=str(sp))
-    for name in side.free:  # a free field is fitted: a prior may pull it, a fix or a tie contradicts it
-        p = priors.prior(name)
-        if (p is not None and p.fixed) or name in priors.ties:
-            raise ConfigError(f"{sp}: free.{name} is {'fixed by its prior' if name not in priors.ties else 'tied'}: "
-                              "a free parameter is fitted (give it sd > 0, or leave it out of [free])")
     if side.kind == "triaxial":
         _check_declared_pressures(side, frame, lines, data_path)
     elif side.kind == "wheel":

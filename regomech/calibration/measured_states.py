@@ -11,6 +11,14 @@ Declared in a measurement's sidecar, next to its curves, each with a 1-sigma ``s
     "2000" = { value = 0.712, sd = 0.01 }
     "6000" = { value = 0.695, sd = "1.5%" }
 
+A triaxial measurement may be *only* states, with no curve file (a published number: a friction
+angle and its band, a density; :mod:`regomech.calibration.states_only`)::
+
+    kind = "triaxial"                                   # no data = "..."
+    [states]
+    friction_angle_peak_deg = { value = 37.5, sd = 0.5 }
+    bulk_density_kgm3 = { value = 1660.0, sd = 20.0 }   # the specimen's (a core's: triaxial/core.json)
+
 The model's counterpart of each state is in :data:`STATES` (the summary field that reports it).
 """
 from __future__ import annotations
@@ -28,6 +36,9 @@ __all__ = ["STATES", "ScalarState", "parse_states"]
 STATES: dict[str, tuple[tuple[str, ...], bool, tuple[float, float], str]] = {
     "static_sinkage_m": (("wheel", "slip_curve"), False, (-0.05, 1.0), "sinkage_at_spin_start_m"),
     "consolidated_void_ratio": (("triaxial",), True, (0.05, 5.0), "cells[].consolidated.void_ratio"),
+    "friction_angle_peak_deg": (("triaxial",), False, (1.0, 80.0), "friction_angle_peak_deg"),
+    "friction_angle_critical_deg": (("triaxial",), False, (1.0, 80.0), "friction_angle_critical_deg"),
+    "bulk_density_kgm3": (("triaxial",), False, (100.0, 5000.0), "core.core_bulk_density_kgm3"),
 }
 
 

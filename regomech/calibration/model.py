@@ -51,6 +51,10 @@ def _complete_wheel(d: dict[str, Any], measured: Measured) -> None:
 
 
 def _complete_triaxial(d: dict[str, Any], measured: Measured) -> None:
+    if measured.states_only:  # no curve to cover: the study's own strains and pressures
+        d.pop("sweep", None)
+        d["steps"] = ["fill", "triaxial"]
+        return
     complete_model_dict(d, "triaxial", x_end=float(measured.frame["axial_strain"].max()),
                         bin_width=measured.compare.bin_strain, groups=measured.groups, declared=measured.conditions)
 

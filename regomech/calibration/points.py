@@ -124,7 +124,11 @@ COMPARISONS: dict[str, type[Comparison]] = {"slip_curve": PointComparison}
 
 
 def comparison_for(measured: Measured) -> Comparison:
-    """The comparison of a measurement's kind."""
+    """The comparison of a measurement's kind (of its states, for [states] alone)."""
+    if measured.states_only:
+        from regomech.calibration.states_only import StateComparison
+
+        return StateComparison(measured)
     return COMPARISONS.get(measured.kind, Comparison)(measured)
 
 

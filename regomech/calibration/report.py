@@ -15,6 +15,7 @@ from regomech.calibration.measured import Measured
 from regomech.util import save_figure_atomic
 from regomech.calibration.criteria import CONFOUND_MARGIN_BIC, DELTA_BIC_MAX, MIN_ERROR_DROP, SCREEN_FACTOR, fmt_value
 from regomech.calibration.compare import model_frame
+from regomech.calibration.states_only import ridge_into, ridge_markdown
 
 if TYPE_CHECKING:  # the loop calls the report; the report only reads its state
     from regomech.calibration.loop import LoopRun, LoopState
@@ -126,6 +127,7 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
                       "explained_fraction": cand["explained_fraction"], "description": e.description})
     free = {s.key: {"value": final.params.get(s.key), "sigma": unc.get(s.key, {}).get("sigma"), "bounds": [s.lo, s.hi],
                     "baseline_value": baseline.params.get(s.key), **_ident(unc.get(s.key, {}))} for s in lp.free}
+    rg = ridge_into(lp, final, free)  # [states] alone, fewer numbers than free parameters: a band, no +-
     candidates = [c for r in res["rounds"] for c in r["candidates"]]
     pred = None
     if prediction is not None:
@@ -153,6 +155,7 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
         "not_applicable": lp.not_applicable,
         "priors": priors_json(lp),
         "uncertainties": unc,
+        "ridge": rg,
         "model_noise": lp.comp.model_noise,
         "noise": {"sigma": m.noise, "source": m.noise_source},
         "comparison": {"bins": lp.comp.size, "normalisation": m.compare.normalisation,
@@ -391,6 +394,7 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
     for e in s["effects_added"]:
         for p, v in e["parameters"].items():
             L.append(f"| {e['name']}:{p} ({v['unit']}) | {fmt_value(v['value'])} | {_sigma_text(v)} | {v['bounds']} | off |")
+    L += ridge_markdown(s.get("ridge"))
     if s.get("constrained_by"):
         names = [r["name"] for r in s["measurements"]]
         L.append("\nWhich measurement constrained which parameter (share of the Fisher information, "
