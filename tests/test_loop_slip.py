@@ -25,7 +25,9 @@ from regomech.experiments.fill import fill_key
 from regomech.study.load import read_study_dict, study_from_dict
 
 REPO = Path(__file__).resolve().parent.parent
-CURVE = REPO / "studies" / "reference_results" / "single_wheel_testbed_slip_curve.csv"
+#: a slip curve a real testbed sweep produced (the reference study's 0.15 m run, commit 5cbdd61), kept
+#: as a recorded fixture so these engine-free loop tests do not move when the reference is rerun
+CURVE = REPO / "tests" / "fixtures" / "measured" / "recorded_slip_curve.csv"
 STUDY = REPO / "studies" / "single_wheel_testbed.toml"
 CHANNELS = ("drawbar_pull_N", "side_force_N", "normal_load_N", "torque_Nm", "sinkage_m")
 DP_PER_FRICTION = 20.0  # N of drawbar pull per unit of contact.friction (the stand-in model)

@@ -237,3 +237,12 @@ def test_replicate_roles_and_their_bed_seeds() -> None:
     assert [int(lp.study_for(ref, replicate_role(k))["bed"]["seed"]) for k in (1, 2, 3)] == [seed + 1, seed + 2, seed + 3]
     off = LoopRun(m, base, None, [], lambda msg: None, 1, False, replicates=3)  # type: ignore[arg-type]
     assert not any(is_replicate(r) for _, r in off.batch1_requests(ref)[0])
+
+
+def test_a_measurements_own_apparatus_parameter_reads_as_its_off_value() -> None:
+    """In a joint loop an apparatus effect is ``<effect>@<measurement>``; a run without it reads the
+    effect's off value (it raised 'unknown effect' before, once such an effect was added)."""
+    from regomech.calibration.surrogate import param_value
+
+    assert param_value({}, "drawbar_pull_offset@yawed:offset_N", {}) == 0.0
+    assert param_value({"drawbar_pull_offset@yawed:offset_N": 1.5}, "drawbar_pull_offset@yawed:offset_N", {}) == 1.5

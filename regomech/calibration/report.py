@@ -119,7 +119,7 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
     unc = res["uncertainties"]
     added = []
     for name in final.effects:
-        e = get_effect(name)
+        e = lp.effect(name)  # a measurement's own apparatus effect too (<effect>@<measurement>)
         params = {}
         for p in e.params:
             key = e.key(p.name)
@@ -208,7 +208,7 @@ _LABEL = {"torque_Nm": "torque (N m)", "sinkage_m": "sinkage (m)", "force_z_N": 
 def _model_curve(v: _View) -> pd.DataFrame:
     frame = model_frame(v.anchor, v.m)
     for e, vals in v.outputs.items():
-        frame = get_effect(e).output(frame, vals)
+        frame = get_effect(e.split("@", 1)[0]).output(frame, vals)  # <effect>@<measurement>: the effect's own
     return frame
 
 

@@ -38,6 +38,7 @@ def param_value(run_params: Mapping[str, float], key: str, study_dict: Mapping[s
         return float(run_params[key])
     if ":" in key:
         eff, par = key.split(":", 1)
+        eff = eff.split("@", 1)[0]  # a measurement's own apparatus effect, <effect>@<measurement> (joint.LEG_SEP)
         p = next(pp for pp in get_effect(eff).params if pp.name == par)
         return p.off_value(study_dict)
     v = get_dotted(study_dict, key)
