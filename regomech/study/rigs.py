@@ -151,8 +151,9 @@ class TestbedConfig(FrozenModel):
     )
     travel_m: Num = Field(
         0.15, gt=0.0, le=50.0, description="carriage travel while driving (default 0.15 m: the reference wheel is "
-        "steady from 0.05 m at slip 0.2 and from 0.075 m at slip 0.5 in a 7 cm bed, bench/testbed_cost.py; in the "
-        "10 cm bed of studies/single_wheel_testbed.toml 8 of its 10 points still drift at 0.15 m)"
+        "steady from 0.05 m at slip 0.2 and from 0.075 m at slip 0.5 in a 7 cm bed, bench/testbed_cost.py; the 10 cm "
+        "bed of studies/single_wheel_testbed.toml has a start-up of 0.09 m braked and 0.12-0.15 m driven, so that "
+        "study drives 0.30 m)"
     )
     start_gap_m: Num = Field(0.002, ge=0.0, le=0.5, description="gap between the lowest grouser and the bed surface at the start")
     wall_margin_diameters: Num = Field(
