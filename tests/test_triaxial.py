@@ -217,6 +217,8 @@ def test_clumps_complete_the_cell_and_are_stronger_than_spheres(
     cell = json.loads((clump_run[1] / "s1_5000" / "cell.json").read_text())
     hist = (clump_run[1] / "s1_5000" / "screen.txt").read_text()
     assert f"CELL_INSERTED grains {2 * cell['n_grains']} " in hist  # the deck counted spheres
+    # the pour's shortfall is recorded (aspect 1.5: about 89 % of the planned clumps, above the warning's 80 %)
+    assert 0.8 <= cell["inserted_fraction_of_planned"] <= 1.05, cell["inserted_fraction_of_planned"]
     # the solid fraction (from the clumps' volume) is physical: 0.76 measured at 20 kPa, above
     # the spheres' 0.72 (elongated grains pack denser) and a nominal figure: these soft grains
     # overlap ~13 % of a radius, so the sum of grain volumes counts the overlaps twice

@@ -29,6 +29,7 @@ import dataclasses
 import json
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -92,6 +93,9 @@ HISTORY_FILE = "history.txt"
 DUMP_FILE = "final.dump"
 # Cylinder: each stave at least this many of the largest grain diameters wide at the start.
 STAVE_MIN_GRAINS = 2.0
+#: A poured cell that places fewer of its planned grains than this warns (long clumps pack
+#: badly into the loose cloud: aspect 2.0 placed 55 %, aspect 1.5 89 %, spheres 99.7 %).
+MIN_INSERTED_FRACTION = 0.8
 # Rest at sigma3 after consolidation (friction restored), as a fraction of consolidation_s.
 REST_FRACTION = 0.25
 # Insertion region inset from the walls, in smallest-grain radii.
@@ -467,6 +471,12 @@ def _run_cell(
         last = final[final["step"] == final["step"].max()]
         r_end = hist[[f"R{s}" for s in cyl.stave_names(plan.staves)]].to_numpy()[-1]
         rep["grains_outside_membrane"] = cyl.grains_outside(last[["x_m", "y_m", "z_m"]].to_numpy(), r_end)
+    rep["inserted_fraction_of_planned"] = screen["inserted"] / plan.expected_grains if plan.expected_grains else None
+    if plan.specimen == "poured" and rep["inserted_fraction_of_planned"] is not None \
+            and rep["inserted_fraction_of_planned"] < MIN_INSERTED_FRACTION:
+        warnings.warn(f"triaxial {plan.tag}: the loose pour placed {screen['inserted']} of {plan.expected_grains} planned "
+                      f"grains ({rep['inserted_fraction_of_planned']:.0%}): the specimen is smaller than planned (lower "
+                      "triaxial.initial_solid_fraction, or a wider sample, for elongated clumps)", stacklevel=2)
     rep["overlap"] = record_and_check_overlap(
         cell_study(study), "triaxial", final[final["step"] == final["step"].max()], run_dir, max_types=1
     )
