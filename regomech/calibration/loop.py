@@ -60,11 +60,8 @@ skipped and listed), compared per point on the channels present with sigma^2 = C
 model's steady-state se^2; model points whose steady-state test failed are listed in the report
 (:mod:`regomech.calibration.points`). No other test is predicted from a slip curve.
 
-**Priors and ties** (a sidecar's ``[priors]``, ``[ties]``; :mod:`regomech.calibration.loop_priors`):
-the model study holds the priors' values, every run's study the ties (applied last); a field fixed
-(sd = 0) or tied drops its effect from the candidates (reported why); an effect with a prior
-starts from its value, within ``value +- 4 sd``; free bounds are narrowed likewise; the priors'
-chi-square is added to every chi2 that chooses (fits, scores, BIC). Without priors nothing changes.
+**Priors and ties** (a sidecar's ``[priors]``, ``[ties]``): what the loop does with them is
+:mod:`regomech.calibration.loop_priors`'s; without priors nothing changes.
 
 Several measurements (``run_loop([A, B], [base_A, base_B])``, ``regomech loop --measured A.toml
 --measured B.toml``) make one joint loop (:mod:`regomech.calibration.joint`): soil parameters
@@ -146,7 +143,6 @@ class LoopRun:
         self.ev = evaluator
         self.log = log
         self.max_rounds = max_rounds
-        self.use_replicate = model_noise
         self.n_replicates = max(1, int(replicates)) if model_noise else 0  # bed seed + 1 .. + N
         self.realisations: list[np.ndarray] = []  # bin vectors of the reference and its replicates
         self.model = self.legs[0].model

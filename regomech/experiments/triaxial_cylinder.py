@@ -42,9 +42,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
-from regomech.analysis.contact import inertial_number
 from regomech.study.models import Study
-from regomech.experiments.triaxial_report import CURVE_COLUMNS, curve_columns, shear_rows
+from regomech.experiments.triaxial_report import CURVE_COLUMNS, curve_columns, grain_counts, run_steps, shear_rows, shear_stats
 
 if TYPE_CHECKING:  # the plan is made by regomech.experiments.triaxial, which imports this module
     from regomech.experiments.triaxial import CellPlan
@@ -183,17 +182,13 @@ def cylinder_report(
     """The cylinder's per-test record: the cube's fields plus the radial-stress and roundness checks."""
     tri = study.triaxial
     cyl = tri.cylinder
-    s3 = plan.sigma3_Pa
-    band, worst_band, tol = tri.lateral_stress_band, cyl.radial_stress_worst_band, cyl.roundness_tolerance
+    worst_band, tol = cyl.radial_stress_worst_band, cyl.roundness_tolerance
     cons = screen["consolidated"]
     v0 = float(curve["volume_m3"].iloc[0])
-    err = curve["lateral_stress_error"].to_numpy()[1:]  # the first row is the rest state
-    mean_err = float(np.mean(err))
-    worst = float(np.max(np.abs(err)))
+    shear = shear_stats(study, curve)
+    worst = shear["lateral_stress_error_max_abs"]
     oor = curve["out_of_roundness"].to_numpy()
     oor_max = float(np.max(oor))
-    n_lost = int(screen["inserted"] - screen["final_n"])
-    n_min = int(hist["n"].min())
     # roundness over the whole test (consolidation included) from every history row
     r_all = hist[[f"R{s}" for s in stave_names(plan.staves)]].to_numpy()
     _, oor_all, _ = roundness(r_all)
@@ -202,12 +197,9 @@ def cylinder_report(
         "tag": plan.tag,
         "cell": "cylinder",
         "staves": plan.staves,
-        "sigma3_Pa": s3,
+        "sigma3_Pa": plan.sigma3_Pa,
         "run_dir": str(run_dir),
-        "n_grains": int(screen["final_n"]),
-        "inserted_grains": int(screen["inserted"]),
-        "expected_grains": plan.expected_grains,
-        "lost_grains": max(n_lost, int(screen["inserted"]) - n_min),
+        **grain_counts(plan, screen, hist),
         "inserted_solid_fraction": solid_volume / (polygon_area(plan.radius_m, plan.staves) * plan.height_m),
         "consolidated": {
             "solid_fraction": solid_volume / v0,
@@ -221,20 +213,7 @@ def cylinder_report(
             "out_of_roundness": float(oor[0]),
         },
         "shear": {
-            "strain_rate_per_s": tri.axial_strain_rate_per_s,
-            "platen_speed_ms": 0.5 * tri.axial_strain_rate_per_s * float(curve["height_m"].iloc[0]),
-            "inertial_number_mean": float(inertial_number(
-                tri.axial_strain_rate_per_s, 2.0 * study.grains.mean_radius_m(),
-                study.grains.density_kgm3, float(curve["mean_stress_Pa"].iloc[1:].mean()),
-            )),
-            "inertial_number_max": float(np.nanmax(curve["inertial_number"].to_numpy()[1:])),
-            "inertial_number_definition": "I = rate * d_mean * sqrt(rho_p / p), p = mean stress (mean over shear for _mean)",
-            "lateral_stress_error_mean": mean_err,
-            "lateral_stress_error_mean_abs": float(np.mean(np.abs(err))),
-            "lateral_stress_error_max_abs": worst,
-            "lateral_stress_error_std": float(np.std(err)),
-            "lateral_stress_band": band,
-            "within_band": bool(abs(mean_err) <= band),
+            **shear,
             "radial_stress_worst_band": worst_band,
             "worst_within_band": bool(worst <= worst_band),
             "stave_stress_error_max_abs": float(np.max(curve["stave_stress_error_max_abs"].to_numpy()[1:])),
@@ -252,12 +231,5 @@ def cylinder_report(
             "radius_change": float(curve["radius_m"].iloc[-1] / curve["radius_m"].iloc[0] - 1.0),
             "final_axial_strain": float(curve["axial_strain"].iloc[-1]),
         },
-        "dt_s": plan.dt_s,
-        "steps": {
-            "consolidation": plan.consolidation_steps,
-            "rest": plan.rest_steps,
-            "shear": plan.shear_steps,
-            "print_every": plan.print_every,
-        },
-        "wall_s": wall_s,
+        **run_steps(plan, wall_s),
     }

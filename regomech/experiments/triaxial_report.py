@@ -88,26 +88,66 @@ def curve_columns(
     }
 
 
+def grain_counts(plan: CellPlan, screen: dict[str, Any], hist: pd.DataFrame) -> dict[str, int]:
+    """The test's grain counts; a grain is lost if it left the cell at any history row."""
+    n_lost = int(screen["inserted"] - screen["final_n"])
+    return {
+        "n_grains": int(screen["final_n"]),
+        "inserted_grains": int(screen["inserted"]),
+        "expected_grains": plan.expected_grains,
+        "lost_grains": max(n_lost, int(screen["inserted"]) - int(hist["n"].min())),
+    }
+
+
+def shear_stats(study: Study, curve: pd.DataFrame) -> dict[str, Any]:
+    """Shear-phase rate, inertial number and lateral (radial) stress error against the band; the
+    first curve row is the rest state and is left out."""
+    tri = study.triaxial
+    err = curve["lateral_stress_error"].to_numpy()[1:]
+    mean_err = float(np.mean(err))
+    return {
+        "strain_rate_per_s": tri.axial_strain_rate_per_s,
+        "platen_speed_ms": 0.5 * tri.axial_strain_rate_per_s * float(curve["height_m"].iloc[0]),
+        "inertial_number_mean": float(inertial_number(
+            tri.axial_strain_rate_per_s, 2.0 * study.grains.mean_radius_m(),
+            study.grains.density_kgm3, float(curve["mean_stress_Pa"].iloc[1:].mean()),
+        )),
+        "inertial_number_max": float(np.nanmax(curve["inertial_number"].to_numpy()[1:])),
+        "inertial_number_definition": "I = rate * d_mean * sqrt(rho_p / p), p = mean stress (mean over shear for _mean)",
+        "lateral_stress_error_mean": mean_err,
+        "lateral_stress_error_mean_abs": float(np.mean(np.abs(err))),
+        "lateral_stress_error_max_abs": float(np.max(np.abs(err))),
+        "lateral_stress_error_std": float(np.std(err)),
+        "lateral_stress_band": tri.lateral_stress_band,
+        "within_band": bool(abs(mean_err) <= tri.lateral_stress_band),
+    }
+
+
+def run_steps(plan: CellPlan, wall_s: float) -> dict[str, Any]:
+    """The test's time step, phase step counts and wall time."""
+    return {
+        "dt_s": plan.dt_s,
+        "steps": {
+            "consolidation": plan.consolidation_steps,
+            "rest": plan.rest_steps,
+            "shear": plan.shear_steps,
+            "print_every": plan.print_every,
+        },
+        "wall_s": wall_s,
+    }
+
+
 def cell_report(
     plan: CellPlan, study: Study, hist: pd.DataFrame, curve: pd.DataFrame, screen: dict[str, Any],
     solid_volume: float, wall_s: float, run_dir: Path,
 ) -> dict[str, Any]:
-    s3 = plan.sigma3_Pa
-    band = study.triaxial.lateral_stress_band
     cons = screen["consolidated"]
     v0 = float(curve["volume_m3"].iloc[0])
-    err = curve["lateral_stress_error"].to_numpy()[1:]  # the first row is the rest state
-    mean_err = float(np.mean(err))
-    n_lost = int(screen["inserted"] - screen["final_n"])
-    n_min = int(hist["n"].min())
     return {
         "tag": plan.tag,
-        "sigma3_Pa": s3,
+        "sigma3_Pa": plan.sigma3_Pa,
         "run_dir": str(run_dir),
-        "n_grains": int(screen["final_n"]),
-        "inserted_grains": int(screen["inserted"]),
-        "expected_grains": plan.expected_grains,
-        "lost_grains": max(n_lost, int(screen["inserted"]) - n_min),
+        **grain_counts(plan, screen, hist),
         "inserted_solid_fraction": solid_volume / (plan.width_m**2 * plan.height_m),
         "consolidated": {
             "solid_fraction": solid_volume / v0,
@@ -119,30 +159,10 @@ def cell_report(
             "sigma_zz_Pa": cons["sigma_zz_Pa"],
         },
         "shear": {
-            "strain_rate_per_s": study.triaxial.axial_strain_rate_per_s,
-            "platen_speed_ms": 0.5 * study.triaxial.axial_strain_rate_per_s * float(curve["height_m"].iloc[0]),
-            "inertial_number_mean": float(inertial_number(
-                study.triaxial.axial_strain_rate_per_s, 2.0 * study.grains.mean_radius_m(),
-                study.grains.density_kgm3, float(curve["mean_stress_Pa"].iloc[1:].mean()),
-            )),
-            "inertial_number_max": float(np.nanmax(curve["inertial_number"].to_numpy()[1:])),
-            "inertial_number_definition": "I = rate * d_mean * sqrt(rho_p / p), p = mean stress (mean over shear for _mean)",
-            "lateral_stress_error_mean": mean_err,
-            "lateral_stress_error_mean_abs": float(np.mean(np.abs(err))),
-            "lateral_stress_error_max_abs": float(np.max(np.abs(err))),
-            "lateral_stress_error_std": float(np.std(err)),
-            "lateral_stress_band": band,
-            "within_band": bool(abs(mean_err) <= band),
+            **shear_stats(study, curve),
             "final_axial_strain": float(curve["axial_strain"].iloc[-1]),
         },
-        "dt_s": plan.dt_s,
-        "steps": {
-            "consolidation": plan.consolidation_steps,
-            "rest": plan.rest_steps,
-            "shear": plan.shear_steps,
-            "print_every": plan.print_every,
-        },
-        "wall_s": wall_s,
+        **run_steps(plan, wall_s),
     }
 
 
