@@ -88,19 +88,17 @@ def angle_changes(bins: pd.DataFrame) -> dict[float, dict[str, float]]:
     return out
 
 
-def compare(runs: dict[float, dict[str, Any]], study: Study, bins: pd.DataFrame | None = None) -> dict[str, Any]:
+def compare(runs: dict[float, dict[str, Any]], study: Study, bins: pd.DataFrame) -> dict[str, Any]:
+    """Each factor against k = 1: per-angle changes (``bins``, :func:`per_angle`), safe or not, the chosen factor."""
     ref = runs[1.0]
     cfg = study.time_scaling
-    changes = angle_changes(bins) if bins is not None else {}
+    changes = angle_changes(bins)
     rows = []
     for k, s in sorted(runs.items()):
         dt = s["steady_torque_mean_Nm"] / ref["steady_torque_mean_Nm"] - 1.0
         ds = s["sinkage_per_revolution_m"] / ref["sinkage_per_revolution_m"] - 1.0
-        ch = changes.get(k)
-        if ch is not None:
-            safe = ch["torque_per_angle_change"] <= cfg.torque_tolerance and ch["sinkage_per_angle_change"] <= cfg.sinkage_tolerance
-        else:
-            safe = abs(dt) <= cfg.torque_tolerance and abs(ds) <= cfg.sinkage_tolerance
+        ch = changes[k]
+        safe = ch["torque_per_angle_change"] <= cfg.torque_tolerance and ch["sinkage_per_angle_change"] <= cfg.sinkage_tolerance
         rows.append(
             {
                 "factor": k,
@@ -112,7 +110,7 @@ def compare(runs: dict[float, dict[str, Any]], study: Study, bins: pd.DataFrame 
                 "final_sinkage_m": s["final_sinkage_m"],
                 "torque_change": dt,
                 "sinkage_per_revolution_change": ds,
-                **(ch or {}),
+                **ch,
                 "safe": bool(safe),
                 "wall_s": s.get("wall_s"),
             }
