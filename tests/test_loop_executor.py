@@ -229,7 +229,15 @@ def _cli(argv: list[str]) -> int:
     (["--executor", "slurm", "--mem", "lots"], "--mem"),
     (["--executor", "slurm", "--poll", "0"], "--poll"),
     (["--jobs", "0"], "--jobs = 0"),
-    (["--replicates", "0"], "--replicates = 0"),
+    (["--replicates", "-1"], "--replicates = -1 is out of range: 0 to 8"),  # 0 is allowed: no model noise, said so
+    (["--replicates", "9"], "--replicates = 9 is out of range: 0 to 8"),
+    (["--levels", "1"], "--levels = 1 is out of range: 2 to 5"),
+    (["--candidate-runs", "4"], "--candidate-runs = 4 is out of range: 1 to 3"),
+    (["--design", "huge"], "--design 'huge' is not a design size: one of small, standard, full"),
+    (["--screen", "cheap"], "--screen: triax_plain is a triaxial measurement"),
+    (["--screen", "fast"], "--screen 'fast' is not a screen: one of cheap"),
+    (["--screen", "cheap", "--screen-time", "0.1"], "--screen-time = 0.1 is out of range"),
+    (["--screen-top", "2"], "need --screen cheap"),
 ])
 def test_cli_loop_refuses_bad_executor_options(extra: list[str], message: str, tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str],

@@ -73,15 +73,19 @@ class Param:
     toward: str = "far"  # "lo" | "hi" | "far": which bound the design points head for
     start_field: str | None = None
 
-    def design_values(self, off: float, lo: float, hi: float) -> list[float]:
-        """The design points: ``design`` fractions of the way from ``off`` toward a bound."""
+    def design_values(self, off: float, lo: float, hi: float, runs: int | None = None) -> list[float]:
+        """The design points: ``design`` fractions of the way from ``off`` toward a bound (``runs``
+        of them: :func:`~regomech.calibration.design.design_magnitudes`; default its own)."""
+        from regomech.calibration.design import design_magnitudes
+
+        fractions = self.design if runs is None else design_magnitudes(self.design, runs)
         if self.toward == "lo":
             end = lo
         elif self.toward == "hi":
             end = hi
         else:
             end = lo if abs(lo - off) > abs(hi - off) else hi
-        return [off + f * (end - off) for f in self.design]
+        return [off + f * (end - off) for f in fractions]
 
     def off_value(self, study_dict: Mapping[str, Any]) -> float:
         """The start value: declared in the study (or its default), else ``off``."""
@@ -193,15 +197,17 @@ class Effect:
     def design_points(
         self, study_dict: Mapping[str, Any], channel_scale: Mapping[str, float] | None = None,
         start: Mapping[str, float] | None = None, bounds: Mapping[str, tuple[float, float]] | None = None,
+        runs: int | None = None,
     ) -> list[dict[str, float]]:
         """The effect's design runs, each a full ``{param: value}``: one parameter at a time from the
         start (a star), or, for a ``joint_design`` effect, all parameters at their k-th design
         magnitude together plus, per parameter, its last magnitude with the others at their first.
         ``start`` and ``bounds`` (per parameter) replace the study's start and the effect's bounds
-        (the loop's: a prior's value, the sidecar's and the prior's bounds)."""
+        (the loop's: a prior's value, the sidecar's and the prior's bounds); ``runs`` the design
+        runs per parameter (the loop's design size; default each parameter's own magnitudes)."""
         start = {**self.off_values(study_dict), **dict(start or {})}
         lims = {p.name: (bounds or {}).get(p.name) or self.bounds(p, channel_scale, study_dict) for p in self.params}
-        values = {p.name: p.design_values(start[p.name], *lims[p.name]) for p in self.params}
+        values = {p.name: p.design_values(start[p.name], *lims[p.name], runs) for p in self.params}
         if not self.joint_design:
             return [{**start, p.name: v} for p in self.params for v in values[p.name]]
         n = min(len(v) for v in values.values())

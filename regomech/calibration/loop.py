@@ -91,7 +91,11 @@ from regomech.errors import ConfigError, EngineError
 from regomech.calibration.measured import Measured, load_measured
 from regomech.util import get_dotted, set_dotted, write_json_atomic, write_text_atomic
 from regomech.calibration.criteria import (
-    DELTA_BIC_MAX, DESIGN_FRACTIONS, LOOP_DIR, MAX_ROUNDS, MIN_ERROR_DROP, SCREEN_FACTOR, Score, fmt_value, snap_to_grid,
+    DELTA_BIC_MAX, LOOP_DIR, MAX_ROUNDS, MIN_ERROR_DROP, Score, fmt_value, snap_to_grid,
+)
+from regomech.calibration.design import Design, design_notes, design_summary, first_batch, make_design
+from regomech.calibration.fidelity import (
+    Fidelity, cheap_loop, check_screenable, run_together, screen_and_confirm, screen_candidates, screen_requests,
 )
 from regomech.calibration.model import model_notes, model_points, model_study_dict, slip_points, soil_of
 from regomech.calibration.evaluator import Evaluator, RunOutput
@@ -101,14 +105,14 @@ from regomech.calibration.joint import (
     JointComparison, Leg, combine_legs, effect_legs, key_prior, merge_free, merge_priors, select_candidates,
 )
 from regomech.calibration.priors import apply_ties, prior_bounds
-from regomech.calibration.loop_priors import effect_design_requests, joint_anchor, prior_penalty
+from regomech.calibration.loop_priors import joint_anchor, prior_penalty
 from regomech.calibration.predict import OTHER_TEST, predict_other
 from regomech.calibration.surrogate import (
     PSpec, Surrogate, build_increments, fit_bounded, param_value, surrogate_objective,
 )
 from regomech.calibration.report import report_markdown, summary_dict, write_plots
 from regomech.calibration.uncertainty import uncertainties
-from regomech.calibration.realisations import DEFAULT_REPLICATES, is_replicate, replicate_index, replicate_role
+from regomech.calibration.realisations import DEFAULT_REPLICATES, is_replicate, replicate_index, set_up_model_noise
 from regomech.calibration.attribution import decide, evaluate_candidate
 
 __all__ = ["DELTA_BIC_MAX", "MIN_ERROR_DROP", "Comparison", "Evaluator", "RunOutput", "model_study_dict", "run_loop", "loop_from_files"]
@@ -116,6 +120,7 @@ __all__ = ["DELTA_BIC_MAX", "MIN_ERROR_DROP", "Comparison", "Evaluator", "RunOut
 
 # ---------------------------------------------------------------- the loop
 LegCases = tuple[dict[str, Any], list[tuple[int, dict[str, Any]]] | None]
+EvalRequest = tuple[dict[str, float], dict[str, Any], str]  # (DEM params, study dict, role): one Evaluator request
 
 
 @dataclass
@@ -133,7 +138,8 @@ class LoopRun:
     def __init__(self, measured: Measured | Sequence[Measured], base: Mapping[str, Any] | Sequence[Mapping[str, Any]],
                  evaluator: Evaluator, candidates: Sequence[str] | None, log: Callable[[str], None],
                  max_rounds: int, model_noise: bool, sources: Sequence[str] = (),
-                 replicates: int = DEFAULT_REPLICATES) -> None:
+                 replicates: int = DEFAULT_REPLICATES, design: Design | None = None,
+                 screen: Fidelity | None = None) -> None:
         ms = [measured] if isinstance(measured, Measured) else list(measured)
         bases = [base] * len(ms) if isinstance(base, Mapping) else list(base)
         self.legs = [Leg(m, b, model_study_dict(b, m), comparison_for(m), src)
@@ -143,7 +149,13 @@ class LoopRun:
         self.ev = evaluator
         self.log = log
         self.max_rounds = max_rounds
-        self.n_replicates = max(1, int(replicates)) if model_noise else 0  # bed seed + 1 .. + N
+        self.design = design or make_design(replicates=replicates)  # the design size (regomech.calibration.design)
+        self.n_replicates = self.design.replicates if model_noise else 0  # bed seed + 1 .. + N
+        self.model_noise = model_noise
+        self.role_prefix = ""  # "cheap/" for the cheap fidelity's loop (regomech.calibration.fidelity)
+        self.extra_notes: list[str] = []
+        self.screening: dict[str, Any] | None = None  # the cheap screen's record, once it ran
+        self.screened_out: set[str] = set()
         self.realisations: list[np.ndarray] = []  # bin vectors of the reference and its replicates
         self.model = self.legs[0].model
         self.kind = "+".join(m.kind for m in ms)
@@ -162,9 +174,12 @@ class LoopRun:
         self._effects = {e.name: e for e in self.cands}
         #: joint loop: the legs each candidate's study changes act on (its kinds, not declared there)
         self.acts_on = {e.name: effect_legs(self.legs, e) for e in self.cands}
+        self.screen = screen
+        self.cheap: LoopRun | None = cheap_loop(self, screen) if screen is not None else None
 
     def notes(self) -> list[str]:
-        return [(f"{leg.name}: " if self.joint else "") + n for leg in self.legs for n in model_notes(leg.m)]
+        return ([(f"{leg.name}: " if self.joint else "") + n for leg in self.legs for n in model_notes(leg.m)]
+                + design_notes(self) + self.extra_notes)
 
     def effect(self, name: str) -> Effect:
         """A catalogue effect, or a measurement's own apparatus effect (``<effect>@<measurement>``)."""
@@ -227,21 +242,33 @@ class LoopRun:
         return dem_params, legs
 
     def run(self, requests: Sequence[tuple[dict[str, float], str]]) -> list[RunOutput]:
-        reqs: list[tuple[dict[str, float], dict[str, Any], str]] = []
+        """Run ``(params, role)`` requests as one DEM batch (:func:`~regomech.calibration.fidelity.run_together`
+        runs two loops' requests, full and cheap, as one)."""
+        reqs, spans = self.prepare(requests)
+        return self.collect(spans, self.ev.evaluate(reqs))
+
+    def prepare(self, requests: Sequence[tuple[dict[str, float], str]]) -> tuple[list[EvalRequest], list[Any]]:
+        """The evaluator's requests of ``requests`` (roles prefixed by :attr:`role_prefix` for the ledger)."""
+        reqs: list[EvalRequest] = []
         spans = []
         for params, role in requests:
             dem_params, legs = self.cases(params, role)
             parts = []
+            r = self.role_prefix + role
             for d, pts in legs:
                 parts.append((d, pts, len(reqs)))
-                reqs += [(dem_params, sd, role) for _, sd in pts] if pts is not None else [(dem_params, d, role)]
+                reqs += [(dem_params, sd, r) for _, sd in pts] if pts is not None else [(dem_params, d, r)]
             spans.append((dem_params, role, parts))
-        subs = self.ev.evaluate(reqs)
+        return reqs, spans
+
+    def collect(self, spans: Sequence[Any], subs: Sequence[RunOutput]) -> list[RunOutput]:
+        """This loop's RunOutputs from the evaluator's answers to :meth:`prepare`'s requests."""
         outs = []
         for dem_params, role, parts in spans:
             leg_outs = []
             for leg, (d, pts, i0) in zip(self.legs, parts):
                 if pts is None:
+                    subs[i0].role = role
                     leg_outs.append(subs[i0])
                     continue
                 o = combine_points(dem_params, role, d, [r for r, _ in pts], subs[i0:i0 + len(pts)], leg.m, leg.m.channels)
@@ -347,22 +374,9 @@ class LoopRun:
     def batch1_requests(
         self, ref: dict[str, float]
     ) -> tuple[list[tuple[dict[str, float], str]], dict[str, list[dict[str, float]]]]:
-        """The first batch of DEM runs (its requests and each candidate's design points); shared by
-        :meth:`execute` and the dry run, so ``loop --dry-run`` lists exactly what would run first."""
-        # batch 1: reference, star design of the free parameters, replicate, candidate designs
-        reqs: list[tuple[dict[str, float], str]] = [(dict(ref), "reference")]
-        for s in self.free:
-            for frac in DESIGN_FRACTIONS:
-                reqs.append(({**ref, s.key: snap_to_grid(s.lo + frac * (s.hi - s.lo), s.lo, s.hi)}, "baseline-design"))
-        reqs += [(dict(ref), replicate_role(k)) for k in range(1, self.n_replicates + 1)]
-        designs: dict[str, list[dict[str, float]]] = {}
-        for e in self.cands:
-            if not e.needs_dem:
-                continue
-            for req in effect_design_requests(self, e, ref):
-                designs.setdefault(e.name, []).append(req)
-                reqs.append((req, f"design:{e.name}"))
-        return reqs, designs
+        """The first batch of DEM runs (its requests and each candidate's design points): the design
+        size's (:func:`~regomech.calibration.design.first_batch`); shared by :meth:`execute` and the dry run."""
+        return first_batch(self, ref)
 
     def execute(self) -> dict[str, Any]:
         t0 = time.monotonic()
@@ -377,9 +391,11 @@ class LoopRun:
         for sk in self.skipped_points:
             log(f"  point skipped: slip {sk['slip']:g}, slip angle {sk['slip_angle_deg']:g} deg (line {sk['line']}): {sk['reason']}")
         reqs, designs = self.batch1_requests(ref)
-        log(f"batch 1: reference, {len(self.free) * len(DESIGN_FRACTIONS)} design run(s) of the free parameters, "
-            f"{self.n_replicates} replicate(s), {sum(len(v) for v in designs.values())} candidate design run(s)")
-        outs = self.run(reqs)
+        cheap_reqs = screen_requests(self, ref) if self.cheap else []
+        log(f"batch 1 ({self.design.name} design): reference, {len(self.free) * len(self.design.fractions)} design run(s) "
+            f"of the free parameters, {self.n_replicates} replicate(s), {sum(len(v) for v in designs.values())} candidate "
+            f"design run(s)" + (f", {len(cheap_reqs)} cheap screening run(s)" if self.cheap else ""))
+        outs, cheap_outs = run_together(self, reqs, self.cheap, cheap_reqs)
         reference = outs[0]
         if not reference.ok:
             raise EngineError(f"the reference run of the baseline failed: {reference.reason}")
@@ -388,22 +404,15 @@ class LoopRun:
             self.comp.set_leg_noise(frames)
         else:
             self.comp.set_run_noise(frames[0])
-        if self.n_replicates:
-            reps = [o for o in outs if is_replicate(o.role)]
-            self.realisations = [self.vectors[o.case_id] for o in [reference, *reps] if o.ok and o.case_id in self.vectors]
-            if len(self.realisations) > 1:
-                self.comp.set_model_noise(*self.realisations)
-            else:
-                self.comp.model_noise = {"method": f"replicates failed ({'; '.join(o.reason for o in reps)}); model "
-                                                   "noise 0", "per_channel": {}}
+        set_up_model_noise(self, outs, reference)
+        fits: dict[str, dict[str, Any]] = screen_candidates(self, cheap_outs, ref) if self.cheap else {}
         # batch 2: confirm the baseline fit and every candidate's joint fit
         k0 = len(self.free)
-        fits: dict[str, dict[str, Any]] = {}
         p_base, _, _, _, _ = self.surrogate_fit(reference, [], ref)
         confirm: list[tuple[dict[str, float], str]] = [(self.confirm_request(p_base, []), "baseline-confirm")]
         for e in self.cands:
             p_c, chi_pred, specs, _, _ = self.surrogate_fit(reference, [e.name], ref)
-            fits[e.name] = {"surrogate": p_c, "chi2_pred": chi_pred}
+            fits[e.name] = {**fits.get(e.name, {}), "surrogate": p_c, "chi2_pred": chi_pred}
             if e.needs_dem and not any(s.effect == e.name for s in specs):
                 continue  # no design run came back: nothing to fit
             confirm.append((self.confirm_request(p_c, [e.name]), f"confirm:{e.name}"))
@@ -423,7 +432,7 @@ class LoopRun:
                 break
             results = []
             if rnd > 1:
-                self._screen_and_confirm(state, remaining, fits)
+                screen_and_confirm(self, state, remaining, fits)
             for e in remaining:
                 results.append(evaluate_candidate(self, state, e, fits.get(e.name, {})))
             chosen, confounded = decide(results, self.effect, self.comp, [leg.m.kind for leg in self.legs])
@@ -461,45 +470,6 @@ class LoopRun:
     def _k(self, effects: Sequence[str]) -> int:
         return len(self.free) + sum(len(self.effect(e).params) for e in effects)
 
-    def _screen_and_confirm(self, state: LoopState, remaining: Sequence[Effect], fits: dict[str, dict[str, Any]]) -> None:
-        """Round >= 2: predict each remaining candidate on the surrogate around the new anchor; confirm
-        (one DEM run) only those predicted to pass half of the thresholds."""
-        cur = state.score
-        reqs: list[tuple[dict[str, float], str]] = []
-        for e in remaining:
-            effects = (*state.effects, e.name)
-            start = {**state.params}
-            p, chi_pred, specs, f, u = self.surrogate_fit(state.anchor, effects, start)
-            y = self._predict(state.anchor, effects, p)
-            err = self.comp.errors(y)
-            k = self._k(effects)
-            bic_pred = chi_pred + k * math.log(self.comp.size)
-            pred = {"predicted_error": err["total"], "predicted_delta_bic": bic_pred - cur.bic}
-            drop = 1.0 - err["total"] / cur.total if cur.total > 0 else 0.0
-            fits[e.name] = {**fits.get(e.name, {}), "predicted": pred}
-            if (bic_pred - cur.bic) < SCREEN_FACTOR * DELTA_BIC_MAX and drop >= SCREEN_FACTOR * MIN_ERROR_DROP:
-                reqs.append((self.confirm_request(p, [x for x in effects if self.effect(x).needs_dem]), f"screen:{e.name}"))
-            else:
-                fits[e.name]["screen"] = (f"surrogate predicts error {err['total']:.4g} (drop {drop:+.0%}), "
-                                          f"delta BIC {bic_pred - cur.bic:+.1f}: below the screening thresholds")
-        if reqs:
-            self.log(f"batch: {len(reqs)} screened candidate(s) confirmed by DEM")
-            self.run(reqs)
-
-    def _predict(self, anchor: RunOutput, effects: Sequence[str], p: Mapping[str, float]) -> np.ndarray:
-        keys = [s.key for s in self.free] + [
-            s.key for e in effects for s in self.effect_specs(self.effect(e), anchor.study) if s.role == "dem"
-        ]
-        anchor = joint_anchor(self, anchor, effects)
-        inc = build_increments(self.runs, self.vectors, keys, anchor)
-        y = Surrogate(anchor, self.vectors[anchor.case_id], inc)(p)
-        outs = []
-        for e in effects:
-            eff = self.effect(e)
-            if not eff.needs_dem:
-                outs.append((eff, {pp.name: p.get(eff.key(pp.name), pp.off_value(anchor.study)) for pp in eff.params}))
-        return self.comp.apply_outputs(y, outs)
-
 
 # ---------------------------------------------------------------- entry points
 def _as_lists(measured: Measured | Sequence[Measured], base: Mapping[str, Any] | Sequence[Mapping[str, Any]]
@@ -512,13 +482,16 @@ def _as_lists(measured: Measured | Sequence[Measured], base: Mapping[str, Any] |
     return ms, bases
 
 
-def _check(ms: Sequence[Measured], bases: Sequence[Mapping[str, Any]], candidates: Sequence[str] | None) -> None:
+def _check(ms: Sequence[Measured], bases: Sequence[Mapping[str, Any]], candidates: Sequence[str] | None,
+           screen: Fidelity | None = None) -> None:
     from regomech.calibration.checks import check_loop_inputs
 
     for m, b in zip(ms, bases):
         check_loop_inputs(m, model_study_dict(b, m))
     for c in candidates or ():
         get_effect(c)
+    if screen is not None:
+        check_screenable(ms, [model_study_dict(b, m) for m, b in zip(ms, bases)], screen)
 
 
 def run_loop(
@@ -534,6 +507,8 @@ def run_loop(
     max_rounds: int = MAX_ROUNDS,
     model_noise: bool = True,
     replicates: int = DEFAULT_REPLICATES,
+    design: Design | None = None,
+    screen: Fidelity | None = None,
     jobs: int | None = None,
     log: Callable[[str], None] | None = None,
     study_source: str | Sequence[str] = "",
@@ -542,12 +517,15 @@ def run_loop(
 
     ``measured`` is one measurement or several (a joint loop, :mod:`regomech.calibration.joint`),
     with one ``base`` study each (or one for all). ``candidates`` restricts the effects considered
-    (default: every catalogue effect that applies). Returns the summary (as written).
+    (default: every catalogue effect that applies). ``design`` sets the design size
+    (:mod:`regomech.calibration.design`; default the standard design with ``replicates``), ``screen``
+    a cheap fidelity that ranks the DEM candidates first (:mod:`regomech.calibration.fidelity`).
+    Returns the summary (as written).
     """
     log = log or (lambda msg: None)
     ms, bases = _as_lists(measured, base)
     sources = [study_source] * len(ms) if isinstance(study_source, str) else list(study_source)
-    _check(ms, bases, candidates)  # before anything is written or run
+    _check(ms, bases, candidates, screen)  # before anything is written or run
     other_kind = OTHER_TEST.get(ms[0].kind) if len(ms) == 1 else None
     if other is not None and other.kind != other_kind:
         raise ConfigError(f"{other.sidecar_path}: the other measurement of a {ms[0].kind} calibration must be a "
@@ -556,7 +534,7 @@ def run_loop(
     out.mkdir(parents=True, exist_ok=True)
     ev = evaluator or Evaluator(out / "runs", jobs=jobs, log=log)
     counts0 = dict(ev.counts)
-    lp = LoopRun(ms, bases, ev, candidates, log, max_rounds, model_noise, sources, replicates)
+    lp = LoopRun(ms, bases, ev, candidates, log, max_rounds, model_noise, sources, replicates, design, screen)
     res = lp.execute()
     baseline: LoopState = res["baseline"]
     final: LoopState = res["final"]
@@ -565,6 +543,7 @@ def run_loop(
         prediction = predict_other(soil_of(final.anchor.study), other_kind, other_base or bases[0], ev, other, log)
     used = {k: ev.counts[k] - counts0[k] for k in counts0}
     summary = summary_dict(lp, res, prediction, ms[0], sources[0], used, out)
+    summary.update(design_summary(lp))  # the design size and the cheap screen's ranking
     write_json_atomic(out / "summary.json", summary)
     plots = write_plots(lp, baseline, final, res["rounds"], prediction, out)
     write_text_atomic(out / "report.md", report_markdown(summary, plots))

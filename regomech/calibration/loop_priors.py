@@ -88,12 +88,14 @@ def joint_anchor(lp: LoopRun, anchor: RunOutput, effects: Sequence[str]) -> RunO
 def effect_design_requests(lp: LoopRun, e: Effect, ref: Mapping[str, float]) -> list[dict[str, float]]:
     """The design runs of a DEM effect at the reference ``ref``: its design points from its start,
     within the loop's bounds, snapped to the grid. A star point (not joint) names its varied
-    parameter only (and any other whose start is not its off value), as the loop always did."""
+    parameter only (and any other whose start is not its off value), as the loop always did; the
+    loop's design size (``lp.design.candidate_runs``) sets how many per parameter."""
     ref_study = lp.study_for(ref, leg=lp.legs.index(lp.leg_of(e)))
     specs = {ps.param or "": ps for ps in lp.effect_specs(e, ref_study)}
     start, off = effect_start(lp, e, ref_study), e.off_values(ref_study)
-    pts = e.design_points(ref_study, start=start, bounds={n: (ps.lo, ps.hi) for n, ps in specs.items()})
-    varied = [p.name for p in e.params for _ in p.design]  # a star's points, in order
+    runs = lp.design.candidate_runs
+    pts = e.design_points(ref_study, start=start, bounds={n: (ps.lo, ps.hi) for n, ps in specs.items()}, runs=runs)
+    varied = [p.name for p in e.params for _ in p.design_values(0.0, 0.0, 1.0, runs)]  # a star's points, in order
     out = []
     for i, pt in enumerate(pts):
         names = [n for n in pt if e.joint_design or n == varied[i] or start[n] != off[n]]

@@ -5,7 +5,9 @@ from collections.abc import Mapping, Sequence
 from typing import Any, cast
 
 from regomech.calibration.criteria import MAX_ROUNDS
+from regomech.calibration.design import Design, planned_runs
 from regomech.calibration.evaluator import Evaluator
+from regomech.calibration.fidelity import Fidelity, screen_requests
 from regomech.calibration.loop import LoopRun, _as_lists, _check
 from regomech.calibration.measured import Measured
 from regomech.calibration.realisations import DEFAULT_REPLICATES
@@ -23,22 +25,30 @@ def plan_loop(
     model_noise: bool = True,
     ranks: int = 1,
     replicates: int = DEFAULT_REPLICATES,
+    design: Design | None = None,
+    screen: Fidelity | None = None,
 ) -> dict[str, Any]:
     """What ``regomech loop --dry-run`` shows: every input checked (sidecars, studies, ``[free]``
-    bounds, unit slips), and the first batch of DEM runs with each run's estimated cost. Runs
-    nothing and writes nothing. Later batches depend on the first one's results."""
+    bounds, unit slips, the design size and screen), the first batch of DEM runs (with a screen, its
+    cheap runs too) with each run's estimated cost, and the run counts of the design
+    (:func:`~regomech.calibration.design.planned_runs`: per candidate, round 1). Runs nothing and
+    writes nothing. Later batches depend on the first one's results."""
     from regomech.experiments.cost import estimate_cost
 
     ms, bases = _as_lists(measured, base)
-    _check(ms, bases, candidates)
+    _check(ms, bases, candidates, screen)
     # no evaluator: the dry run only builds requests, it never runs one
     lp = LoopRun(ms, bases, cast(Evaluator, None), candidates, lambda msg: None, MAX_ROUNDS, model_noise,
-                 replicates=replicates)
-    reqs, _ = lp.batch1_requests(lp.reference_params())
+                 replicates=replicates, design=design, screen=screen)
+    ref = lp.reference_params()
+    reqs, _ = lp.batch1_requests(ref)
     runs: list[dict[str, Any]] = []
-    for params, role in reqs:
-        dem_params, legs = lp.cases(params, role)
-        for leg, (d, pts) in zip(lp.legs, legs):
+    todo = [(lp, params, role) for params, role in reqs]
+    if lp.cheap is not None:
+        todo += [(lp.cheap, params, lp.cheap.role_prefix + role) for params, role in screen_requests(lp, ref)]
+    for loop, params, role in todo:
+        dem_params, legs = loop.cases(params, role)
+        for leg, (d, pts) in zip(loop.legs, legs):
             for row, sd in pts if pts is not None else [(-1, d)]:
                 extra: dict[str, Any] = {"measurement": leg.name} if lp.joint else {}
                 if row >= 0:
@@ -62,4 +72,6 @@ def plan_loop(
         "not_applicable": lp.not_applicable,
         "runs": runs,
         "core_hours": sum(r["cost"].core_hours for r in runs if r["cost"] is not None),
+        "planned": planned_runs(lp, ref),
+        "screen": lp.screen.as_json() if lp.cheap is not None and lp.screen is not None else None,
     }

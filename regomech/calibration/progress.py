@@ -30,9 +30,19 @@ BASELINE = "baseline"
 _SECONDS = re.compile(r"^\s*([0-9.]+)\s*s\b")
 
 
+#: the role prefix of a cheap-fidelity screening run (regomech.calibration.fidelity.CHEAP_ROLE)
+CHEAP_PREFIX = "cheap/"
+
+
+def role_fidelity(role: str) -> str:
+    """``screen`` for a cheap-fidelity run (``cheap/design:cohesion``), else ``full``."""
+    return "screen" if role.startswith(CHEAP_PREFIX) else "full"
+
+
 def role_effect(role: str) -> str:
-    """The effect a role is for (``confirm:wall_friction`` -> ``wall_friction``), else ``baseline``."""
-    head, sep, tail = role.partition(":")
+    """The effect a role is for (``confirm:wall_friction``, ``cheap/design:wall_friction`` -> ``wall_friction``),
+    else ``baseline``."""
+    head, sep, tail = role.removeprefix(CHEAP_PREFIX).partition(":")
     return tail if sep and head in EFFECT_ROLES and tail else BASELINE
 
 
@@ -162,6 +172,7 @@ class CostLedger:
             "fill_core_hours": round(sum(e.core_hours for e in part.entries if e.kind == "fill"), 6),
             "by_effect": part.by_effect(),
             "by_role": part.by_role(),
+            "by_fidelity": part._group(lambda e: role_fidelity(e.role)),  # screen (cheap runs) and full
         }
 
 

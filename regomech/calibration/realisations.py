@@ -22,12 +22,17 @@ dataset poured on another bed) is one more realisation. The loop therefore runs 
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+if TYPE_CHECKING:  # the loop calls set_up_model_noise; it only sets the loop's comparison
+    from regomech.calibration.evaluator import RunOutput
+    from regomech.calibration.loop import LoopRun
+
 __all__ = ["DEFAULT_REPLICATES", "SMOOTH_BINS", "VAR_FLOOR_FRACTION", "replicate_role", "replicate_index",
            "is_replicate", "realisation_variance", "pair_differences", "deviations", "loo_residuals", "loo_variance",
-           "smooth_per_series"]
+           "smooth_per_series", "set_up_model_noise", "NO_REPLICATES"]
 
 #: replicate runs of the reference with other bed seeds (N + 1 realisations in all)
 DEFAULT_REPLICATES = 3
@@ -36,6 +41,9 @@ SMOOTH_BINS = 5
 #: a bin's variance is at least this fraction of its series' mean
 VAR_FLOOR_FRACTION = 0.25
 REPLICATE = "replicate"
+#: what the loop says (comparison, report) when its design has no replicate
+NO_REPLICATES = ("not measured: the design has 0 replicates, so the model's realisation scatter is unknown; chi2 and "
+                 "BIC use the measurement noise alone (delta BIC is overstated) and the intervals have no seed part")
 
 
 def replicate_role(k: int) -> str:
@@ -138,3 +146,19 @@ def loo_variance(levels: Iterable[tuple[np.ndarray, np.ndarray]], size: int, sli
             total += np.mean(np.vstack(res) ** 2, axis=0)
             n += len(res)
     return (smooth_per_series(total, sl, window, 0.0) if n else total), n
+
+
+def set_up_model_noise(lp: LoopRun, outs: Sequence[RunOutput], reference: RunOutput) -> None:
+    """After the first batch: the loop's realisations (the reference and its replicates that came
+    back) and the comparison's model noise from them; with 0 replicates it says the noise is not measured."""
+    if not lp.n_replicates:
+        if lp.model_noise:
+            lp.comp.model_noise = {"method": NO_REPLICATES, "per_channel": {}}
+        return
+    reps = [o for o in outs if is_replicate(o.role)]
+    lp.realisations = [lp.vectors[o.case_id] for o in [reference, *reps] if o.ok and o.case_id in lp.vectors]
+    if len(lp.realisations) > 1:
+        lp.comp.set_model_noise(*lp.realisations)
+    else:
+        lp.comp.model_noise = {"method": f"replicates failed ({'; '.join(o.reason for o in reps)}); model "
+                                         "noise 0", "per_channel": {}}

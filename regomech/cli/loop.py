@@ -1,7 +1,9 @@
 """``regomech loop``: calibrate a model against a measurement, attribute the residual, report.
 
     regomech loop MEASURED.toml --study STUDY.toml --out DIR [--other OTHER.toml] [--other-study S.toml]
-                  [--candidates a,b,...] [--jobs N] [--cache DIR] [--resume] [--max-rounds N] [--replicates N]
+                  [--candidates a,b,...] [--jobs N] [--cache DIR] [--resume] [--max-rounds N]
+                  [--design small|standard|full] [--levels N] [--replicates N] [--candidate-runs N]
+                  [--screen cheap [--screen-top N] [--screen-time F] [--screen-bed F]]
                   [--no-predict] [-q]
                   [--executor local|slurm [--partition P] [--time T] [--mem M] [--max-parallel N] ...]
     regomech loop --measured A.toml --measured B.toml [--study DEFAULT.toml] --out DIR ...
@@ -16,8 +18,10 @@ Writes ``DIR/loop/summary.json``, ``DIR/loop/report.md`` and its plots; DEM runs
 the hash of its resolved study, so the same run is never made twice). Each DEM batch runs on this
 machine (``--executor local``, ``--jobs`` core slots) or as one Slurm job array waited for
 (``--executor slurm``, the options of ``regomech sweep``). ``--resume`` reruns a loop that was killed:
-finished runs are read from the cache, only the unfinished ones run again. See :mod:`regomech.calibration.loop` for the algorithm and
-:mod:`regomech.calibration.measured` for the data format.
+finished runs are read from the cache, only the unfinished ones run again. ``--design`` sets the
+design size (regomech.calibration.design), ``--screen cheap`` ranks the DEM candidates on a cheap
+fidelity first and confirms only the top ones on full runs (regomech.calibration.fidelity). See
+:mod:`regomech.calibration.loop` for the algorithm and :mod:`regomech.calibration.measured` for the data format.
 """
 from __future__ import annotations
 
@@ -44,10 +48,11 @@ def cmd_loop(args: argparse.Namespace) -> int:
     if args.candidates:
         candidates = [c.strip() for c in args.candidates.split(",") if c.strip()]
     executor = _executor(args)  # bad --executor/--jobs/--max-parallel/... before anything is read or run
+    design, screen = _design(args)  # bad --design/--levels/--replicates/--screen-... before anything is read or run
     if args.dry_run:
-        return _dry_run(args, candidates)
+        return _dry_run(args, candidates, design, screen)
     paths = _measured_paths(args)
-    _check_inputs(args)  # [free] bounds and unit slips, before the run cache is made or a DEM run starts
+    _check_inputs(args, screen)  # [free] bounds and unit slips, before the run cache is made or a DEM run starts
     out = Path(args.out)
     cache = Path(args.cache) if args.cache else out / "loop" / "runs"
     if args.resume:
@@ -57,7 +62,7 @@ def cmd_loop(args: argparse.Namespace) -> int:
     summary = loop_from_files(
         paths if len(paths) > 1 else paths[0], args.study, out, other_path=args.other, other_study_path=args.other_study,
         evaluator=ev, candidates=candidates, max_rounds=args.max_rounds, predict=not args.no_predict, log=log,
-        replicates=args.replicates,
+        design=design, screen=screen,
     )
     if not args.quiet:
         added = ", ".join(
@@ -85,9 +90,6 @@ def _executor(args: argparse.Namespace) -> Any:
 
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"regomech loop: --jobs = {args.jobs} is out of range: at least 1 core slot")
-    if getattr(args, "replicates", 1) < 1:
-        raise ConfigError(f"regomech loop: --replicates = {args.replicates} is out of range: at least 1 replicate "
-                          "(2 or more to sample the realisation scatter's correlation)")
     if args.executor != "slurm":
         return LoopExecutor("local", jobs=args.jobs)
     if args.max_parallel is not None and args.max_parallel < 1:
@@ -117,6 +119,26 @@ def _executor(args: argparse.Namespace) -> Any:
     return ex
 
 
+def _design(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The design size and the screen of the options; ConfigError naming the option that is wrong."""
+    from regomech.calibration.design import make_design
+    from regomech.calibration.fidelity import SCREENS, Fidelity
+    from regomech.errors import ConfigError
+
+    design = make_design(args.design, levels=args.levels, replicates=args.replicates, candidate_runs=args.candidate_runs)
+    screen = None
+    if args.screen is not None:
+        if args.screen not in SCREENS:
+            raise ConfigError(f"regomech loop: --screen {args.screen!r} is not a screen: one of {', '.join(SCREENS)}")
+        base = SCREENS[args.screen]
+        screen = Fidelity(base.time_fraction if args.screen_time is None else args.screen_time,
+                          base.bed_fraction if args.screen_bed is None else args.screen_bed,
+                          base.top if args.screen_top is None else args.screen_top)
+    elif any(v is not None for v in (args.screen_top, args.screen_time, args.screen_bed)):
+        raise ConfigError("regomech loop: --screen-top/--screen-time/--screen-bed need --screen cheap")
+    return design, screen
+
+
 def _resume_note(cache: Path, log: Any) -> None:
     """``--resume``: the run cache must exist; say what is finished in it and what will run again."""
     from regomech.errors import ConfigError
@@ -144,18 +166,18 @@ def _measured_paths(args: argparse.Namespace) -> list[Path]:
     return paths
 
 
-def _check_inputs(args: argparse.Namespace) -> None:
+def _check_inputs(args: argparse.Namespace, screen: Any = None) -> None:
     from regomech.calibration.joint import Leg, merge_free
     from regomech.calibration.loop import _check, load_inputs
     from regomech.calibration.points import comparison_for
 
     ms, bases, _ = load_inputs(_measured_paths(args), args.study)
-    _check(ms, bases, None)
+    _check(ms, bases, None, screen)
     if len(ms) > 1:
         merge_free([Leg(m, b, {}, comparison_for(m)) for m, b in zip(ms, bases)])
 
 
-def _dry_run(args: argparse.Namespace, candidates: list[str] | None) -> int:
+def _dry_run(args: argparse.Namespace, candidates: list[str] | None, design: Any, screen: Any) -> int:
     """Validate everything and print the first batch of DEM runs with their cost; run nothing."""
     from regomech.study.load import read_study_dict
     from regomech.calibration.loop import load_inputs
@@ -164,7 +186,7 @@ def _dry_run(args: argparse.Namespace, candidates: list[str] | None) -> int:
 
     ms, bases, sources = load_inputs(_measured_paths(args), args.study)
     plan = plan_loop(ms if len(ms) > 1 else ms[0], bases if len(ms) > 1 else bases[0], candidates=candidates,
-                     replicates=args.replicates)
+                     design=design, screen=screen)
     if args.other is not None:
         load_measured(args.other)
     if args.other_study is not None:
@@ -191,9 +213,33 @@ def _dry_run(args: argparse.Namespace, candidates: list[str] | None) -> int:
         where = (f" <{run['measurement']}>" if run.get("measurement") else "") + where
         cost = run["cost"].summary() if run["cost"] is not None else "invalid, would fail: " + run["invalid"].splitlines()[-1].strip()
         print(f"  {i:3d}  {run['role']:24s} {params}{where}  ({cost})")
-    print(f"later batches (confirmation fits, up to --max-rounds {args.max_rounds} effects, the prediction) "
-          "depend on these results; nothing was run")
+    _print_planned(plan, args.max_rounds)
     return 0
+
+
+def _print_planned(plan: dict[str, Any], max_rounds: int) -> None:
+    """The design's run counts: per candidate and round 1's total."""
+    pl = plan["planned"]
+    d = pl["design"]
+    scr = plan.get("screen")
+    print(f"design {d['name']}: {d['levels']} levels per free parameter, {d['replicates']} replicate(s), "
+          f"{d['candidate_runs']} design run(s) per candidate parameter"
+          + (f"; screen: cheap fidelity (dig {scr['time_fraction']:.0%}, bed length {scr['bed_fraction']:.0%}), "
+             f"top {scr['top']} confirmed at full fidelity" if scr else ""))
+    print(f"batch 1: {pl['batch1']} DEM run(s) ({pl['batch1_full']} full, {pl['batch1_cheap']} cheap)")
+    for name, r in pl["per_candidate"].items():
+        if not r["total"]:
+            print(f"  candidate {name:22s} 0 DEM runs ({r['note']})")
+        elif scr:
+            print(f"  candidate {name:22s} {r['cheap_design']} cheap design run(s); if confirmed {r['design']} design + "
+                  f"{r['confirm']} confirming run(s) at full fidelity")
+        else:
+            print(f"  candidate {name:22s} {r['design']} design + {r['confirm']} confirming run(s)")
+    r1 = pl["round1"]
+    span = f"{r1['min']}" if r1["min"] == r1["max"] else f"{r1['min']} to {r1['max']} ({r1['note']})"
+    print(f"round 1 in all (batch 1, the baseline's and the candidates' confirmations): {span} DEM run(s)")
+    print(f"later batches (round >= 2, up to --max-rounds {max_rounds} effects; the prediction) "
+          "depend on these results; nothing was run")
 
 
 def add_subcommands(subparsers: Any) -> None:
@@ -226,9 +272,27 @@ def add_subcommands(subparsers: Any) -> None:
                         "runs left unfinished run again, runs still queued in Slurm are waited for "
                         "(refused when the cache holds no runs)")
     p.add_argument("--max-rounds", type=int, default=3, help="effects added at most (default 3)")
-    p.add_argument("--replicates", type=int, default=DEFAULT_REPLICATES, metavar="N",
+    p.add_argument("--design", default="standard", metavar="SIZE",
+                   help="design size: small (2 levels per free parameter, 1 replicate, 1 design run per candidate "
+                        "parameter), standard (3, 3, 2: the default) or full (5, 5, 3); see regomech.calibration.design")
+    p.add_argument("--levels", type=int, default=None, metavar="N",
+                   help="levels per free parameter, the reference included (2-5; default: the design's)")
+    p.add_argument("--replicates", type=int, default=None, metavar="N",
                    help="replicate runs of the reference at bed seeds + 1 .. + N: the model's realisation scatter "
-                        f"and the seed bootstrap of the intervals (default {DEFAULT_REPLICATES})")
+                        f"and the seed bootstrap of the intervals (0-8; default: the design's, {DEFAULT_REPLICATES} for "
+                        "standard; 0 measures no model noise, and the report says so)")
+    p.add_argument("--candidate-runs", type=int, default=None, metavar="N",
+                   help="design runs per parameter of a DEM candidate (1-3; default: the design's)")
+    p.add_argument("--screen", default=None, metavar="cheap",
+                   help="multi-fidelity screening: rank the DEM candidates on cheap runs (a shorter dig on a shorter "
+                        "bed), give only the top ones full design and confirming runs (wheel measurements; "
+                        "regomech.calibration.fidelity)")
+    p.add_argument("--screen-top", type=int, default=None, metavar="N",
+                   help="candidates confirmed at full fidelity (1-5, default 1; more within the confounding margin)")
+    p.add_argument("--screen-time", type=float, default=None, metavar="F",
+                   help="cheap fidelity: fraction of the compared dig (0.2-1, default 0.6)")
+    p.add_argument("--screen-bed", type=float, default=None, metavar="F",
+                   help="cheap fidelity: fraction of the bed length (0.3-1, default 0.6)")
     p.add_argument("--no-predict", action="store_true", help="do not run the other test")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     p.add_argument("--dry-run", action="store_true",
