@@ -134,7 +134,8 @@ def first_batch(lp: LoopRun, ref: Mapping[str, float]) -> tuple[Requests, dict[s
 def planned_runs(lp: LoopRun, ref: Mapping[str, float]) -> dict[str, Any]:
     """The run counts the design implies, before anything runs: the first batch (full and cheap),
     each candidate's runs, and round 1's total (exact without a screen; with one, the range from
-    no candidate confirmed to the top ones). A run the cache holds costs nothing but is counted."""
+    no candidate confirmed to the top ones). A run the cache holds, or one asked for twice (an
+    apparatus candidate's confirmation at the baseline's parameters), costs nothing but is counted."""
     from regomech.calibration.fidelity import screen_requests
     from regomech.calibration.loop_priors import effect_design_requests
 
@@ -143,8 +144,9 @@ def planned_runs(lp: LoopRun, ref: Mapping[str, float]) -> dict[str, Any]:
     per: dict[str, dict[str, Any]] = {}
     for e in lp.cands:
         if not e.needs_dem:
-            per[e.name] = {"design": 0, "confirm": 0, "cheap_design": 0, "total": 0,
-                           "note": "apparatus: fitted on the runs there are, no DEM run"}
+            per[e.name] = {"design": 0, "confirm": 1, "cheap_design": 0, "total": 1,
+                           "note": "apparatus: fitted on the runs there are; one confirming run at its joint fit's "
+                                   "free parameters (the baseline's confirmation, from the cache, when they agree)"}
             continue
         n = len(effect_design_requests(lp, e, ref))
         row: dict[str, Any] = {"design": n, "confirm": 1, "cheap_design": 0, "total": n + 1}
@@ -152,15 +154,15 @@ def planned_runs(lp: LoopRun, ref: Mapping[str, float]) -> dict[str, Any]:
             row["cheap_design"] = len(effect_design_requests(lp.cheap, lp.cheap.effect(e.name), ref))
             row["note"] = "design + confirm at full fidelity only if the cheap screen ranks it among the top"
         per[e.name] = row
-    dem = [r for r in per.values() if r["total"]]
     first = len(full) + len(cheap)
     r1: dict[str, Any]
     if lp.cheap is None or lp.screen is None:
-        r1 = {"min": first + 1 + len(dem), "max": first + 1 + len(dem)}
+        r1 = {"min": first + 1 + len(per), "max": first + 1 + len(per)}
     else:
         n_top = lp.screen.top
-        top = sorted((r["total"] for r in dem), reverse=True)[:n_top]
-        r1 = {"min": first + 1, "max": first + 1 + sum(top),
+        low = first + 1 + sum(1 for e in lp.cands if not e.needs_dem)
+        top = sorted((per[e.name]["total"] for e in lp.cands if e.needs_dem), reverse=True)[:n_top]
+        r1 = {"min": low, "max": low + sum(top),
               "note": f"max with the top {n_top} candidate(s) confirmed (more only when others are within the "
                       "confounding margin of the last one)"}
     return {"design": lp.design.as_json(), "batch1": first, "batch1_full": len(full), "batch1_cheap": len(cheap),

@@ -112,8 +112,9 @@ def cheap_measured(m: Measured, fid: Fidelity) -> Measured:
 def cheap_study_dict(d: Mapping[str, Any], cheap: Measured, fid: Fidelity) -> dict[str, Any]:
     """The model study ``d`` at the cheap fidelity: the dig as long as ``cheap``'s window needs and
     the bed ``bed_fraction`` of its length; ConfigError (naming ``--screen``) when the study that
-    gives is not valid (a bed too short for the wheel)."""
+    gives is not valid or the wheel does not fit its bed (the engine-free geometry check)."""
     from regomech.calibration.effect_transforms import study_default
+    from regomech.experiments.geometry_checks import check_study_geometry
     from regomech.study.load import study_from_dict
 
     out = copy.deepcopy(dict(d))
@@ -123,7 +124,7 @@ def cheap_study_dict(d: Mapping[str, Any], cheap: Measured, fid: Fidelity) -> di
     length = float(study_default("bed.length_m") if length is None else length)
     out.setdefault("bed", {})["length_m"] = float(f"{length * fid.bed_fraction:.6g}")
     try:
-        study_from_dict(copy.deepcopy(out), source=f"cheap fidelity of {cheap.name}")
+        check_study_geometry(study_from_dict(copy.deepcopy(out), source=f"cheap fidelity of {cheap.name}"))
     except ConfigError as err:
         raise ConfigError(f"--screen ({fid.describe()}): the cheap model of {cheap.name} is not a valid study "
                           f"(use a larger --screen-bed): {err}") from None

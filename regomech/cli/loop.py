@@ -226,10 +226,10 @@ def _print_planned(plan: dict[str, Any], max_rounds: int) -> None:
           f"{d['candidate_runs']} design run(s) per candidate parameter"
           + (f"; screen: cheap fidelity (dig {scr['time_fraction']:.0%}, bed length {scr['bed_fraction']:.0%}), "
              f"top {scr['top']} confirmed at full fidelity" if scr else ""))
-    print(f"batch 1: {pl['batch1']} DEM run(s) ({pl['batch1_full']} full, {pl['batch1_cheap']} cheap)")
+    print(f"batch 1 holds {pl['batch1_full']} full-fidelity and {pl['batch1_cheap']} cheap run(s)")
     for name, r in pl["per_candidate"].items():
-        if not r["total"]:
-            print(f"  candidate {name:22s} 0 DEM runs ({r['note']})")
+        if not r["design"]:
+            print(f"  candidate {name:22s} {r['confirm']} confirming run ({r['note']})")
         elif scr:
             print(f"  candidate {name:22s} {r['cheap_design']} cheap design run(s); if confirmed {r['design']} design + "
                   f"{r['confirm']} confirming run(s) at full fidelity")
