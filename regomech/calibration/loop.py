@@ -26,7 +26,8 @@ leg against one measurement (:mod:`regomech.calibration.measured`) and predicts 
    (``k`` fitted parameters, ``n`` bins).
 
 4. **Calibration** of the declared ``[free]`` parameters, with few DEM runs: a star design (the
-   reference at mid-range, then 10 % and 90 % of each range), an output-space surrogate (each bin's
+   reference at mid-range, then 10 % and 90 % of each range: the standard design; the design size,
+   :mod:`regomech.calibration.design`, sets the levels, replicates and candidate runs), an output-space surrogate (each bin's
    model value as a quadratic in each parameter, additive over parameters), a bounded fit of the
    surrogate (grid, then L-BFGS-B from scipy), and one confirming DEM run at the optimum. The
    calibrated baseline is the best DEM-evaluated run. Parameter intervals: a profile likelihood
@@ -43,7 +44,10 @@ leg against one measurement (:mod:`regomech.calibration.measured`) and predicts 
    by at least 30 % (:data:`MIN_ERROR_DROP`). The most significant (lowest BIC) is added, and the
    search repeats on the remaining candidates (screened on the surrogate; only those predicted
    significant get a confirming run) until none is significant. The explained fraction of a
-   candidate is ``1 - SS_candidate / SS_current`` of the normalised squared residuals.
+   candidate is ``1 - SS_candidate / SS_current`` of the normalised squared residuals. With a
+   cheap screen (:mod:`regomech.calibration.fidelity`) the DEM candidates' design runs are first
+   made at a cheap fidelity (a shorter dig on a shorter bed) and ranked there; only the top ones get
+   full design and confirming runs.
 
 6. **Other test.** The calibrated soil (``contact`` and ``grains.shape``; apparatus effects and the
    packing of this test's bed are not soil properties of the other test) runs the other test: a
