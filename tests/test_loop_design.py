@@ -244,9 +244,9 @@ def test_screening_confirms_only_the_top_candidate(tmp_path: Path) -> None:
 
 # ---------------------------------------------------------------- on the engine
 def test_screened_small_loop_on_the_engine(engine: Any, tmp_path: Path) -> None:
-    """wheel_rig_torque with the small design and the cheap screen: the cheap runs are on the shorter
+    """wheel_rig_torque, 4 candidates, with the small design and the cheap screen: the cheap runs are on the shorter
     bed and cost less each, only the screen's choice gets full design runs, the rig torque is named."""
-    cands = ["rig_friction_torque", "cohesion", "rolling_resistance"]
+    cands = WHEEL4
     m = load_measured(RIG)
     ev = Evaluator(tmp_path / "cache", jobs=1)
     s = run_loop(m, BASE, tmp_path / "out", evaluator=ev, candidates=cands, predict=False, max_rounds=1,
@@ -257,7 +257,7 @@ def test_screened_small_loop_on_the_engine(engine: Any, tmp_path: Path) -> None:
     full_designs = {r["role"].split(":", 1)[1] for r in s["runs"] if r["role"].startswith("design:")}
     assert full_designs == set(scr["confirmed"]) and len(scr["confirmed"]) <= 2
     fid = s["cost"]["by_fidelity"]
-    assert fid["screen"]["runs"] == 4 and fid["screen"]["core_hours"] / 4 < fid["full"]["core_hours"] / fid["full"]["runs"]
+    assert fid["screen"]["runs"] == 5 and fid["screen"]["core_hours"] / 5 < fid["full"]["core_hours"] / fid["full"]["runs"]
     plan = plan_loop(m, BASE, candidates=cands, design=make_design("small"), screen=CHEAP)["planned"]
     assert plan["round1"]["min"] <= s["dem_runs"] <= plan["round1"]["max"] <= 12
     assert [e["name"] for e in s["effects_added"]] == ["rig_friction_torque"]
