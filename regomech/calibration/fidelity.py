@@ -266,8 +266,10 @@ def screen_candidates(lp: LoopRun, cheap_outs: Sequence[RunOutput], ref: Mapping
         if r["confirmed"]:
             r["status"] = "confirmed at full fidelity"
         else:
-            why = (r.get("reason") or (f"not among the top {fid.top} (--screen-top)" if r["delta_bic"] < SCREEN_FACTOR * DELTA_BIC_MAX
-                                       and r["error_drop"] >= SCREEN_FACTOR * MIN_ERROR_DROP else f"not predicted to pass {thresholds} (half the rule)"))
+            eligible = (r["delta_bic"] is not None and r["delta_bic"] < SCREEN_FACTOR * DELTA_BIC_MAX
+                        and r["error_drop"] >= SCREEN_FACTOR * MIN_ERROR_DROP)
+            why = r.get("reason") or (f"not among the top {fid.top} (--screen-top)" if eligible
+                                      else f"not predicted to pass {thresholds} (half the rule)")
             r["status"] = "screened out: " + why
             nums = (f"predicted delta BIC {r['delta_bic']:+.1f}, error drop {r['error_drop']:+.0%}, "
                     if r["delta_bic"] is not None else "")
