@@ -115,6 +115,20 @@ def test_the_cheap_fidelity_has_the_documented_cuts() -> None:
     assert lp.cheap.n_replicates == 0 and lp.cheap.role_prefix == "cheap/"
 
 
+def test_the_cheap_bed_is_long_enough_for_every_candidates_grains() -> None:
+    """Elongated clumps are larger than the spheres: the wheel needs a longer bed for them, so the
+    cheap bed is lengthened for every cheap run (and said), not left to fail in the engine."""
+    lp = _lp(load_measured(RIG), ["elongated_grains", "crust"], make_design("small"), CHEAP)
+    assert lp.cheap is not None and 0.144 < lp.cheap.model["bed"]["length_m"] < 0.16
+    assert any("the cheap bed is" in n and "elongated_grains" in n for n in lp.notes())
+    assert any("crust (a joint design) get(s) one point" in n for n in lp.notes())
+    from regomech.experiments.geometry_checks import check_study_geometry
+    from regomech.study.load import study_from_dict
+
+    for params, role in lp.cheap.batch1_requests(lp.reference_params())[0]:
+        check_study_geometry(study_from_dict(copy.deepcopy(lp.cheap.cases(params, role)[1][0][0])))
+
+
 def test_screen_refusals_before_anything_runs() -> None:
     with pytest.raises(ConfigError, match="--screen-bed = 0.2 is out of range"):
         Fidelity(bed_fraction=0.2)

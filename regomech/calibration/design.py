@@ -187,6 +187,10 @@ def design_notes(lp: LoopRun) -> list[str]:
     if d.candidate_runs == 1 and any(e.needs_dem for e in lp.cands):
         out.append(f"{d.name} design, 1 design run per candidate parameter: each DEM candidate's surrogate is linear, "
                    "its fit reaches at most 10 % past that run")
+        joint = [e.name for e in lp.cands if e.needs_dem and e.joint_design]
+        if joint:
+            out.append(f"{d.name} design: {', '.join(joint)} (a joint design) get(s) one point, scored as it is, "
+                       "not fitted")
     return out
 
 

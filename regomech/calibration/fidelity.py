@@ -160,7 +160,37 @@ def cheap_loop(lp: LoopRun, fid: Fidelity) -> LoopRun | None:
     cheap.legs[0].model = cheap_study_dict(cheap.legs[0].model, cm, fid)
     cheap.model = cheap.legs[0].model
     cheap.role_prefix = CHEAP_ROLE
+    note = _bed_for_every_run(cheap)
+    if note:
+        lp.extra_notes.append(note)
     return cheap
+
+
+def _bed_for_every_run(cheap: LoopRun) -> str:
+    """Lengthen the cheap bed where a candidate's design study needs more room for the wheel than the
+    baseline's (larger grains: elongated clumps); what was done, or ''. The wheel needs the bed longer
+    than its diameter plus four of the largest grain radii each side (the engine-free geometry check)."""
+    from regomech.study.load import study_from_dict
+
+    reqs, _ = cheap.batch1_requests(cheap.reference_params())
+    need, who = 0.0, ""
+    for params, role in reqs:
+        _, legs = cheap.cases(params, role)
+        st = study_from_dict(copy.deepcopy(legs[0][0]), source="cheap fidelity")
+        if st.wheel.stl_file is not None:
+            continue  # a user STL: its own check (check_study_geometry) when the run is made
+        rmax = max(g.max_radius_m() for g in st.layer_grains())
+        n = 2.0 * (st.wheel.geometry.outer_radius_m + 4.0 * rmax)
+        if n > need:
+            need, who = n, role
+    length = float(cheap.model["bed"]["length_m"])
+    if need < length:
+        return ""
+    new = math.ceil(need * 1.02 * 1000.0) / 1000.0
+    cheap.legs[0].model["bed"]["length_m"] = new
+    cheap.model = cheap.legs[0].model
+    return (f"--screen: the cheap bed is {new:g} m long, not {length:g} m: the grains of {who} need it "
+            "(the wheel plus four grain radii each side)")
 
 
 def screen_requests(lp: LoopRun, ref: Mapping[str, float]) -> Requests:
@@ -248,8 +278,19 @@ def screen_candidates(lp: LoopRun, cheap_outs: Sequence[RunOutput], ref: Mapping
     rows: list[dict[str, Any]] = []
     for e in cheap.cands:
         p, chi, specs, _, _ = cheap.surrogate_fit(cref, [e.name], dict(ref))
-        if not any(s.effect == e.name for s in specs):
-            rows.append({"name": e.name, "delta_bic": None, "error_drop": None, "reason": "no cheap design run came back"})
+        if not any(s.effect == e.name for s in specs):  # no increment: a single joint point, or its run failed
+            fam = cheap.family({e.name})
+            sc = cheap.best(fam, [], cheap._k([e.name])) if fam else None
+            if sc is None:
+                bad = [r for r in cheap.runs if not r.ok and r.role == f"design:{e.name}"]
+                why = f"its cheap design run failed: {bad[0].reason.splitlines()[0][:200]}" if bad and bad[0].reason else (
+                    "no cheap design run came back")
+                rows.append({"name": e.name, "delta_bic": None, "error_drop": None, "reason": why})
+                continue
+            rows.append({"name": e.name, "delta_bic": sc.bic - bic0, "error_drop": 1.0 - sc.total / err0 if err0 > 0 else 0.0,
+                         "error": sc.total, "values": {k.split(":", 1)[1]: v for k, v in sc.run.params.items()
+                                                       if k.startswith(e.name + ":")},
+                         "note": "scored on its cheap design run as it is (one joint point: no surrogate fit)"})
             continue
         err = cheap.comp.errors(predict_vector(cheap, cref, [e.name], p))["total"]
         rows.append({"name": e.name, "delta_bic": chi + cheap._k([e.name]) * math.log(n) - bic0,
