@@ -190,14 +190,23 @@ def test_time_scaling_compares_rates_through_the_same_angle(engine: Engine, bed_
     # per wheel angle: both runs fill every bin, k = 1 against itself changes nothing, and the
     # chosen factor is the largest safe one (k = 2 here only if its changes are within tolerance)
     bins = pd.read_csv(tmp_path / "time_scaling" / "per_angle.csv")
-    assert set(bins["factor"]) == {1.0, 2.0}
-    assert (bins.groupby("factor")["bin"].nunique() == study.time_scaling.angle_bins).all()
+    assert set(bins["factor"]) == {1.0, 2.0} and set(bins["run"]) == {"x1", "x2", "twin1"}
+    assert (bins.groupby("run")["bin"].nunique() == study.time_scaling.angle_bins).all()
     assert (bins["samples"] > 0).all()
     assert one["torque_per_angle_change"] == 0.0 and one["sinkage_per_angle_change"] == 0.0
     assert two["torque_per_angle_change"] > 0.0
-    expect_two = (two["torque_per_angle_change"] <= study.time_scaling.torque_tolerance
-                  and two["sinkage_per_angle_change"] <= study.time_scaling.sinkage_tolerance)
-    assert two["safe"] is expect_two and comp["chosen_factor"] == (2.0 if expect_two else 1.0)
+    # the twin (k = 1, spin rate x (1 + 1e-6)) parts from k = 1: the dig is chaotic, and that
+    # rerun's change is the noise floor against which k = 2 is judged
+    floor = comp["noise_floor"]
+    assert floor is not None and floor["torque_per_angle_change"] > 0.0
+    assert comp["twins"][0]["torque_per_angle_change"] == pytest.approx(floor["torque_per_angle_change"])
+    tol = study.time_scaling
+    assert comp["resolved"] is (floor["torque_per_angle_change"] <= tol.torque_tolerance
+                                and floor["sinkage_per_angle_change"] <= tol.sinkage_tolerance)
+    expect_two = (two["torque_per_angle_change"] <= tol.torque_tolerance
+                  and two["sinkage_per_angle_change"] <= tol.sinkage_tolerance)
+    assert two["safe"] is expect_two and comp["largest_safe_factor"] == (2.0 if expect_two else 1.0)
+    assert comp["chosen_factor"] == (comp["largest_safe_factor"] if comp["resolved"] else 1.0)
     assert (tmp_path / "time_scaling" / "per_angle.png").is_file()
 
 
@@ -214,6 +223,11 @@ def test_time_scaling_at_factor_one_is_the_plain_dig(bed_dir: Path, tmp_path: Pa
     assert deck.read_text() == deck1.read_text()
     twice = wheel_step.render(timescale.scaled_study(study, 2.0), tmp_path / "x2", 1, bed_dir)
     assert next(p for p in twice if p.suffix == ".in").read_text() != deck.read_text()
+    # a twin differs from the plain deck in the spin rate alone, by 1e-6 of it
+    twin = wheel_step.render(timescale.twin_study(study, 1), tmp_path / "twin1", 1, bed_dir)
+    diff = [(a, b) for a, b in zip(deck.read_text().splitlines(), next(p for p in twin if p.suffix == ".in").read_text().splitlines())
+            if a != b and "twin1" not in b]
+    assert len(diff) == 1 and "wspin" in diff[0][0]
 
 
 def test_quasi_static_arm_carries_the_weight(engine: Engine, bed_dir: Path, tmp_path: Path) -> None:

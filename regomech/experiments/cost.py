@@ -129,7 +129,7 @@ def _simulated(study: Any, name: str) -> tuple[float, float, float]:
     if name == "wheel":
         return study.wheel.settle_s + study.wheel.dig_s, n_bed, WHEEL_GRAIN_EQUIVALENT
     if name == "time_scaling":
-        factors = study.time_scaling.factors
+        factors = (*study.time_scaling.factors, *([1.0] * study.time_scaling.twins))
         return sum(study.wheel.settle_s + study.wheel.dig_s / f for f in factors), n_bed, WHEEL_GRAIN_EQUIVALENT
     if name == "triaxial":
         t = study.triaxial

@@ -11,9 +11,17 @@ Runs at different rates are compared **per wheel angle**, so they overlay: the d
 is cut into ``angle_bins`` equal bins of wheel angle over the angle every run reached, and each
 bin holds the mean torque and sinkage. A factor's torque change is the mean over the bins of
 ``|T_k - T_1|`` over the mean of ``T_1`` (sinkage likewise, over the mean sinkage of k = 1); it is
-*safe* when both lie within ``torque_tolerance`` (5 %) and ``sinkage_tolerance`` (10 %). The
-chosen factor is the largest k such that it and every smaller factor are safe. The steady torque
-and sinkage per revolution of each run are reported too. ``per_angle.csv`` holds the bins.
+*safe* when both lie within ``torque_tolerance`` (5 %) and ``sinkage_tolerance`` (10 %).
+
+A dig is chaotic: two runs of the same physics part after a few contacts, so a change from k = 1
+is partly noise. ``twins`` (default 1) more k = 1 runs on the same bed, with the spin rate
+multiplied by ``1 + TWIN_PERTURBATION x j`` (a change no instrument sees, which is enough to part
+the trajectories), measure that **noise floor**: their per-angle change from k = 1, computed as a
+factor's is. The comparison is *resolved* when the floor lies within both tolerances; only then
+can a factor be shown safe, and ``chosen_factor`` is the largest k such that it and every
+smaller factor are safe (unresolved, or with no twin: 1, and ``largest_safe_factor`` says what a
+comparison blind to the noise would have chosen). The steady torque and sinkage per revolution
+of each run are reported too. ``per_angle.csv`` holds the bins, one ``run`` label per run.
 """
 from __future__ import annotations
 
@@ -27,6 +35,9 @@ from regomech.experiments import wheel as wheel_step
 from regomech.study.models import Study
 from regomech.engine.liggghts import Engine, ProgressCallback
 from regomech.util import save_figure_atomic, write_json_atomic
+
+#: relative spin-rate perturbation of twin j (j x this): far below any rig's rate accuracy
+TWIN_PERTURBATION = 1e-6
 
 
 def scaled_study(study: Study, factor: float) -> Study:
@@ -43,61 +54,98 @@ def scaled_study(study: Study, factor: float) -> Study:
     return study.model_copy(update={"wheel": new_wheel})
 
 
-def _dir(out_dir: Path, factor: float) -> Path:
-    return Path(out_dir) / "time_scaling" / f"x{factor:g}".replace(".", "p")
+def twin_study(study: Study, j: int) -> Study:
+    """Twin j of the k = 1 run: the spin rate alone multiplied by 1 + j x TWIN_PERTURBATION."""
+    wc = study.wheel
+    new_wheel = wc.model_copy(update={"spin_rate_rads": wc.spin_rate_rads * (1.0 + j * TWIN_PERTURBATION),
+                                      "render": False})
+    return study.model_copy(update={"wheel": new_wheel})
+
+
+def run_label(factor: float) -> str:
+    return f"x{factor:g}".replace(".", "p")
+
+
+def _runs(study: Study) -> dict[str, tuple[float, Study]]:
+    """Every run of the step: label -> (factor, its study); the twins are factor 1."""
+    runs = {run_label(k): (float(k), scaled_study(study, k)) for k in study.time_scaling.factors}
+    for j in range(1, study.time_scaling.twins + 1):
+        runs[f"twin{j}"] = (1.0, twin_study(study, j))
+    return runs
+
+
+def _dir(out_dir: Path, label: str) -> Path:
+    return Path(out_dir) / "time_scaling" / label
 
 
 def render(study: Study, out_dir: Path, ranks: int, bed_dir: Path) -> list[Path]:
     paths: list[Path] = []
-    for k in study.time_scaling.factors:
-        paths.extend(wheel_step.render(scaled_study(study, k), _dir(out_dir, k), ranks, bed_dir))
+    for label, (_, s) in _runs(study).items():
+        paths.extend(wheel_step.render(s, _dir(out_dir, label), ranks, bed_dir))
     return paths
 
 
-def per_angle(series: dict[float, pd.DataFrame], n_bins: int) -> pd.DataFrame:
+def per_angle(series: dict[str, pd.DataFrame], n_bins: int, factors: dict[str, float] | None = None) -> pd.DataFrame:
     """Mean torque and sinkage of each run's dig in ``n_bins`` equal wheel-angle bins, over the
-    angle every run reached: one row per (factor, bin), tidy."""
-    digs = {k: ts[ts["phase"] == "dig"] for k, ts in series.items()}
+    angle every run reached: one row per (run, bin), tidy. ``factors`` maps a run label to its
+    spin-rate factor (default: the label's own ``x<k>``)."""
+    factors = factors or {lab: float(lab[1:].replace("p", ".")) for lab in series}
+    digs = {lab: ts[ts["phase"] == "dig"] for lab, ts in series.items()}
     start = max(float(d["wheel_angle_rad"].iloc[0]) for d in digs.values())
     end = min(float(d["wheel_angle_rad"].iloc[-1]) for d in digs.values())
     if not end > start:
         raise ValueError("time scaling: the runs share no wheel angle to compare over")
     edges = np.linspace(start, end, n_bins + 1)
     rows = []
-    for k, d in sorted(digs.items()):
+    for lab, d in digs.items():
         b = np.clip(np.searchsorted(edges, d["wheel_angle_rad"].to_numpy(), side="right") - 1, 0, n_bins - 1)
-        inside = (d["wheel_angle_rad"] >= start) & (d["wheel_angle_rad"] <= end)
-        g = d[inside.to_numpy()].groupby(b[inside.to_numpy()])
-        for i, grp in g:
-            rows.append({"factor": k, "bin": int(i), "wheel_angle_rad": 0.5 * (edges[int(i)] + edges[int(i) + 1]),
+        inside = ((d["wheel_angle_rad"] >= start) & (d["wheel_angle_rad"] <= end)).to_numpy()
+        for i, grp in d[inside].groupby(b[inside]):
+            rows.append({"run": lab, "factor": factors[lab], "bin": int(i),
+                         "wheel_angle_rad": 0.5 * (edges[int(i)] + edges[int(i) + 1]),
                          "torque_Nm": float(grp["torque_Nm"].mean()), "sinkage_m": float(grp["sinkage_m"].mean()),
                          "samples": int(len(grp))})
     return pd.DataFrame(rows)
 
 
-def angle_changes(bins: pd.DataFrame) -> dict[float, dict[str, float]]:
-    """Per factor: mean |X_k - X_1| over the angle bins / mean X_1, for torque and sinkage."""
-    ref = bins[bins["factor"] == 1.0].set_index("bin")
+def angle_changes(bins: pd.DataFrame, reference: str = "x1") -> dict[str, dict[str, float]]:
+    """Per run: mean |X_run - X_ref| over the angle bins / mean X_ref, for torque and sinkage."""
+    ref = bins[bins["run"] == reference].set_index("bin")
     out = {}
-    for k, grp in bins.groupby("factor"):
+    for lab, grp in bins.groupby("run"):
         g = grp.set_index("bin").reindex(ref.index)
-        out[float(k)] = {
+        out[str(lab)] = {
             f"{c}_per_angle_change": float((g[col] - ref[col]).abs().mean() / abs(ref[col].mean()))
             for c, col in (("torque", "torque_Nm"), ("sinkage", "sinkage_m"))
         }
     return out
 
 
-def compare(runs: dict[float, dict[str, Any]], study: Study, bins: pd.DataFrame) -> dict[str, Any]:
-    """Each factor against k = 1: per-angle changes (``bins``, :func:`per_angle`), safe or not, the chosen factor."""
-    ref = runs[1.0]
+def noise_floor(changes: dict[str, dict[str, float]]) -> dict[str, float] | None:
+    """Mean per-angle change of the twins from k = 1 (None without twins)."""
+    twins = [v for lab, v in changes.items() if lab.startswith("twin")]
+    if not twins:
+        return None
+    return {key: float(np.mean([t[key] for t in twins])) for key in twins[0]}
+
+
+def compare(runs: dict[str, dict[str, Any]], study: Study, bins: pd.DataFrame) -> dict[str, Any]:
+    """Each factor against k = 1, and against the twins' noise floor: per-angle changes (``bins``,
+    :func:`per_angle`), safe or not, resolved or not, the chosen factor."""
+    ref = runs["x1"]
     cfg = study.time_scaling
     changes = angle_changes(bins)
+    floor = noise_floor(changes)
+    resolved = floor is not None and (floor["torque_per_angle_change"] <= cfg.torque_tolerance
+                                      and floor["sinkage_per_angle_change"] <= cfg.sinkage_tolerance)
     rows = []
-    for k, s in sorted(runs.items()):
+    for lab, s in runs.items():
+        if lab.startswith("twin"):
+            continue
+        k = float(s["factor"])
         dt = s["steady_torque_mean_Nm"] / ref["steady_torque_mean_Nm"] - 1.0
         ds = s["sinkage_per_revolution_m"] / ref["sinkage_per_revolution_m"] - 1.0
-        ch = changes[k]
+        ch = changes[lab]
         safe = ch["torque_per_angle_change"] <= cfg.torque_tolerance and ch["sinkage_per_angle_change"] <= cfg.sinkage_tolerance
         rows.append(
             {
@@ -115,21 +163,30 @@ def compare(runs: dict[float, dict[str, Any]], study: Study, bins: pd.DataFrame)
                 "wall_s": s.get("wall_s"),
             }
         )
-    chosen = 1.0
+    rows.sort(key=lambda r: r["factor"])
+    largest_safe = 1.0
     for r in rows:
         if not r["safe"]:
             break
-        chosen = r["factor"]
+        largest_safe = r["factor"]
+    twins = [{"run": lab, **changes[lab], "steady_torque_mean_Nm": s["steady_torque_mean_Nm"],
+              "final_sinkage_m": s["final_sinkage_m"], "wall_s": s.get("wall_s")}
+             for lab, s in runs.items() if lab.startswith("twin")]
     return {
         "reference_spin_rate_rads": ref["spin_rate_rads"],
         "torque_tolerance": cfg.torque_tolerance,
         "sinkage_tolerance": cfg.sinkage_tolerance,
         "angle_bins": cfg.angle_bins,
-        "chosen_factor": chosen,
+        "noise_floor": floor,
+        "twins": twins,
+        "resolved": bool(resolved),
+        "largest_safe_factor": largest_safe,
+        "chosen_factor": largest_safe if resolved else 1.0,
         "runs": rows,
         "note": ("changes are relative to factor 1, per wheel angle (mean |X_k - X_1| over the bins / mean X_1); "
-                 "'safe' when torque and sinkage lie within their tolerances; chosen_factor: the largest k that "
-                 "is safe with every smaller k"),
+                 "'safe' when torque and sinkage lie within their tolerances; noise_floor: the same change of "
+                 f"k = 1 twins (spin rate x (1 + j x {TWIN_PERTURBATION:g})) from k = 1; resolved when the floor is "
+                 "within both tolerances; chosen_factor: the largest k safe with every smaller k, if resolved, else 1"),
     }
 
 
@@ -145,6 +202,10 @@ def plot(comparison: dict[str, Any], path: Path) -> Path:
     ax.plot(k, [100 * r["torque_change"] for r in rows], "o-", label="steady torque")
     ax.plot(k, [100 * r["sinkage_per_revolution_change"] for r in rows], "s-", label="sinkage per revolution")
     ax.axhline(0, color="0.5", lw=0.8)
+    floor = comparison.get("noise_floor")
+    if floor:  # the twins' per-angle torque change: what a rerun of k = 1 moves by
+        f = 100 * floor["torque_per_angle_change"]
+        ax.axhspan(-f, f, color="0.85", zorder=0, label="k = 1 twins' per-angle torque change")
     ax.set_xscale("log")
     ax.set_xlabel("spin-rate factor k")
     ax.set_ylabel("change from k = 1 (%)")
@@ -165,9 +226,12 @@ def plot_per_angle(bins: pd.DataFrame, path: Path) -> Path:
     fig = Figure(figsize=(6.5, 5.5), tight_layout=True)
     FigureCanvasAgg(fig)
     ax_t, ax_s = fig.subplots(2, 1, sharex=True)
-    for k, g in bins.groupby("factor"):
-        ax_t.plot(np.degrees(g["wheel_angle_rad"]), g["torque_Nm"], "o-", ms=3, label=f"k = {k:g}")
-        ax_s.plot(np.degrees(g["wheel_angle_rad"]), 1e3 * g["sinkage_m"], "o-", ms=3, label=f"k = {k:g}")
+    for lab, g in bins.groupby("run", sort=False):
+        twin = str(lab).startswith("twin")
+        name = f"k = 1, {lab}" if twin else f"k = {g['factor'].iloc[0]:g}"
+        fmt = "o--" if twin else "o-"
+        ax_t.plot(np.degrees(g["wheel_angle_rad"]), g["torque_Nm"], fmt, ms=3, label=name)
+        ax_s.plot(np.degrees(g["wheel_angle_rad"]), 1e3 * g["sinkage_m"], fmt, ms=3, label=name)
     ax_t.set_ylabel("torque (N m)")
     ax_s.set_ylabel("sinkage (mm)")
     ax_s.set_xlabel("wheel angle (deg)")
@@ -179,10 +243,12 @@ def plot_per_angle(bins: pd.DataFrame, path: Path) -> Path:
 
 
 def run(study: Study, out_dir: Path, engine: Engine, progress: ProgressCallback | None, bed_dir: Path) -> dict[str, Any]:
-    runs = {k: wheel_step.run(scaled_study(study, k), _dir(out_dir, k), engine, progress, bed_dir)
-            for k in study.time_scaling.factors}
-    series = {k: pd.read_csv(_dir(out_dir, k) / "wheel" / "timeseries.csv") for k in runs}
-    bins = per_angle(series, study.time_scaling.angle_bins)
+    plan = _runs(study)
+    runs = {}
+    for label, (factor, s) in plan.items():
+        runs[label] = {**wheel_step.run(s, _dir(out_dir, label), engine, progress, bed_dir), "factor": factor}
+    series = {lab: pd.read_csv(_dir(out_dir, lab) / "wheel" / "timeseries.csv") for lab in runs}
+    bins = per_angle(series, study.time_scaling.angle_bins, {lab: f for lab, (f, _) in plan.items()})
     comparison = compare(runs, study, bins)
     base = Path(out_dir) / "time_scaling"
     bins.to_csv(base / "per_angle.csv", index=False, float_format="%.10g")

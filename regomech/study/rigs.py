@@ -69,6 +69,8 @@ class TimeScalingConfig(FrozenModel):
                                   "(mean |T_k - T_1| over the angle bins / mean T_1)")
     sinkage_tolerance: Num = Field(0.10, gt=0.0, le=1.0, description="sinkage change per wheel angle deemed safe")
     angle_bins: int = Field(8, ge=2, le=200, description="wheel-angle bins over which the runs are compared")
+    twins: int = Field(1, ge=0, le=4, description="extra k = 1 runs on the same bed with the spin rate perturbed "
+                       "by 1e-6 x j: their per-angle change from k = 1 is the noise floor of the comparison")
 
     @field_validator("factors")
     @classmethod
