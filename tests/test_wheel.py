@@ -81,7 +81,10 @@ def test_outputs_written(earth_dig: tuple[dict, pd.DataFrame, Path]) -> None:
         assert col in ts.columns
     assert (out / "wheel" / "summary.json").is_file()
     assert (out / "wheel" / "torque_sinkage.png").stat().st_size > 10_000
+    assert (out / "wheel" / "torque_sinkage_angle.png").stat().st_size > 10_000
     assert summary["lost_grains"] == 0
+    # the steady torque's standard error by block averaging: positive, and below the spread of the samples
+    assert 0.0 < summary["steady_torque_se_Nm"] < summary["steady_torque_std_Nm"]
     assert summary["inertial_number"] > 0
     assert np.isfinite(summary["sinkage_per_revolution_m"])
     # the wheel angle follows the set spin rate once spinning
@@ -283,3 +286,16 @@ def test_movie_dump_text_format_on_request(bed_dir: Path, tmp_path: Path) -> Non
     d["output"] = {"dump_every_s": 0.05, "dump_format": "text"}
     deck = wheel_step.render(study_from_dict(d), tmp_path, 1, bed_dir)[0].read_text()
     assert f"{wheel_step.MOVIE_DUMP['text']} id type x y z" in deck and ".bin" not in deck
+
+
+def test_block_standard_error_of_a_correlated_series() -> None:
+    """Block averaging sees what a sample standard error misses: for white noise both agree; for
+    a slow random walk of the same spread the block estimate is several times larger."""
+    rng = np.random.default_rng(7)
+    white = rng.normal(0.0, 1.0, 8000)
+    naive = white.std(ddof=1) / np.sqrt(len(white))
+    assert wheel_step.block_se(white) == pytest.approx(naive, rel=0.6)
+    walk = np.cumsum(rng.normal(0.0, 1.0, 8000))
+    walk = (walk - walk.mean()) / walk.std()
+    assert wheel_step.block_se(walk) > 5 * walk.std(ddof=1) / np.sqrt(len(walk))
+    assert np.isnan(wheel_step.block_se(np.ones(10)))

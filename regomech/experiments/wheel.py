@@ -26,6 +26,7 @@ import shutil
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -242,6 +243,19 @@ def inertial_number(
     return float(shear_inertial_number(gamma, d_mean_m, rho_p, p))
 
 
+#: blocks of the steady window behind the torque's standard error (samples are autocorrelated)
+SE_BLOCKS = 8
+
+
+def block_se(x: np.ndarray, n_blocks: int = SE_BLOCKS) -> float:
+    """Standard error of the mean of an autocorrelated series by block averaging: the std of
+    ``n_blocks`` consecutive block means over sqrt(n_blocks); NaN for fewer than 2 samples a block."""
+    if len(x) < 2 * n_blocks:
+        return float("nan")
+    means = np.array([b.mean() for b in np.array_split(np.asarray(x, dtype=float), n_blocks)])
+    return float(means.std(ddof=1) / math.sqrt(n_blocks))
+
+
 def summarise(ts: pd.DataFrame, study: Study, plan: WheelPlan, width_m: float, wall_s: float | None) -> dict[str, Any]:
     wc = study.wheel
     dig = ts[ts["phase"] == "dig"]
@@ -266,6 +280,7 @@ def summarise(ts: pd.DataFrame, study: Study, plan: WheelPlan, width_m: float, w
         "steady_window_s": [t_win, t1],
         "steady_torque_mean_Nm": float(win["torque_Nm"].mean()),
         "steady_torque_std_Nm": float(win["torque_Nm"].std(ddof=1)) if len(win) > 1 else float("nan"),
+        "steady_torque_se_Nm": block_se(win["torque_Nm"].to_numpy()),
         "steady_force_z_mean_N": float(win["force_z_N"].mean()),
         "final_sinkage_m": final_sink,
         "sinkage_at_spin_start_m": float(settle["sinkage_m"].iloc[-1]) if len(settle) else 0.0,
@@ -341,6 +356,38 @@ def plot_torque_sinkage(ts: pd.DataFrame, path: Path) -> Path:
         for ax in (ax1, ax2):
             ax.axvline(float(dig["time_s"].iloc[0]), color="0.5", ls="--", lw=0.8)
         ax1.text(float(dig["time_s"].iloc[0]), ax1.get_ylim()[1], " spin starts", va="top", fontsize=8, color="0.4")
+    save_figure_atomic(fig, path, dpi=120)
+    return path
+
+
+def plot_against_angle(series: Mapping[str, pd.DataFrame], path: Path, bins_per_revolution: int = 72) -> Path:
+    """Torque and sinkage against wheel angle (revolutions since the spin start), one line per
+    labelled run: digs at different spin rates or gravities overlay. Each line is the mean in
+    ``bins_per_revolution`` angle bins (5 deg by default), the raw samples faint behind it."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 5.5), tight_layout=True)
+    FigureCanvasAgg(fig)
+    ax_t, ax_s = fig.subplots(2, 1, sharex=True)
+    for i, (label, ts) in enumerate(series.items()):
+        dig = ts[ts["phase"] == "dig"]
+        if dig.empty:
+            continue
+        rev = (dig["wheel_angle_rad"] - float(dig["wheel_angle_rad"].iloc[0])).to_numpy() / (2 * math.pi)
+        b = np.floor(rev * bins_per_revolution).astype(int)
+        g = pd.DataFrame({"b": b, "t": dig["torque_Nm"].to_numpy(), "s": dig["sinkage_m"].to_numpy()}).groupby("b").mean()
+        centre = (g.index.to_numpy() + 0.5) / bins_per_revolution
+        colour = f"C{i % 10}"
+        ax_t.plot(rev, dig["torque_Nm"], lw=0.4, alpha=0.25, color=colour)
+        ax_t.plot(centre, g["t"], lw=1.4, color=colour, label=label)
+        ax_s.plot(centre, 1e3 * g["s"], lw=1.4, color=colour, label=label)
+    ax_t.set_ylabel("torque (N m)")
+    ax_s.set_ylabel("sinkage (mm)")
+    ax_s.set_xlabel("wheel angle since the spin start (revolutions)")
+    for ax in (ax_t, ax_s):
+        ax.grid(alpha=0.3)
+    ax_t.legend(fontsize=8)
     save_figure_atomic(fig, path, dpi=120)
     return path
 
@@ -441,6 +488,7 @@ def analyse(
         summary["wall_influence"] = wall_influence(bed_dir, run_dir, study)
     write_text_atomic(run_dir / "timeseries.csv", ts.to_csv(index=False, float_format="%.10g"))
     plot_torque_sinkage(ts, run_dir / "torque_sinkage.png")
+    plot_against_angle({study.name: ts}, run_dir / "torque_sinkage_angle.png")
     if study.wheel.render:
         try:
             render_png(run_dir, run_dir / "render.png")
