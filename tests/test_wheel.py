@@ -210,6 +210,11 @@ def test_time_scaling_compares_rates_through_the_same_angle(engine: Engine, bed_
                   and two["sinkage_per_angle_change"] <= tol.sinkage_tolerance)
     assert two["safe"] is expect_two and comp["largest_safe_factor"] == (2.0 if expect_two else 1.0)
     assert comp["chosen_factor"] == (comp["largest_safe_factor"] if comp["resolved"] else 1.0)
+    # a second call (a resumed step) reads the finished runs back instead of running them again
+    stamp = (tmp_path / "time_scaling" / "x2" / "wheel" / "timeseries.csv").stat().st_mtime_ns
+    again = timescale.run(study, tmp_path, engine, None, bed_dir)
+    assert (tmp_path / "time_scaling" / "x2" / "wheel" / "timeseries.csv").stat().st_mtime_ns == stamp
+    assert again["runs"] == comp["runs"] and again["noise_floor"] == comp["noise_floor"]
     assert (tmp_path / "time_scaling" / "per_angle.png").is_file()
 
 

@@ -25,6 +25,7 @@ of each run are reported too. ``per_angle.csv`` holds the bins, one ``run`` labe
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -242,11 +243,31 @@ def plot_per_angle(bins: pd.DataFrame, path: Path) -> Path:
     return path
 
 
+#: per-run record of a finished run of the step: a killed step keeps its finished runs
+RUN_DONE = "run_done.json"
+
+
+def _finished(run_dir: Path, study: Study) -> dict[str, Any] | None:
+    """The summary of a run of this step finished earlier for this very (scaled) study, else None."""
+    try:
+        rec = json.loads((run_dir / RUN_DONE).read_text())
+    except (OSError, ValueError):
+        return None
+    return rec.get("summary") if rec.get("study_hash") == study.param_hash() else None
+
+
 def run(study: Study, out_dir: Path, engine: Engine, progress: ProgressCallback | None, bed_dir: Path) -> dict[str, Any]:
+    """Every run of the step, then the comparison. A run finished earlier for the same scaled study
+    (its ``run_done.json``) is read back, not run again, so a killed comparison resumes."""
     plan = _runs(study)
     runs = {}
     for label, (factor, s) in plan.items():
-        runs[label] = {**wheel_step.run(s, _dir(out_dir, label), engine, progress, bed_dir), "factor": factor}
+        run_dir = _dir(out_dir, label)
+        summary = _finished(run_dir, s)
+        if summary is None:
+            summary = wheel_step.run(s, run_dir, engine, progress, bed_dir)
+            write_json_atomic(run_dir / RUN_DONE, {"study_hash": s.param_hash(), "summary": summary})
+        runs[label] = {**summary, "factor": factor}
     series = {lab: pd.read_csv(_dir(out_dir, lab) / "wheel" / "timeseries.csv") for lab in runs}
     bins = per_angle(series, study.time_scaling.angle_bins, {lab: f for lab, (f, _) in plan.items()})
     comparison = compare(runs, study, bins)
