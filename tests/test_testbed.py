@@ -240,6 +240,9 @@ def test_slide_carries_load_at_rest_before_spin(point) -> None:  # type: ignore[
     assert (ts[ts["phase"] == "drive"]["spin_rate_rads"] > 0).all()
     assert summary["drive_start_time_s"] == pytest.approx(settle["time_s"])
     assert summary["lost_grains"] == 0
+    # the static sinkage (a state a slip curve may give) is the settled wheel's, before the drive digs it deeper
+    assert summary["static_sinkage_m"] == pytest.approx(float(before["sinkage_m"].iloc[-1]))
+    assert 0.0 < summary["static_sinkage_m"] < summary["channels"]["sinkage_m"]["mean"]
 
 
 @pytest.mark.engine

@@ -32,7 +32,12 @@ def model_frame(run: RunOutput, measured: Measured) -> pd.DataFrame:
     align = MODEL_FRAMES.get(measured.kind)
     if align is None:
         raise ConfigError(f"no model output alignment for a {measured.kind!r} measurement")
-    return align(run, run.raw, measured)
+    frame = align(run, run.raw, measured)
+    if measured.states:  # states next to the curve: the same run's values (regomech.calibration.curve_states)
+        from regomech.calibration.curve_states import STATES_ATTR, model_states
+
+        frame.attrs[STATES_ATTR] = model_states(run.summary, measured, run.case_id)
+    return frame
 
 
 def _wheel_frame(run: RunOutput, raw: pd.DataFrame, measured: Measured) -> pd.DataFrame:

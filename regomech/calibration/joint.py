@@ -157,7 +157,10 @@ class JointComparison(Comparison):
         channels = {f"{n}/{c}": v for n, e in per.items() for c, v in e["channels"].items()}
         return {"total": float(np.mean([e["total"] for e in per.values()])), "channels": channels, "series": series,
                 "ss": float(sum(e["ss"] for e in per.values())),
-                "legs": {n: {"total": e["total"], "channels": e["channels"]} for n, e in per.items()}}
+                "legs": {n: {"total": e["total"], "channels": e["channels"],
+                             **({"states": e["states"]} if "states" in e else {})} for n, e in per.items()},
+                **({"states": [{**st, "measurement": n} for n, e in per.items() for st in e.get("states", [])]}
+                   if any("states" in e for e in per.values()) else {})}
 
     def set_leg_noise(self, frames: Sequence[Any]) -> None:
         for leg, f in zip(self.legs, frames):

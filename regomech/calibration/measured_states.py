@@ -20,8 +20,9 @@ angle and its band, a density; :mod:`regomech.calibration.states_only`)::
     bulk_density_kgm3 = { value = 1660.0, sd = 20.0 }   # the specimen's (a core's: triaxial/core.json)
 
 The model's counterpart of each state is in :data:`STATES` (the summary field that reports it).
-States given next to a curve are validated and recorded, but the loop does not compare them yet;
-a measurement of states alone is compared (:mod:`regomech.calibration.states_only`).
+States given next to a curve are compared with it, one bin each, in chi2 and BIC
+(:mod:`regomech.calibration.curve_states`); a measurement of states alone is compared by
+:mod:`regomech.calibration.states_only`.
 """
 from __future__ import annotations
 

@@ -132,7 +132,12 @@ def comparison_for(measured: Measured) -> Comparison:
         from regomech.calibration.states_only import StateComparison
 
         return StateComparison(measured)
-    return COMPARISONS.get(measured.kind, Comparison)(measured)
+    comp = COMPARISONS.get(measured.kind, Comparison)(measured)
+    if measured.states:  # states next to the curve: one more bin each (regomech.calibration.curve_states)
+        from regomech.calibration.curve_states import WithStates
+
+        return WithStates(comp, measured)
+    return comp
 
 
 def combine_points(params: Mapping[str, float], role: str, study: dict[str, Any], rows: Sequence[int],
@@ -162,7 +167,10 @@ def combine_points(params: Mapping[str, float], role: str, study: dict[str, Any]
             rec[c + "_se"] = float(se) if se is not None else math.nan
         recs.append(rec)
     unsteady = [{k: p[k] for k in ("slip", "slip_angle_deg", "case_id")} for p in points if p["steady"] is False]
-    summary = {"points": points, "unsteady_points": unsteady}
+    summary: dict[str, Any] = {"points": points, "unsteady_points": unsteady}
+    static = [float(o.summary["static_sinkage_m"]) for o in outs if o.ok and o.summary.get("static_sinkage_m") is not None]
+    if static:  # the sinkage under the load before the drive, mean over the points (a state of the slip curve)
+        summary["static_sinkage_m"] = float(np.mean(static))
     ok = not failed
     raw = pd.DataFrame.from_records(recs) if recs else None
     first = next((o for o in outs if o.ok), outs[0] if outs else None)

@@ -29,6 +29,7 @@ def state_json(lp: LoopRun, st: LoopState) -> dict[str, Any]:
         "error": st.score.total,
         "channels": st.score.errors["channels"],
         "series": st.score.errors["series"],
+        **({"states": st.score.errors["states"]} if "states" in st.score.errors else {}),
         "chi2": st.score.chi2,
         "bic": st.score.bic,
         "aic": st.score.aic,
@@ -365,6 +366,14 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
              f"{s['wall_s']:.0f} s.\n")
     for note in s.get("notes", []):
         L.append(f"Note: {note}.\n")
+    if s["final"].get("states"):  # states next to the curve: in chi2 and BIC, not in the error
+        L.append("**States** (in chi2 and BIC, not in the error; z = (model - measured) / sigma):\n")
+        L.append("| state | measured | sigma | model before | z before | model after | z after |\n|---|---:|---:|---:|---:|---:|---:|")
+        for b, a in zip(s["baseline"]["states"], s["final"]["states"]):
+            name = f"{a['measurement']}/{a['state']}" if "measurement" in a else a["state"]
+            L.append(f"| {name} | {a['measured']:.4g} | {a['sigma']:.3g} | {b['model']:.4g} | {b['z']:+.2f} | "
+                     f"{a['model']:.4g} | {a['z']:+.2f} |")
+        L.append("")
     for sk in s.get("skipped_points", []):
         L.append(f"Point skipped: slip {sk['slip']:g}, slip angle {sk['slip_angle_deg']:g} deg (line {sk['line']}): "
                  f"{sk['reason']}.\n")

@@ -429,6 +429,8 @@ def summarise(ts: pd.DataFrame, study: Study, plan: TestbedPlan, markers: dict[s
             "chunks": markers["settle_chunks"],
         },
         "drive_start_time_s": float(drive_start.get("step", 0.0)) * plan.dt_s,
+        "static_sinkage_m": (float(ts.loc[ts["phase"] == "settle", "sinkage_m"].iloc[-1])
+                             if (ts["phase"] == "settle").any() else float(drive["sinkage_m"].iloc[0])),
         "travel_m": float(drive["travel_m"].iloc[-1]),
         "inertial_number": inertial_number(
             spin.get("spin_rate_rads", plan.spin_omega_rads), plan.outer_radius_m, plan.width_m, plan.mass_kg, g,
