@@ -8,7 +8,6 @@ tests the fit and the report, not any physics.
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +24,7 @@ from regomech.calibration.measured import load_measured
 from regomech.calibration.points import comparison_for
 from regomech.errors import EngineError
 from regomech.study.load import read_study_dict
+from stand_in import StandIn
 
 REPO = Path(__file__).resolve().parent.parent
 BASE_WHEEL = REPO / "studies" / "measured" / "base_wheel.toml"
@@ -71,29 +71,9 @@ def _run_output(cid: str, params: dict[str, float], sd: dict[str, Any], role: st
     return RunOutput(cid, dict(params), sd, role, True, summary=summary, raw=raw)
 
 
-class _StandIn:
-    """Answers the loop's requests with the stated response; counts like an Evaluator."""
-
-    backend = "stand-in"
-    jobs = 1
-
-    def __init__(self, cache: Path) -> None:
-        self.cache_dir = cache
-        self.n = 0
-
-    @property
-    def counts(self) -> dict[str, int]:
-        return {"dem_runs": self.n, "cached": 0, "failed": 0, "batches": 0}
-
-    def evaluate(self, requests: Sequence[tuple[dict[str, float], dict[str, Any], str]]) -> list[RunOutput]:
-        out = []
-        for params, sd, role in requests:
-            self.n += 1
-            seed = int(sd["bed"]["seed"])
-            wiggle = 0.004 * ((seed % 3) - 1)  # the realisations differ a little (model noise)
-            out.append(_run_output(f"c-{self.n}", params, sd, role, float(sd["contact"]["friction"]),
-                                   float(sd["contact"]["rolling_friction"]), wiggle))
-        return out
+def _response(cid: str, params: dict[str, float], sd: dict[str, Any], role: str) -> RunOutput:
+    wiggle = 0.004 * ((int(sd["bed"]["seed"]) % 3) - 1)  # the realisations differ a little (model noise)
+    return _run_output(cid, params, sd, role, float(sd["contact"]["friction"]), float(sd["contact"]["rolling_friction"]), wiggle)
 
 
 def test_a_state_is_one_more_bin_in_chi2_but_not_in_the_error(tmp_path: Path) -> None:
@@ -136,9 +116,9 @@ def test_a_parameter_only_the_state_sees_is_found_with_the_state(tmp_path: Path)
     identifiable; with the static sinkage next to the curve it is recovered."""
     base = read_study_dict(BASE_WHEEL)
     curve = run_loop(load_measured(_measurement(tmp_path, states=False)), base, tmp_path / "curve",
-                     evaluator=_StandIn(tmp_path / "c1"), max_rounds=0, predict=False)  # type: ignore[arg-type]
+                     evaluator=StandIn(tmp_path / "c1", _response), max_rounds=0, predict=False)  # type: ignore[arg-type]
     both = run_loop(load_measured(_measurement(tmp_path, states=True)), base, tmp_path / "both",
-                    evaluator=_StandIn(tmp_path / "c2"), max_rounds=0, predict=False)  # type: ignore[arg-type]
+                    evaluator=StandIn(tmp_path / "c2", _response), max_rounds=0, predict=False)  # type: ignore[arg-type]
     r_curve = curve["free_parameters"]["contact.rolling_friction"]
     r_both = both["free_parameters"]["contact.rolling_friction"]
     assert r_curve.get("identifiable") is False

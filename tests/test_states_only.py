@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +25,7 @@ from regomech.calibration.points import comparison_for
 from regomech.calibration.states_only import StateComparison
 from regomech.errors import ConfigError, EngineError
 from regomech.study.load import read_study_dict
+from stand_in import StandIn
 
 REPO = Path(__file__).resolve().parent.parent
 KNUTH = REPO / "studies" / "measured" / "knuth2012_phi.toml"
@@ -108,35 +108,16 @@ def _phi(p: dict[str, Any]) -> float:
     return 20.0 + 10.0 * float(p["contact"]["friction"]) + 30.0 * float(p["contact"]["rolling_friction"])
 
 
-class _StandIn:
-    """Answers the loop's requests with the stand-in response; counts like an Evaluator."""
-
-    backend = "stand-in"
-    jobs = 1
-
-    def __init__(self, cache: Path) -> None:
-        self.cache_dir = cache
-        self.n = 0
-
-    @property
-    def counts(self) -> dict[str, int]:
-        return {"dem_runs": self.n, "cached": 0, "failed": 0, "batches": 0}
-
-    def evaluate(self, requests: Sequence[tuple[dict[str, float], dict[str, Any], str]]) -> list[RunOutput]:
-        out = []
-        for params, sd, role in requests:
-            self.n += 1
-            seed = int(sd["bed"]["seed"])
-            summary = {"friction_angle_peak_deg": _phi(sd) + (0.3 if seed % 2 else 0.0)}  # replicate: 0.3 deg apart
-            out.append(RunOutput(f"c-{self.n}", dict(params), sd, role, True, summary=summary,
-                                 raw=pd.DataFrame({"x": [0.0]})))
-        return out
+def _response(cid: str, params: dict[str, float], sd: dict[str, Any], role: str) -> RunOutput:
+    seed = int(sd["bed"]["seed"])
+    summary = {"friction_angle_peak_deg": _phi(sd) + (0.3 if seed % 2 else 0.0)}  # replicate: 0.3 deg apart
+    return RunOutput(cid, params, sd, role, True, summary=summary, raw=pd.DataFrame({"x": [0.0]}))
 
 
 def test_one_number_and_two_free_parameters_give_a_ridge_not_a_small_sigma(tmp_path: Path) -> None:
     m = load_measured(KNUTH)
     base = read_study_dict(m.study_path)  # type: ignore[arg-type]
-    ev = _StandIn(tmp_path)
+    ev = StandIn(tmp_path, _response)
     s = run_loop(m, base, tmp_path, evaluator=ev, max_rounds=0, predict=False)  # type: ignore[arg-type]
     r = s["ridge"]
     assert r is not None and r["identifiable"] is False and "not jointly identifiable" in r["note"]
