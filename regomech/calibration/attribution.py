@@ -1,8 +1,15 @@
 """Attribution: each candidate's evaluation, and the decision of a round, confounding said out loud.
 
-A round adds the significant candidate (:data:`~regomech.calibration.criteria.DELTA_BIC_MAX`
-and :data:`~regomech.calibration.criteria.MIN_ERROR_DROP`) with the lowest BIC -- unless another
-significant candidate's BIC is within :data:`~regomech.calibration.criteria.CONFOUND_MARGIN_BIC`
+Each candidate carries its **residual signature** (:mod:`regomech.calibration.signature`): its chi2
+gain split into a channel's constant level and the residual's structure. A candidate is
+significant when ``delta BIC <`` :data:`~regomech.calibration.criteria.DELTA_BIC_MAX` and either
+its total error drops by :data:`~regomech.calibration.criteria.MIN_ERROR_DROP` or its signature is
+structured (the structured part alone passes both thresholds): a small total drop does not hide a
+clear signature. A round adds the significant candidate with the lowest score ``delta BIC -
+structured gain`` (:func:`~regomech.calibration.signature.ranking_score`: a constant level, which
+an offset, any mean shift and the bed's own realisation error all make, counts half as much as
+structure) -- unless another significant candidate's score is within
+:data:`~regomech.calibration.criteria.CONFOUND_MARGIN_BIC`
 (6: "strong" evidence on Kass & Raftery's scale) of it. Then the data do not tell them apart:
 the round names them, says "confounded", adds **neither**, and the loop stops. In a joint loop
 the likelihood already holds every measurement, so "another measurement decides" is the same
@@ -27,6 +34,7 @@ import numpy as np
 from regomech.calibration.compare import Comparison
 from regomech.calibration.criteria import CONFOUND_MARGIN_BIC, DELTA_BIC_MAX, MIN_ERROR_DROP
 from regomech.calibration.effects import Effect
+from regomech.calibration.signature import ranking_score, signature
 
 if TYPE_CHECKING:  # the loop calls these; they only read its state
     from regomech.calibration.loop import LoopRun, LoopState
@@ -55,17 +63,20 @@ def evaluate_candidate(lp: LoopRun, state: LoopState, e: Effect, fit: Mapping[st
     d_bic = sc.bic - cur.bic
     drop = 1.0 - sc.total / cur.total if cur.total > 0 else 0.0
     explained = 1.0 - sc.errors["ss"] / cur.errors["ss"] if cur.errors["ss"] > 0 else 0.0
-    significant = d_bic < DELTA_BIC_MAX and drop >= MIN_ERROR_DROP
+    sig = signature(lp.comp, cur.y, sc.y, sc.k - cur.k)
+    significant = d_bic < DELTA_BIC_MAX and (drop >= MIN_ERROR_DROP or sig["structured"])
     values = {k.split(":", 1)[1]: v for k, v in sc.run.params.items() if k.startswith(e.name + ":")}
     values.update(sc.outputs.get(e.name, {}))
-    status = "significant" if significant else (
+    status = ("significant" if drop >= MIN_ERROR_DROP else
+              f"significant by its signature (error drop below {MIN_ERROR_DROP:.0%}; structured part delta BIC "
+              f"{sig['delta_bic_structured']:+.1f}, {sig['structured_explained']:.0%} of it explained)") if significant else (
         "not significant: " + ("error drop below {:.0%}".format(MIN_ERROR_DROP) if d_bic < DELTA_BIC_MAX else
                                f"delta BIC {d_bic:+.1f} not below {DELTA_BIC_MAX:g}"))
     runs_used = [r for r in lp.runs if r.role in (f"design:{e.name}", f"confirm:{e.name}", f"screen:{e.name}")]
     return {**base, "status": status, "significant": significant, "values": values,
             "free": {s.key: sc.run.params.get(s.key) for s in lp.free},
             "error": sc.total, "channels": sc.errors["channels"], "chi2": sc.chi2, "bic": sc.bic, "aic": sc.aic,
-            "delta_bic": d_bic, "error_drop": drop, "explained_fraction": explained,
+            "delta_bic": d_bic, "error_drop": drop, "explained_fraction": explained, "signature": sig,
             "run": sc.run.case_id, "dem_runs": len({r.case_id for r in runs_used}),
             "bed": sc.run.bed, "_score": sc}
 
@@ -99,6 +110,8 @@ def separation(a: Mapping[str, Any], b: Mapping[str, Any], effect: Callable[[str
 def _say(group: Sequence[Mapping[str, Any]], sep: Mapping[str, Any]) -> str:
     names = " and ".join(r["name"] for r in group)
     bics = ", ".join(f"{r['name']} {r['delta_bic']:+.1f}" for r in group)
+    if any(r.get("signature") for r in group):
+        bics += "; score delta BIC - structured gain " + ", ".join(f"{r['name']} {ranking_score(r):+.1f}" for r in group)
     msg = (f"confounded: {names} explain the data equally well (delta BIC {bics}, within {CONFOUND_MARGIN_BIC:g}); "
            "neither is added")
     missing = [k for k in sep["kinds"] if not k["in_this_loop"]]
@@ -120,11 +133,11 @@ def decide(results: list[dict[str, Any]], effect: Callable[[str], Effect], comp:
     """The candidate a round adds (None: none) and, when the best are confounded, what the round
     says about them (``effects``, ``margin``, ``separated_by``, ``message``). Marks the confounded
     candidates' ``status``."""
-    sig = sorted((r for r in results if r["significant"]), key=lambda r: r["bic"])
+    sig = sorted((r for r in results if r["significant"]), key=lambda r: (ranking_score(r), r["bic"]))
     if not sig:
         return None, None
     best = sig[0]
-    close = [r for r in sig[1:] if r["bic"] - best["bic"] < CONFOUND_MARGIN_BIC]
+    close = [r for r in sig[1:] if ranking_score(r) - ranking_score(best) < CONFOUND_MARGIN_BIC]
     if not close:
         return best, None
     group = [best, *close]
@@ -132,8 +145,9 @@ def decide(results: list[dict[str, Any]], effect: Callable[[str], Effect], comp:
     sep = seps[close[0]["name"]]
     for r in group:
         others = [x["name"] for x in group if x is not r]
-        r["status"] = f"confounded with {', '.join(others)} (BIC within {CONFOUND_MARGIN_BIC:g}): not added"
+        r["status"] = f"confounded with {', '.join(others)} (score within {CONFOUND_MARGIN_BIC:g}): not added"
         r["confounded"] = True
     info = {"effects": [r["name"] for r in group], "margin": CONFOUND_MARGIN_BIC,
-            "bic": {r["name"]: r["bic"] for r in group}, "separated_by": seps, "message": _say(group, sep)}
+            "bic": {r["name"]: r["bic"] for r in group}, "score": {r["name"]: ranking_score(r) for r in group},
+            "separated_by": seps, "message": _say(group, sep)}
     return None, info

@@ -16,6 +16,9 @@ MIN_ERROR_DROP = 0.30  # ... and lower the total error by at least 30 % (DEM rea
 #: two significant candidates whose BIC differ by less than this are confounded: neither is added
 #: (6 = "strong" evidence, Kass & Raftery 1995; see regomech.calibration.attribution)
 CONFOUND_MARGIN_BIC = 6.0
+#: a candidate's change whose structured part (a channel's constant level removed) sums to less than this
+#: chi2 (one sigma) has no shape of its own: its signature verdict is "level only" (regomech.calibration.signature)
+SIGNATURE_FLAT_CHI2 = 1.0
 SCREEN_FACTOR = 0.5  # round >= 2: confirm a candidate when the surrogate predicts half the required gains
 DESIGN_FRACTIONS = (0.1, 0.9)  # free parameters: star design at 10 % and 90 % of their range (reference 50 %)
 GRID_STEPS = 200  # parameter values are snapped to 1/200 of their range (runs then repeat exactly)

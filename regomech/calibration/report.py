@@ -16,6 +16,7 @@ from regomech.util import save_figure_atomic
 from regomech.calibration.criteria import CONFOUND_MARGIN_BIC, DELTA_BIC_MAX, MIN_ERROR_DROP, SCREEN_FACTOR, fmt_value
 from regomech.calibration.compare import model_frame
 from regomech.calibration.states_only import ridge_into, ridge_markdown
+from regomech.calibration.signature import signature_markdown, signature_plots
 
 if TYPE_CHECKING:  # the loop calls the report; the report only reads its state
     from regomech.calibration.loop import LoopRun, LoopState
@@ -169,8 +170,9 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
                        "channels": list(m.channels)},
         "thresholds": {"delta_bic_max": DELTA_BIC_MAX, "min_error_drop": MIN_ERROR_DROP, "screen_factor": SCREEN_FACTOR,
                        "confound_margin_bic": CONFOUND_MARGIN_BIC,
-                       "criterion": f"added when delta BIC < {DELTA_BIC_MAX:g} and the total error drops by >= {MIN_ERROR_DROP:.0%}, "
-                                    f"unless another significant candidate's BIC is within {CONFOUND_MARGIN_BIC:g} (confounded: "
+                       "criterion": f"added when delta BIC < {DELTA_BIC_MAX:g} and the total error drops by >= {MIN_ERROR_DROP:.0%} "
+                                    "(or its residual signature is structured), ranked by delta BIC - structured gain, unless "
+                                    f"another significant candidate's score is within {CONFOUND_MARGIN_BIC:g} (confounded: "
                                     "neither is added); "
                                     "BIC = chi2 + k ln n with sigma^2 = noise^2/n_bin + model noise^2"},
         "prediction": pred,
@@ -242,6 +244,7 @@ def write_plots(lp: LoopRun, baseline: LoopState, final: LoopState, rounds: list
         for key, name in _fit_plots(vb, vf, out, suffix).items():
             files[key + suffix] = name
     files.update(_other_plots(baseline, final, rounds, prediction, out))
+    files.update(signature_plots(rounds, out, "bin" if lp.joint else X_LABEL.get(lp.m.kind, lp.m.x_column)))
     return files
 
 
@@ -441,6 +444,7 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
              "Measurement noise: "
              + ", ".join(f"{c} {v:.3g} ({s['noise']['source'][c].split(' (')[0]})" for c, v in s["noise"]["sigma"].items())
              + ".\n")
+    L += signature_markdown(s, plots)
     p = s.get("prediction")
     if p:
         L.append(f"## Prediction of the {p['kind']} test from the calibrated soil\n")
