@@ -114,6 +114,7 @@ def signature(comp: Any, y_current: np.ndarray, y_candidate: np.ndarray, dk: int
             "shape_correlation": float(np.sum(ws * rcs * dcs)) / den if den > 0 else None,
             "chi2_change_structured": change_s, "verdict": _verdict(chi2_s, gain_s, change_s),
             "x": [float(v) for v in s.centres], "residual": [float(v) for v in rs], "change": [float(v) for v in ds],
+            "sigma": [float(v) for v in 1.0 / np.sqrt(ws)],
         })
     chi2_all = float(np.sum(w * r**2))
     chi2_struct = float(np.sum(w * rc**2))
@@ -144,7 +145,7 @@ def ranking_score(r: Mapping[str, Any]) -> float:
 
 # ---------------------------------------------------------------- report
 def signature_plots(rounds: Sequence[Mapping[str, Any]], out: Path, xlabel: str = "x") -> dict[str, str]:
-    """One PNG per evaluated candidate: per series, the residual (measured - current) and the candidate's change."""
+    """One PNG per evaluated candidate: per series, the residual (measured - current, with its sigma) and the candidate's change."""
     files: dict[str, str] = {}
     for rnd in rounds:
         for c in rnd["candidates"]:
@@ -158,7 +159,8 @@ def signature_plots(rounds: Sequence[Mapping[str, Any]], out: Path, xlabel: str 
                 for gi, s in enumerate(x for x in sig["series"] if (x.get("measurement", ""), x["channel"]) == key):
                     col = f"C{gi}"
                     g = f" g{s['group']:g}" if s["group"] else ""
-                    ax.plot(s["x"], s["residual"], "o", ms=3.5, color=col, label=f"residual{g}")
+                    ax.errorbar(s["x"], s["residual"], yerr=s.get("sigma"), fmt="o", ms=3.5, lw=0.8, color=col,
+                                label=f"residual{g} (1 sigma: noise + model noise)")
                     rho = s["shape_correlation"]
                     ax.plot(s["x"], s["change"], "-", lw=1.2, color=col,
                             label=f"change{g} ({s['verdict']}, rho {rho:.2f})" if rho is not None else f"change{g} ({s['verdict']})")
