@@ -231,6 +231,28 @@ def test_compaction_is_attributed_to_the_soil_or_said_confounded(compaction: dic
     assert compaction["final"]["bed"]["bulk_density_kgm3"] >= 0.995 * compaction["baseline"]["bed"]["bulk_density_kgm3"]
 
 
+@pytest.fixture(scope="module")
+def crust(evaluator: Evaluator, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    return _loop("wheel_crust", "base_wheel.toml", tmp_path_factory.mktemp("crust"), evaluator,
+                 ["crust", "cohesion", "rig_friction_torque"])
+
+
+@pytest.mark.engine
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=False,
+    reason="run with the residual-signature rule (session 7, 15 DEM runs): rig_friction_torque is still named "
+    "(delta BIC -134.9, score -131.0) over the crust (-119.2, score -109.7): on this 10-bin dig the residual's "
+    "structure (26 of its 177 chi2) is not the crust's -- the crust's fitted change runs against it (torque "
+    "correlation -0.46) -- so the decision rests on the torque level, which a constant offset fits exactly",
+)
+def test_crust_is_named_or_said_confounded(crust: dict[str, Any]) -> None:
+    """A cohesive crust (top 2 cm) changes torque and sinkage; a rig torque is a constant offset of the
+    torque alone. The loop names the crust, or says confounded naming the crust and adds neither."""
+    assert "rig_friction_torque" not in _added(crust)
+    _confounded_or_added(crust, "crust", ("cohesion", "rig_friction_torque"))
+
+
 @pytest.mark.engine
 @pytest.mark.slow
 @pytest.mark.parametrize(
@@ -302,6 +324,12 @@ def test_report_files(plain: tuple[dict[str, Any], Path]) -> None:
     for png in ("fit_before_after.png", "residuals_before_after.png", "candidates.png", "prediction.png"):
         assert (loop / png).stat().st_size > 10_000
         assert f"]({png})" in report
+    # each evaluated candidate: its residual signature, recorded and plotted (issue #15 item 7)
+    assert "## Residual signatures" in report
+    for c in (c for c in on_disk["candidates"] if c.get("error") is not None):
+        assert {"gain_level", "gain_structured", "verdict", "series"} <= set(c["signature"])
+        assert all(x["verdict"] in ("shape", "partial", "level only", "against") for x in c["signature"]["series"])
+        assert f"](signature_r1_{c['name']}.png)" in report and (loop / f"signature_r1_{c['name']}.png").exists()
 
 
 @pytest.mark.engine
