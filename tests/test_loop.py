@@ -328,7 +328,7 @@ def test_report_files(plain: tuple[dict[str, Any], Path]) -> None:
     assert "## Residual signatures" in report
     for c in (c for c in on_disk["candidates"] if c.get("error") is not None):
         assert {"gain_level", "gain_structured", "verdict", "series"} <= set(c["signature"])
-        assert all(x["verdict"] in ("shape", "partial", "level only", "against") for x in c["signature"]["series"])
+        assert all(x["verdict"] in ("shape", "partial", "level only", "overshoots", "against") for x in c["signature"]["series"])
         assert f"](signature_r1_{c['name']}.png)" in report and (loop / f"signature_r1_{c['name']}.png").exists()
 
 

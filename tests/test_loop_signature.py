@@ -136,6 +136,9 @@ def test_structure_across_confining_pressures_is_structure() -> None:
     s_c = signature(comp, y_cur, y_cur + 0.9 * r, 1)
     assert s_c["structured"] and s_c["structured_explained"] > 0.9
     assert all(x["verdict"] == "shape" for x in s_c["series"] if x["channel"] == "deviator_stress_Pa")
+    over, wrong = signature(comp, y_cur, y_cur + 2.5 * r, 1), signature(comp, y_cur, y_cur - 0.5 * r, 1)
+    assert {x["verdict"] for x in over["series"] if x["channel"] == "deviator_stress_Pa"} == {"overshoots"}
+    assert {x["verdict"] for x in wrong["series"] if x["channel"] == "deviator_stress_Pa"} == {"against"}
     off = np.zeros(comp.size)
     for s in _ser(comp, "deviator_stress_Pa"):
         off[_sl(s)] = 5.0 * sig[_sl(s)].mean()

@@ -22,8 +22,8 @@ slips is structure, not level; only a constant over the whole channel is level. 
 fraction of its structure explained and the weighted correlation of ``r'`` and ``d'``, and a verdict:
 ``shape`` (explains >= :data:`~regomech.calibration.criteria.MIN_ERROR_DROP` of the series'
 structure), ``level only`` (its structured change is below one sigma in chi2,
-:data:`~regomech.calibration.criteria.SIGNATURE_FLAT_CHI2`), ``against`` (makes the structure
-worse), else ``partial``.
+:data:`~regomech.calibration.criteria.SIGNATURE_FLAT_CHI2`), ``overshoots`` (makes the structure
+worse with the right sign, correlation > 0), ``against`` (worse, the wrong way), else ``partial``.
 
 The rule (:func:`structured`, :func:`ranking_score`, used by
 :mod:`regomech.calibration.attribution`):
@@ -67,11 +67,11 @@ def _ratio(num: float, den: float) -> float | None:
     return num / den if den > 0 else None
 
 
-def _verdict(chi2_struct: float, gain_struct: float, change_struct: float) -> str:
+def _verdict(chi2_struct: float, gain_struct: float, change_struct: float, rho: float | None) -> str:
     if change_struct < SIGNATURE_FLAT_CHI2:
         return "level only"
     if chi2_struct <= 0 or gain_struct < 0:
-        return "against"
+        return "overshoots" if rho is not None and rho > 0 else "against"
     return "shape" if gain_struct >= MIN_ERROR_DROP * chi2_struct else "partial"
 
 
@@ -107,12 +107,12 @@ def signature(comp: Any, y_current: np.ndarray, y_candidate: np.ndarray, dk: int
         gain_s = chi2_s - float(np.sum(ws * (rcs - dcs) ** 2))
         change_s = float(np.sum(ws * dcs**2))
         den = math.sqrt(chi2_s * change_s)
+        rho = float(np.sum(ws * rcs * dcs)) / den if den > 0 else None
         series.append({
             **({"measurement": leg} if leg else {}), "channel": s.channel, "group": float(s.group), "bins": len(rs),
             "chi2_residual": chi2, "explained_fraction": _ratio(chi2 - float(np.sum(ws * (rs - ds) ** 2)), chi2),
             "chi2_structured": chi2_s, "structured_explained": _ratio(gain_s, chi2_s),
-            "shape_correlation": float(np.sum(ws * rcs * dcs)) / den if den > 0 else None,
-            "chi2_change_structured": change_s, "verdict": _verdict(chi2_s, gain_s, change_s),
+            "shape_correlation": rho, "chi2_change_structured": change_s, "verdict": _verdict(chi2_s, gain_s, change_s, rho),
             "x": [float(v) for v in s.centres], "residual": [float(v) for v in rs], "change": [float(v) for v in ds],
             "sigma": [float(v) for v in 1.0 / np.sqrt(ws)],
         })
