@@ -68,10 +68,12 @@ def run_label(factor: float) -> str:
 
 
 def _runs(study: Study) -> dict[str, tuple[float, Study]]:
-    """Every run of the step: label -> (factor, its study); the twins are factor 1."""
-    runs = {run_label(k): (float(k), scaled_study(study, k)) for k in study.time_scaling.factors}
+    """Every run of the step, in the order they run: label -> (factor, its study). k = 1 and its
+    twins (factor 1) come first: without the noise floor no factor can be shown safe."""
+    runs = {run_label(1.0): (1.0, scaled_study(study, 1.0))}
     for j in range(1, study.time_scaling.twins + 1):
         runs[f"twin{j}"] = (1.0, twin_study(study, j))
+    runs.update({run_label(k): (float(k), scaled_study(study, k)) for k in study.time_scaling.factors if k != 1.0})
     return runs
 
 
