@@ -81,7 +81,10 @@ def test_outputs_written(earth_dig: tuple[dict, pd.DataFrame, Path]) -> None:
         assert col in ts.columns
     assert (out / "wheel" / "summary.json").is_file()
     assert (out / "wheel" / "torque_sinkage.png").stat().st_size > 10_000
+    assert (out / "wheel" / "torque_sinkage_angle.png").stat().st_size > 10_000
     assert summary["lost_grains"] == 0
+    # the steady torque's standard error by block averaging: positive, and below the spread of the samples
+    assert 0.0 < summary["steady_torque_se_Nm"] < summary["steady_torque_std_Nm"]
     assert summary["inertial_number"] > 0
     assert np.isfinite(summary["sinkage_per_revolution_m"])
     # the wheel angle follows the set spin rate once spinning
@@ -190,14 +193,28 @@ def test_time_scaling_compares_rates_through_the_same_angle(engine: Engine, bed_
     # per wheel angle: both runs fill every bin, k = 1 against itself changes nothing, and the
     # chosen factor is the largest safe one (k = 2 here only if its changes are within tolerance)
     bins = pd.read_csv(tmp_path / "time_scaling" / "per_angle.csv")
-    assert set(bins["factor"]) == {1.0, 2.0}
-    assert (bins.groupby("factor")["bin"].nunique() == study.time_scaling.angle_bins).all()
+    assert set(bins["factor"]) == {1.0, 2.0} and set(bins["run"]) == {"x1", "x2", "twin1"}
+    assert (bins.groupby("run")["bin"].nunique() == study.time_scaling.angle_bins).all()
     assert (bins["samples"] > 0).all()
     assert one["torque_per_angle_change"] == 0.0 and one["sinkage_per_angle_change"] == 0.0
     assert two["torque_per_angle_change"] > 0.0
-    expect_two = (two["torque_per_angle_change"] <= study.time_scaling.torque_tolerance
-                  and two["sinkage_per_angle_change"] <= study.time_scaling.sinkage_tolerance)
-    assert two["safe"] is expect_two and comp["chosen_factor"] == (2.0 if expect_two else 1.0)
+    # the twin (k = 1, spin rate x (1 + 1e-6)) parts from k = 1: the dig is chaotic, and that
+    # rerun's change is the noise floor against which k = 2 is judged
+    floor = comp["noise_floor"]
+    assert floor is not None and floor["torque_per_angle_change"] > 0.0
+    assert comp["twins"][0]["torque_per_angle_change"] == pytest.approx(floor["torque_per_angle_change"])
+    tol = study.time_scaling
+    assert comp["resolved"] is (floor["torque_per_angle_change"] <= tol.torque_tolerance
+                                and floor["sinkage_per_angle_change"] <= tol.sinkage_tolerance)
+    expect_two = (two["torque_per_angle_change"] <= tol.torque_tolerance
+                  and two["sinkage_per_angle_change"] <= tol.sinkage_tolerance)
+    assert two["safe"] is expect_two and comp["largest_safe_factor"] == (2.0 if expect_two else 1.0)
+    assert comp["chosen_factor"] == (comp["largest_safe_factor"] if comp["resolved"] else 1.0)
+    # a second call (a resumed step) reads the finished runs back instead of running them again
+    stamp = (tmp_path / "time_scaling" / "x2" / "wheel" / "timeseries.csv").stat().st_mtime_ns
+    again = timescale.run(study, tmp_path, engine, None, bed_dir)
+    assert (tmp_path / "time_scaling" / "x2" / "wheel" / "timeseries.csv").stat().st_mtime_ns == stamp
+    assert again["runs"] == comp["runs"] and again["noise_floor"] == comp["noise_floor"]
     assert (tmp_path / "time_scaling" / "per_angle.png").is_file()
 
 
@@ -214,6 +231,11 @@ def test_time_scaling_at_factor_one_is_the_plain_dig(bed_dir: Path, tmp_path: Pa
     assert deck.read_text() == deck1.read_text()
     twice = wheel_step.render(timescale.scaled_study(study, 2.0), tmp_path / "x2", 1, bed_dir)
     assert next(p for p in twice if p.suffix == ".in").read_text() != deck.read_text()
+    # a twin differs from the plain deck in the spin rate alone, by 1e-6 of it
+    twin = wheel_step.render(timescale.twin_study(study, 1), tmp_path / "twin1", 1, bed_dir)
+    diff = [(a, b) for a, b in zip(deck.read_text().splitlines(), next(p for p in twin if p.suffix == ".in").read_text().splitlines())
+            if a != b and "twin1" not in b]
+    assert len(diff) == 1 and "wspin" in diff[0][0]
 
 
 def test_quasi_static_arm_carries_the_weight(engine: Engine, bed_dir: Path, tmp_path: Path) -> None:
@@ -269,3 +291,16 @@ def test_movie_dump_text_format_on_request(bed_dir: Path, tmp_path: Path) -> Non
     d["output"] = {"dump_every_s": 0.05, "dump_format": "text"}
     deck = wheel_step.render(study_from_dict(d), tmp_path, 1, bed_dir)[0].read_text()
     assert f"{wheel_step.MOVIE_DUMP['text']} id type x y z" in deck and ".bin" not in deck
+
+
+def test_block_standard_error_of_a_correlated_series() -> None:
+    """Block averaging sees what a sample standard error misses: for white noise both agree; for
+    a slow random walk of the same spread the block estimate is several times larger."""
+    rng = np.random.default_rng(7)
+    white = rng.normal(0.0, 1.0, 8000)
+    naive = white.std(ddof=1) / np.sqrt(len(white))
+    assert wheel_step.block_se(white) == pytest.approx(naive, rel=0.6)
+    walk = np.cumsum(rng.normal(0.0, 1.0, 8000))
+    walk = (walk - walk.mean()) / walk.std()
+    assert wheel_step.block_se(walk) > 5 * walk.std(ddof=1) / np.sqrt(len(walk))
+    assert np.isnan(wheel_step.block_se(np.ones(10)))

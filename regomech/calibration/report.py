@@ -16,6 +16,7 @@ from regomech.util import save_figure_atomic
 from regomech.calibration.criteria import CONFOUND_MARGIN_BIC, DELTA_BIC_MAX, MIN_ERROR_DROP, SCREEN_FACTOR, fmt_value
 from regomech.calibration.compare import model_frame
 from regomech.calibration.states_only import ridge_into, ridge_markdown
+from regomech.calibration.signature import signature_markdown, signature_plots
 
 if TYPE_CHECKING:  # the loop calls the report; the report only reads its state
     from regomech.calibration.loop import LoopRun, LoopState
@@ -29,6 +30,7 @@ def state_json(lp: LoopRun, st: LoopState) -> dict[str, Any]:
         "error": st.score.total,
         "channels": st.score.errors["channels"],
         "series": st.score.errors["series"],
+        **({"states": st.score.errors["states"]} if "states" in st.score.errors else {}),
         "chi2": st.score.chi2,
         "bic": st.score.bic,
         "aic": st.score.aic,
@@ -169,8 +171,9 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
                        "channels": list(m.channels)},
         "thresholds": {"delta_bic_max": DELTA_BIC_MAX, "min_error_drop": MIN_ERROR_DROP, "screen_factor": SCREEN_FACTOR,
                        "confound_margin_bic": CONFOUND_MARGIN_BIC,
-                       "criterion": f"added when delta BIC < {DELTA_BIC_MAX:g} and the total error drops by >= {MIN_ERROR_DROP:.0%}, "
-                                    f"unless another significant candidate's BIC is within {CONFOUND_MARGIN_BIC:g} (confounded: "
+                       "criterion": f"added when delta BIC < {DELTA_BIC_MAX:g} and the total error drops by >= {MIN_ERROR_DROP:.0%} "
+                                    "(or its residual signature is structured), ranked by delta BIC - structured gain, unless "
+                                    f"another significant candidate's score is within {CONFOUND_MARGIN_BIC:g} (confounded: "
                                     "neither is added); "
                                     "BIC = chi2 + k ln n with sigma^2 = noise^2/n_bin + model noise^2"},
         "prediction": pred,
@@ -242,6 +245,7 @@ def write_plots(lp: LoopRun, baseline: LoopState, final: LoopState, rounds: list
         for key, name in _fit_plots(vb, vf, out, suffix).items():
             files[key + suffix] = name
     files.update(_other_plots(baseline, final, rounds, prediction, out))
+    files.update(signature_plots(rounds, out, "bin" if lp.joint else X_LABEL.get(lp.m.kind, lp.m.x_column)))
     return files
 
 
@@ -365,6 +369,14 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
              f"{s['wall_s']:.0f} s.\n")
     for note in s.get("notes", []):
         L.append(f"Note: {note}.\n")
+    if s["final"].get("states"):  # states next to the curve: in chi2 and BIC, not in the error
+        L.append("**States** (in chi2 and BIC, not in the error; z = (model - measured) / sigma):\n")
+        L.append("| state | measured | sigma | model before | z before | model after | z after |\n|---|---:|---:|---:|---:|---:|---:|")
+        for b, a in zip(s["baseline"]["states"], s["final"]["states"]):
+            name = f"{a['measurement']}/{a['state']}" if "measurement" in a else a["state"]
+            L.append(f"| {name} | {a['measured']:.4g} | {a['sigma']:.3g} | {b['model']:.4g} | {b['z']:+.2f} | "
+                     f"{a['model']:.4g} | {a['z']:+.2f} |")
+        L.append("")
     for sk in s.get("skipped_points", []):
         L.append(f"Point skipped: slip {sk['slip']:g}, slip angle {sk['slip_angle_deg']:g} deg (line {sk['line']}): "
                  f"{sk['reason']}.\n")
@@ -441,6 +453,7 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
              "Measurement noise: "
              + ", ".join(f"{c} {v:.3g} ({s['noise']['source'][c].split(' (')[0]})" for c, v in s["noise"]["sigma"].items())
              + ".\n")
+    L += signature_markdown(s, plots)
     p = s.get("prediction")
     if p:
         L.append(f"## Prediction of the {p['kind']} test from the calibrated soil\n")
