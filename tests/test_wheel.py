@@ -296,11 +296,13 @@ def test_movie_dump_text_format_on_request(bed_dir: Path, tmp_path: Path) -> Non
 def test_block_standard_error_of_a_correlated_series() -> None:
     """Block averaging sees what a sample standard error misses: for white noise both agree; for
     a slow random walk of the same spread the block estimate is several times larger."""
+    from regomech.analysis.steady_state import block_se
+
     rng = np.random.default_rng(7)
     white = rng.normal(0.0, 1.0, 8000)
     naive = white.std(ddof=1) / np.sqrt(len(white))
-    assert wheel_step.block_se(white) == pytest.approx(naive, rel=0.6)
+    assert block_se(white, wheel_step.SE_BLOCKS) == pytest.approx(naive, rel=0.6)
     walk = np.cumsum(rng.normal(0.0, 1.0, 8000))
     walk = (walk - walk.mean()) / walk.std()
-    assert wheel_step.block_se(walk) > 5 * walk.std(ddof=1) / np.sqrt(len(walk))
-    assert np.isnan(wheel_step.block_se(np.ones(10)))
+    assert block_se(walk, wheel_step.SE_BLOCKS) > 5 * walk.std(ddof=1) / np.sqrt(len(walk))
+    assert np.isnan(block_se(np.ones(10), wheel_step.SE_BLOCKS))

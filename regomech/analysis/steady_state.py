@@ -37,6 +37,16 @@ def block_slope(centres_s: np.ndarray, means: np.ndarray) -> tuple[float, float]
     return float(coef[0]), se
 
 
+def block_se(x: np.ndarray, n_blocks: int) -> float:
+    """Standard error of the mean of an autocorrelated series by block averaging: the std of
+    ``n_blocks`` consecutive equal-count block means over sqrt(n_blocks); NaN for fewer than 2
+    samples a block."""
+    if len(x) < 2 * n_blocks:
+        return float("nan")
+    means = np.array([b.mean() for b in np.array_split(np.asarray(x, dtype=float), n_blocks)])
+    return float(means.std(ddof=1) / math.sqrt(n_blocks))
+
+
 def steady_state(drive: pd.DataFrame, n_blocks: int, min_blocks: int, drift_t: float,
                  channels: Sequence[str], drift_channels: Sequence[str]) -> dict[str, Any]:
     """The steady window of ``drive`` (a ``time_s`` column and one column per channel) by the

@@ -20,7 +20,6 @@ CONFOUND_MARGIN_BIC = 6.0
 #: chi2 (one sigma) has no shape of its own: its signature verdict is "level only" (regomech.calibration.signature)
 SIGNATURE_FLAT_CHI2 = 1.0
 SCREEN_FACTOR = 0.5  # round >= 2: confirm a candidate when the surrogate predicts half the required gains
-DESIGN_FRACTIONS = (0.1, 0.9)  # free parameters: star design at 10 % and 90 % of their range (reference 50 %)
 GRID_STEPS = 200  # parameter values are snapped to 1/200 of their range (runs then repeat exactly)
 MAX_ROUNDS = 3
 LOOP_DIR = "loop"

@@ -57,7 +57,7 @@ if TYPE_CHECKING:  # the loop calls these; they read and extend its state
     from regomech.calibration.loop import LoopRun, LoopState
 
 __all__ = ["Fidelity", "CHEAP", "CHEAP_ROLE", "SCREENS", "SCREENABLE", "cheap_measured", "cheap_study_dict",
-           "cheap_loop", "screen_requests", "run_together", "screen_candidates", "choose_screened",
+           "cheap_loop", "screen_requests", "run_together", "screen_candidates", "choose_screened", "passes_half_rule",
            "screen_and_confirm", "predict_vector", "check_screenable"]
 
 #: the role prefix of cheap-fidelity runs (the cost ledger's ``screen`` fidelity)
@@ -170,6 +170,7 @@ def _bed_for_every_run(cheap: LoopRun) -> str:
     """Lengthen the cheap bed where a candidate's design study needs more room for the wheel than the
     baseline's (larger grains: elongated clumps); what was done, or ''. The wheel needs the bed longer
     than its diameter plus four of the largest grain radii each side (the engine-free geometry check)."""
+    from regomech.experiments.geometry_checks import min_bed_length_m
     from regomech.study.load import study_from_dict
 
     reqs, _ = cheap.batch1_requests(cheap.reference_params())
@@ -179,8 +180,7 @@ def _bed_for_every_run(cheap: LoopRun) -> str:
         st = study_from_dict(copy.deepcopy(legs[0][0]), source="cheap fidelity")
         if st.wheel.stl_file is not None:
             continue  # a user STL: its own check (check_study_geometry) when the run is made
-        rmax = max(g.max_radius_m() for g in st.layer_grains())
-        n = 2.0 * (st.wheel.geometry.outer_radius_m + 4.0 * rmax)
+        n = min_bed_length_m(st, st.wheel.geometry.outer_radius_m)
         if n > need:
             need, who = n, role
     length = float(cheap.model["bed"]["length_m"])
@@ -246,12 +246,17 @@ def predict_vector(lp: LoopRun, anchor: RunOutput, effects: Sequence[str], p: Ma
     return lp.comp.apply_outputs(y, outs)
 
 
+def passes_half_rule(delta_bic: float | None, error_drop: float | None) -> bool:
+    """Predicted to pass :data:`~regomech.calibration.criteria.SCREEN_FACTOR` x both thresholds of the loop's rule."""
+    return (delta_bic is not None and error_drop is not None and delta_bic < SCREEN_FACTOR * DELTA_BIC_MAX
+            and error_drop >= SCREEN_FACTOR * MIN_ERROR_DROP)
+
+
 def choose_screened(rows: Sequence[Mapping[str, Any]], top: int, margin: float = CONFOUND_MARGIN_BIC) -> list[str]:
     """The candidates the rule (module doc) confirms at full fidelity, best first, from cheap rows
     ``{name, delta_bic, error_drop}``."""
-    eligible = sorted((r for r in rows if r.get("delta_bic") is not None
-                       and r["delta_bic"] < SCREEN_FACTOR * DELTA_BIC_MAX
-                       and r["error_drop"] >= SCREEN_FACTOR * MIN_ERROR_DROP), key=lambda r: r["delta_bic"])
+    eligible = sorted((r for r in rows if passes_half_rule(r.get("delta_bic"), r.get("error_drop"))),
+                      key=lambda r: r["delta_bic"])
     chosen = list(eligible[:top])
     if chosen:
         last = chosen[-1]["delta_bic"]
@@ -307,9 +312,8 @@ def screen_candidates(lp: LoopRun, cheap_outs: Sequence[RunOutput], ref: Mapping
         if r["confirmed"]:
             r["status"] = "confirmed at full fidelity"
         else:
-            eligible = (r["delta_bic"] is not None and r["delta_bic"] < SCREEN_FACTOR * DELTA_BIC_MAX
-                        and r["error_drop"] >= SCREEN_FACTOR * MIN_ERROR_DROP)
-            why = r.get("reason") or (f"not among the top {fid.top} (--screen-top)" if eligible
+            why = r.get("reason") or (f"not among the top {fid.top} (--screen-top)"
+                                      if passes_half_rule(r["delta_bic"], r["error_drop"])
                                       else f"not predicted to pass {thresholds} (half the rule)")
             r["status"] = "screened out: " + why
             nums = (f"predicted delta BIC {r['delta_bic']:+.1f}, error drop {r['error_drop']:+.0%}, "
@@ -363,7 +367,7 @@ def screen_and_confirm(lp: LoopRun, state: LoopState, remaining: Sequence[Effect
         pred = {"predicted_error": err["total"], "predicted_delta_bic": bic_pred - cur.bic}
         drop = 1.0 - err["total"] / cur.total if cur.total > 0 else 0.0
         fits[e.name] = {**fits.get(e.name, {}), "predicted": pred}
-        if (bic_pred - cur.bic) < SCREEN_FACTOR * DELTA_BIC_MAX and drop >= SCREEN_FACTOR * MIN_ERROR_DROP:
+        if passes_half_rule(bic_pred - cur.bic, drop):
             reqs.append((lp.confirm_request(p, [x for x in effects if lp.effect(x).needs_dem]), f"screen:{e.name}"))
         else:
             fits[e.name]["screen"] = (f"surrogate predicts error {err['total']:.4g} (drop {drop:+.0%}), "

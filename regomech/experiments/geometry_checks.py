@@ -70,16 +70,23 @@ def _rmax(study: Study) -> float:
     return max(g.max_radius_m() for g in study.layer_grains())
 
 
+def min_bed_length_m(study: Study, outer_radius_m: float) -> float:
+    """The length a dig bed must exceed for a wheel of this outer radius: the wheel plus four of the
+    largest grain radii each side."""
+    return 2.0 * (outer_radius_m + 4 * _rmax(study))
+
+
 def check_wheel_fits(study: Study, shape: WheelShape) -> None:
     """The dig wheel (study.wheel) fits the bed and domain, as plan_wheel will require on the
     settled surface, here at the nominal bed.fill_height_m."""
     rmax = _rmax(study)
     bed = study.bed
     outer, width = shape.outer_radius_m, shape.width_m
-    if 2.0 * (outer + 4 * rmax) >= bed.length_m:
+    need_length = min_bed_length_m(study, outer)
+    if need_length >= bed.length_m:
         raise ConfigError(
             f"{shape.source}: the wheel (outer diameter {2 * outer:.4g} m) is too large for bed.length_m = "
-            f"{bed.length_m:.4g} m: the bed must be longer than {2 * (outer + 4 * rmax):.4g} m (wheel plus four grain "
+            f"{bed.length_m:.4g} m: the bed must be longer than {need_length:.4g} m (wheel plus four grain "
             "radii each side), or the wheel smaller"
         )
     if width + 4 * rmax > bed.width_m:

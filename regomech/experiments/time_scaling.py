@@ -88,11 +88,10 @@ def render(study: Study, out_dir: Path, ranks: int, bed_dir: Path) -> list[Path]
     return paths
 
 
-def per_angle(series: dict[str, pd.DataFrame], n_bins: int, factors: dict[str, float] | None = None) -> pd.DataFrame:
+def per_angle(series: dict[str, pd.DataFrame], n_bins: int, factors: dict[str, float]) -> pd.DataFrame:
     """Mean torque and sinkage of each run's dig in ``n_bins`` equal wheel-angle bins, over the
     angle every run reached: one row per (run, bin), tidy. ``factors`` maps a run label to its
-    spin-rate factor (default: the label's own ``x<k>``)."""
-    factors = factors or {lab: float(lab[1:].replace("p", ".")) for lab in series}
+    spin-rate factor."""
     digs = {lab: ts[ts["phase"] == "dig"] for lab, ts in series.items()}
     start = max(float(d["wheel_angle_rad"].iloc[0]) for d in digs.values())
     end = min(float(d["wheel_angle_rad"].iloc[-1]) for d in digs.values())

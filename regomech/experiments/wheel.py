@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from regomech.analysis.steady_state import block_se
 from regomech.study.models import Study
 from regomech.experiments.decks import common_context
 from regomech.engine.liggghts import Engine, ProgressCallback, RunResult
@@ -247,15 +248,6 @@ def inertial_number(
 SE_BLOCKS = 8
 
 
-def block_se(x: np.ndarray, n_blocks: int = SE_BLOCKS) -> float:
-    """Standard error of the mean of an autocorrelated series by block averaging: the std of
-    ``n_blocks`` consecutive block means over sqrt(n_blocks); NaN for fewer than 2 samples a block."""
-    if len(x) < 2 * n_blocks:
-        return float("nan")
-    means = np.array([b.mean() for b in np.array_split(np.asarray(x, dtype=float), n_blocks)])
-    return float(means.std(ddof=1) / math.sqrt(n_blocks))
-
-
 def summarise(ts: pd.DataFrame, study: Study, plan: WheelPlan, width_m: float, wall_s: float | None) -> dict[str, Any]:
     wc = study.wheel
     dig = ts[ts["phase"] == "dig"]
@@ -280,7 +272,7 @@ def summarise(ts: pd.DataFrame, study: Study, plan: WheelPlan, width_m: float, w
         "steady_window_s": [t_win, t1],
         "steady_torque_mean_Nm": float(win["torque_Nm"].mean()),
         "steady_torque_std_Nm": float(win["torque_Nm"].std(ddof=1)) if len(win) > 1 else float("nan"),
-        "steady_torque_se_Nm": block_se(win["torque_Nm"].to_numpy()),
+        "steady_torque_se_Nm": block_se(win["torque_Nm"].to_numpy(), SE_BLOCKS),
         "steady_force_z_mean_N": float(win["force_z_N"].mean()),
         "final_sinkage_m": final_sink,
         "sinkage_at_spin_start_m": float(settle["sinkage_m"].iloc[-1]) if len(settle) else 0.0,
