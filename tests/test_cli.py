@@ -99,3 +99,9 @@ def test_killed_run_resumes(engine, tmp_path: Path) -> None:  # type: ignore[no-
     assert (out / "fill" / "bed.restart").stat().st_mtime_ns == restart_mtime  # the fill was kept
     assert json.loads((out / "wheel" / "summary.json").read_text())["lost_grains"] == 0
     assert (out / "wheel" / "step_done.json").is_file()
+    # another dig on the same fill inputs: --resume keeps the bed (its fill key) and digs again
+    study.write_text(study.read_text().replace("dig_s = 0.4", "dig_s = 0.2"))
+    again = _cli("run", str(study), "--out", str(out), "-q", "--resume")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert (out / "fill" / "bed.restart").stat().st_mtime_ns == restart_mtime
+    assert json.loads((out / "wheel" / "step_done.json").read_text())["summary"]["dig_s"] == pytest.approx(0.2)

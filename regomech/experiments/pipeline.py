@@ -52,7 +52,10 @@ def _outputs_expected(step_dir: Path) -> Iterator[None]:
 
 
 def _done(out_dir: Path, step: str, study: Study) -> dict[str, Any] | None:
-    """The summary of a step finished earlier for this same study, else None."""
+    """The summary of a step finished earlier for this same study, else None.
+
+    The fill is kept for any study with the same fill inputs (its fill key, as sweeps share beds):
+    adding a step to a study, or changing the wheel, does not pour the bed again."""
     marker = out_dir / step / DONE_MARKER
     if not marker.is_file():
         return None
@@ -60,15 +63,18 @@ def _done(out_dir: Path, step: str, study: Study) -> dict[str, Any] | None:
         record = json.loads(marker.read_text())
     except (OSError, ValueError):
         return None
-    if record.get("study_hash") != study.param_hash():
-        return None
-    return record.get("summary")
+    if step == "fill" and record.get("fill_key") is not None:
+        same = record["fill_key"] == fill_key(study)
+    else:
+        same = record.get("study_hash") == study.param_hash()
+    return record.get("summary") if same else None
 
 
 def _mark_done(out_dir: Path, step: str, study: Study, summary: dict[str, Any]) -> None:
     write_json_atomic(
         out_dir / step / DONE_MARKER,
-        {"step": step, "study_hash": study.param_hash(), "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        {"step": step, "study_hash": study.param_hash(), **({"fill_key": fill_key(study)} if step == "fill" else {}),
+         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
          "summary": summary},
     )
 
