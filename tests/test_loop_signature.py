@@ -231,3 +231,59 @@ def test_signature_record_plot_and_report(tmp_path: Path) -> None:
     rec = rounds[0]["candidates"][1]["signature"]["series"][0]
     assert {"explained_fraction", "structured_explained", "shape_correlation", "verdict"} <= set(rec)
     assert not math.isnan(rec["explained_fraction"])
+
+
+def test_split_stays_exact_with_each_series_level_in_the_covariance() -> None:
+    """With the model noise's common level per series, the level gain of a constant offset is one
+    error's worth (L^2 / (s_L^2 + v / n)), not n bins' worth, and the split is still exact."""
+    comp, y_cur, y_off, y_str = _wheel_case()
+    flat = signature(comp, y_cur, y_off, 1)
+    (tq,) = _ser(comp, "torque_Nm")
+    v = comp.sigma2 + comp.model_var
+    comp.levels = [(s.offset, s.offset + len(s.meas), float(np.mean(v[_sl(s)]))) for s in comp.series]
+    for y, dk in ((y_off, 1), (y_str, 2)):
+        s = signature(comp, y_cur, y, dk)
+        assert s["gain_total"] == pytest.approx(s["gain_level"] + s["gain_structured"], rel=1e-9, abs=1e-9)
+        assert s["chi2_residual"] == pytest.approx(comp.quad(comp.meas - y_cur), rel=1e-12)
+    s_off = signature(comp, y_cur, y_off, 1)
+    assert s_off["gain_structured"] == pytest.approx(0.0, abs=1e-9)
+    lev = s_off["levels"]["torque_Nm"]["residual"]
+    w = 1.0 / v[_sl(tq)]
+    s_l = comp.levels[[a for a, _, _ in comp.levels].index(tq.offset)][2]
+    assert s_off["gain_level"] == pytest.approx(lev**2 * np.sum(w) / (1.0 + s_l * np.sum(w)), rel=1e-9)
+    assert s_off["gain_level"] < flat["gain_level"] / 3  # 5 bins of level: about 1 + n s_L / v times less
+    # the structured part does not see the level's variance
+    assert signature(comp, y_cur, y_str, 2)["gain_structured"] == pytest.approx(
+        signature(SimpleNamespace(**{**vars(comp), "levels": []}, solve=lambda x: x / v, marginal_sd=lambda: np.sqrt(v)),
+                  y_cur, y_str, 2)["gain_structured"], rel=1e-9)
+
+
+def test_round_two_screen_admits_a_structured_signature() -> None:
+    """Round >= 2 confirms a candidate whose predicted structured part passes half the thresholds even
+    when its predicted total drop does not (the rule admits such a signature)."""
+    from regomech.calibration.fidelity import passes_half_rule, passes_half_structured
+
+    comp, y_cur, _, y_str = _wheel_case()
+    y = y_cur + 0.6 * (y_str - y_cur)  # half the structure (0.48 of it), none of the level
+    sig = signature(comp, y_cur, y, 2)
+    drop = 1.0 - comp.errors(y)["total"] / comp.errors(y_cur)["total"]
+    assert drop < 0.15  # most of the residual is the level the candidate does not touch
+    assert not passes_half_rule(-sig["gain_total"] + 2 * math.log(comp.size), drop)
+    assert passes_half_structured(sig)
+    assert not passes_half_structured({**sig, "structured_explained": 0.1})
+    assert not passes_half_structured({**sig, "delta_bic_structured": -4.0})
+
+
+def test_summary_keeps_a_signature_bins_once() -> None:
+    """The flat candidate list of summary.json has the signature's numbers; its bins live under rounds."""
+    from regomech.calibration.report import SIGNATURE_BIN_KEYS, _without_bins
+
+    comp, y_cur, y_off, _ = _wheel_case()
+    cand = {**_result("rig_friction_torque", -20.0, signature(comp, y_cur, y_off, 1))}
+    flat = _without_bins(cand)
+    assert flat["signature"]["gain_level"] == cand["signature"]["gain_level"]
+    for full, slim in zip(cand["signature"]["series"], flat["signature"]["series"]):
+        assert set(SIGNATURE_BIN_KEYS) <= set(full) and not set(SIGNATURE_BIN_KEYS) & set(slim)
+        assert slim["verdict"] == full["verdict"]
+    assert flat["signature"]["bins_in"] == "rounds[].candidates[].signature"
+    assert _without_bins({"name": "x", "status": "failed"}) == {"name": "x", "status": "failed"}

@@ -17,7 +17,7 @@ from regomech.calibration.loop import LoopRun
 from regomech.calibration.measured import load_measured
 from regomech.calibration.realisations import (
     DEFAULT_REPLICATES, SMOOTH_BINS, deviations, is_replicate, loo_residuals, loo_variance, pair_differences,
-    realisation_variance, replicate_index, replicate_role, smooth_per_series,
+    level_quad, level_solve, level_split, realisation_variance, replicate_index, replicate_role, smooth_per_series,
 )
 from regomech.calibration.surrogate import fit_bounded
 from regomech.calibration.uncertainty import (
@@ -144,12 +144,50 @@ def test_comparison_takes_the_replicates_variance(tmp_path: Path) -> None:
     reps = [y0 + 0.01 * rng.normal(size=comp.size) * np.abs(y0) for _ in range(3)]
     comp.set_model_noise(y0, *reps)
     slices = [slice(s.offset, s.offset + len(s.meas)) for s in comp.series]
-    np.testing.assert_allclose(comp.model_var, realisation_variance([y0, *reps], slices))
+    v, levels = level_split([y0, *reps], slices)
+    np.testing.assert_allclose(comp.model_var, v)
+    assert comp.levels == levels and [(a, b) for a, b, _ in levels] == [(sl.start, sl.stop) for sl in slices]
+    for a, b, var in levels:  # each series' level: 2 x the variance of the realisations' series means
+        means = [float(np.mean(y[a:b])) for y in (y0, *reps)]
+        assert var == pytest.approx(2.0 * np.var(means, ddof=1))
     assert comp.model_noise["realisations"] == 4 and "4 DEM realisations" in comp.model_noise["method"]
     y = comp.meas * 1.05
     chi_small = comp.chi2(y)
     comp.set_model_noise(y0, *[y0 + 10 * (r - y0) for r in reps])
     assert comp.chi2(y) < chi_small
+
+
+def test_level_quad_is_the_dense_covariance_chi2() -> None:
+    """Sherman-Morrison per series equals r^T C^-1 r with C built densely."""
+    rng = np.random.default_rng(5)
+    n = 12
+    diag = rng.uniform(0.5, 2.0, size=n)
+    levels = [(0, 5, 0.7), (5, 11, 3.0)]  # bin 11 has no level
+    cov = np.diag(diag)
+    for a, b, var in levels:
+        cov[a:b, a:b] += var
+    r = rng.normal(size=n)
+    assert level_quad(r, diag, levels) == pytest.approx(float(r @ np.linalg.solve(cov, r)), rel=1e-12)
+    np.testing.assert_allclose(level_solve(r, diag, levels), np.linalg.solve(cov, r), rtol=1e-12)
+    assert level_quad(r, diag, []) == pytest.approx(float(np.sum(r * r / diag)))
+
+
+def test_a_level_counts_once_not_once_per_bin() -> None:
+    """A constant residual L over n bins: n L^2 / v per bin alone, but L^2 / (s_L^2 + v / n) with the
+    series' level; with the realisations shifted as wholes, the level carries their scatter."""
+    for n in (5, 20, 80):
+        diag = np.full(n, 1.0)
+        r = np.full(n, 2.0)
+        assert level_quad(r, diag, []) == pytest.approx(4.0 * n)
+        assert level_quad(r, diag, [(0, n, 1.0)]) == pytest.approx(4.0 / (1.0 + 1.0 / n))
+    rng = np.random.default_rng(2)
+    base = np.linspace(1.0, 2.0, 30)
+    ys = [base + rng.normal(scale=0.1) + rng.normal(scale=0.001, size=30) for _ in range(6)]
+    v, levels = level_split(ys, [slice(0, 30)], window=1, floor_fraction=0.0)
+    (a, b, var), = levels
+    assert (a, b) == (0, 30) and 0.002 < var < 0.08  # 2 x 0.1^2, from 6 draws
+    assert float(np.max(v)) < 1e-4 < var  # the rest is the small per-bin noise
+    np.testing.assert_allclose(v + var, realisation_variance(ys, [slice(0, 30)], 1, 0.0), rtol=0.3)
 
 
 def test_pair_differences_of_n_realisations() -> None:

@@ -96,10 +96,12 @@ def separation(a: Mapping[str, Any], b: Mapping[str, Any], effect: Callable[[str
     out: dict[str, Any] = {"kinds": kinds}
     ya, yb = a.get("_score"), b.get("_score")
     if comp is not None and ya is not None and yb is not None:
-        d2 = (ya.y - yb.y) ** 2 / (comp.sigma2 + comp.model_var)
+        diff = np.asarray(ya.y - yb.y, dtype=float)
         per = []
         for s in comp.series:
-            v = float(np.sum(d2[s.offset:s.offset + len(s.meas)]))
+            only = np.zeros_like(diff)
+            only[s.offset:s.offset + len(s.meas)] = diff[s.offset:s.offset + len(s.meas)]
+            v = comp.quad(only)  # the series' bins alone, with its common level
             leg_at = getattr(comp, "leg_at", None)
             per.append({"channel": s.channel, "group": s.group, "delta_chi2": v,
                         **({"measurement": leg_at(s.offset)} if leg_at is not None else {})})

@@ -15,7 +15,8 @@ from regomech.errors import ConfigError, EngineError
 from regomech.calibration.measured import Measured
 from regomech.util import get_dotted
 from regomech.calibration.evaluator import RunOutput
-from regomech.calibration.realisations import SMOOTH_BINS, VAR_FLOOR_FRACTION, realisation_variance
+from regomech.calibration.realisations import (SMOOTH_BINS, VAR_FLOOR_FRACTION, Level, level_quad, level_solve,
+                                               level_split)
 
 
 # ---------------------------------------------------------------- aligning model output
@@ -134,6 +135,8 @@ class Comparison:
         self.meas = np.concatenate([s.meas for s in self.series])
         self.sigma2 = np.concatenate([s.sigma**2 for s in self.series])
         self.model_var = np.zeros(self.size)
+        #: each series' common level (start, stop, variance): the model noise's correlated part
+        self.levels: list[Level] = []
         self.model_noise: dict[str, Any] = {"method": "none (no replicate run)", "per_channel": {}}
 
     def _build_series(self, measured: Measured) -> list[_Series]:
@@ -215,9 +218,28 @@ class Comparison:
         return self.from_frame(frame)
 
     # -- errors
+    def variance(self, extra: np.ndarray | None = None) -> np.ndarray:
+        """Each bin's own variance: noise^2 + the model noise not shared by its series (+ ``extra``)."""
+        v = self.sigma2 + self.model_var
+        return v if extra is None else v + extra
+
+    def solve(self, v: np.ndarray, extra: np.ndarray | None = None) -> np.ndarray:
+        """``C^-1 v``: C the bins' covariance (:meth:`variance` plus each series' common level)."""
+        return level_solve(v, self.variance(extra), self.levels)
+
+    def quad(self, r: np.ndarray, extra: np.ndarray | None = None) -> float:
+        """``r^T C^-1 r`` of a residual (or any difference of bin vectors), ``extra`` per-bin variance added."""
+        return level_quad(r, self.variance(extra), self.levels)
+
+    def marginal_sd(self) -> np.ndarray:
+        """Each bin's whole standard deviation (its own variance and its series' level), for bands."""
+        v = self.variance().copy()
+        for a, b, var in self.levels:
+            v[a:b] += var
+        return np.sqrt(v)
+
     def chi2(self, y: np.ndarray) -> float:
-        r = y - self.meas
-        return float(np.sum(r * r / (self.sigma2 + self.model_var)))
+        return self.quad(y - self.meas)
 
     def errors(self, y: np.ndarray) -> dict[str, Any]:
         r = y - self.meas
@@ -241,19 +263,26 @@ class Comparison:
         """The model's own noise from one run's output (none for binned series; see PointComparison)."""
 
     def set_model_noise(self, y_ref: np.ndarray, *y_reps: np.ndarray) -> None:
-        """Model noise from replicates of the reference at other bed seeds: per bin, 2 x the
-        realisations' variance, smoothed within each series
-        (:func:`~regomech.calibration.realisations.realisation_variance`)."""
+        """Model noise from replicates of the reference at other bed seeds: per series a common level
+        and per bin the rest, each 2 x the realisations' variance, the rest smoothed within its series
+        (:func:`~regomech.calibration.realisations.level_split`)."""
         ys = [y_ref, *y_reps]
-        v = realisation_variance(ys, [slice(s.offset, s.offset + len(s.meas)) for s in self.series])
+        v, self.levels = level_split(ys, [slice(s.offset, s.offset + len(s.meas)) for s in self.series])
         self.model_var = v
+        level_at = {a: var for a, _, var in self.levels}
         info: dict[str, Any] = {}
+        lev: dict[str, Any] = {}
         for s in self.series:
-            info.setdefault(s.channel, []).append(math.sqrt(float(np.mean(v[s.offset:s.offset + len(s.meas)]))))
+            own = float(np.mean(v[s.offset:s.offset + len(s.meas)]))
+            lvar = level_at.get(s.offset, 0.0)
+            info.setdefault(s.channel, []).append(math.sqrt(own + lvar))
+            lev.setdefault(s.channel, []).append(math.sqrt(lvar))
         self.model_noise = {
             "method": f"replicates: {len(ys)} DEM realisations differing only in bed.seed (the reference and "
-                      f"{len(y_reps)} replicate(s)); per bin 2 x their variance (ddof 1), smoothed over "
+                      f"{len(y_reps)} replicate(s)); per series a common level, 2 x the variance (ddof 1) of the "
+                      f"series means, shared by its bins; per bin the rest, 2 x its variance, smoothed over "
                       f"{SMOOTH_BINS} bins, floored at {VAR_FLOOR_FRACTION:g} x the series mean",
             "realisations": len(ys),
             "per_channel": {c: float(np.mean(v)) for c, v in info.items()},
+            "per_channel_level": {c: float(np.mean(v)) for c, v in lev.items()},
         }

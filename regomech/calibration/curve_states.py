@@ -99,6 +99,7 @@ class WithStates(Comparison):
         self.sigma2 = np.concatenate([inner.sigma2, [st.sigma**2 for st in self.states]])
         self.state_var = np.zeros(len(self.states))
         self.model_var = np.concatenate([inner.model_var, self.state_var])
+        self.levels = list(inner.levels)  # the curve's bins come first: its series' levels keep their offsets
         self.model_noise = inner.model_noise
 
     @property
@@ -107,6 +108,7 @@ class WithStates(Comparison):
 
     def _sync(self) -> None:
         self.model_var = np.concatenate([self.inner.model_var, self.state_var])
+        self.levels = list(self.inner.levels)
         self.model_noise = {**self.inner.model_noise,
                             "states": {lab: math.sqrt(float(v)) for lab, v in zip(self.labels, self.state_var)}}
 

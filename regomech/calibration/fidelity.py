@@ -48,6 +48,7 @@ from regomech.calibration.criteria import (
 from regomech.calibration.evaluator import RunOutput
 from regomech.calibration.measured import Measured
 from regomech.calibration.progress import CHEAP_PREFIX
+from regomech.calibration.signature import signature
 from regomech.calibration.surrogate import Surrogate, build_increments
 from regomech.errors import ConfigError, EngineError
 from regomech.util import get_dotted
@@ -216,14 +217,19 @@ def run_together(lp: LoopRun, reqs: Requests, cheap: LoopRun | None, cheap_reqs:
 def _map_model_noise(full: Comparison, cheap: Comparison) -> None:
     """The cheap bins' model variance: the full comparison's at the nearest bin of the same series."""
     by_key = {(s.channel, s.group): s for s in full.series}
+    level_at = {a: v for a, _, v in full.levels}
     var = np.zeros(cheap.size)
+    levels = []
     for s in cheap.series:
         f = by_key.get((s.channel, s.group))
         if f is None or not len(f.centres):
             continue
         j = np.abs(np.asarray(f.centres)[None, :] - np.asarray(s.centres)[:, None]).argmin(axis=1)
         var[s.offset:s.offset + len(s.meas)] = full.model_var[f.offset + j]
+        if f.offset in level_at and len(s.meas) > 1:
+            levels.append((s.offset, s.offset + len(s.meas), level_at[f.offset]))
     cheap.model_var = var
+    cheap.levels = levels
     cheap.model_noise = {"method": "the full fidelity's realisation scatter at the same bins (no cheap replicates)",
                          "per_channel": {}}
 
@@ -250,6 +256,15 @@ def passes_half_rule(delta_bic: float | None, error_drop: float | None) -> bool:
     """Predicted to pass :data:`~regomech.calibration.criteria.SCREEN_FACTOR` x both thresholds of the loop's rule."""
     return (delta_bic is not None and error_drop is not None and delta_bic < SCREEN_FACTOR * DELTA_BIC_MAX
             and error_drop >= SCREEN_FACTOR * MIN_ERROR_DROP)
+
+
+def passes_half_structured(sig: Mapping[str, Any]) -> bool:
+    """A predicted signature whose structured part alone passes half of both thresholds: such a
+    candidate could be significant by its signature (:func:`~regomech.calibration.signature.structured`)
+    even where its total error drop is predicted below half the required one."""
+    frac = sig.get("structured_explained")
+    return bool(sig["delta_bic_structured"] < SCREEN_FACTOR * DELTA_BIC_MAX and frac is not None
+                and frac >= SCREEN_FACTOR * MIN_ERROR_DROP)
 
 
 def choose_screened(rows: Sequence[Mapping[str, Any]], top: int, margin: float = CONFOUND_MARGIN_BIC) -> list[str]:
@@ -350,8 +365,10 @@ def screen_candidates(lp: LoopRun, cheap_outs: Sequence[RunOutput], ref: Mapping
 # ---------------------------------------------------------------- round >= 2: the surrogate's screen
 def screen_and_confirm(lp: LoopRun, state: LoopState, remaining: Sequence[Effect], fits: dict[str, dict[str, Any]]) -> None:
     """Round >= 2: predict each remaining candidate on the surrogate around the new anchor; confirm
-    (one DEM run) only those predicted to pass half of the thresholds. A candidate the cheap screen
-    left out stays out (it has no full design run)."""
+    (one DEM run) only those predicted to pass half of the thresholds, on the total or, as the rule
+    admits a structured signature with a small total drop, on its structured part
+    (:func:`passes_half_structured`). A candidate the cheap screen left out stays out (it has no full
+    design run)."""
     cur = state.score
     reqs: Requests = []
     for e in remaining:
@@ -366,12 +383,16 @@ def screen_and_confirm(lp: LoopRun, state: LoopState, remaining: Sequence[Effect
         bic_pred = chi_pred + k * math.log(lp.comp.size)
         pred = {"predicted_error": err["total"], "predicted_delta_bic": bic_pred - cur.bic}
         drop = 1.0 - err["total"] / cur.total if cur.total > 0 else 0.0
+        sig = signature(lp.comp, cur.y, y, k - cur.k)
+        pred["predicted_delta_bic_structured"] = sig["delta_bic_structured"]
         fits[e.name] = {**fits.get(e.name, {}), "predicted": pred}
-        if passes_half_rule(bic_pred - cur.bic, drop):
+        if passes_half_rule(bic_pred - cur.bic, drop) or (bic_pred - cur.bic < SCREEN_FACTOR * DELTA_BIC_MAX
+                                                          and passes_half_structured(sig)):
             reqs.append((lp.confirm_request(p, [x for x in effects if lp.effect(x).needs_dem]), f"screen:{e.name}"))
         else:
             fits[e.name]["screen"] = (f"surrogate predicts error {err['total']:.4g} (drop {drop:+.0%}), "
-                                      f"delta BIC {bic_pred - cur.bic:+.1f}: below the screening thresholds")
+                                      f"delta BIC {bic_pred - cur.bic:+.1f} (structured part "
+                                      f"{sig['delta_bic_structured']:+.1f}): below the screening thresholds")
     if reqs:
         lp.log(f"batch: {len(reqs)} screened candidate(s) confirmed by DEM")
         lp.run(reqs)

@@ -34,6 +34,7 @@ from regomech.calibration.effects import CATALOGUE, Effect
 from regomech.calibration.evaluator import RunOutput
 from regomech.calibration.measured import Measured
 from regomech.calibration.priors import Prior, Priors, prior_of_key
+from regomech.calibration.realisations import Level
 from regomech.errors import ConfigError
 
 __all__ = ["Leg", "LegEffect", "JointComparison", "SOIL_PREFIXES", "merge_free", "leg_effect", "combine_legs",
@@ -118,6 +119,7 @@ class JointComparison(Comparison):
         self.meas = np.concatenate([leg.comp.meas for leg in self.legs])
         self.sigma2 = np.concatenate([leg.comp.sigma2 for leg in self.legs])
         self.model_var = np.zeros(self.size)
+        self.levels: list[Level] = []
         self.model_noise: dict[str, Any] = {}
         self._refresh()
 
@@ -132,6 +134,7 @@ class JointComparison(Comparison):
 
     def _refresh(self) -> None:
         self.model_var = np.concatenate([leg.comp.model_var for leg in self.legs])
+        self.levels = [(a + off, b + off, v) for off, leg in zip(self.offsets, self.legs) for a, b, v in leg.comp.levels]
         self.model_noise = {"method": "per measurement", "per_channel": {
             f"{leg.name}/{c}": v for leg in self.legs for c, v in leg.comp.model_noise.get("per_channel", {}).items()},
             "legs": {leg.name: leg.comp.model_noise for leg in self.legs}}
@@ -186,7 +189,6 @@ def constraint_shares(comp: JointComparison, yfun: Callable[[np.ndarray], np.nda
                       u: np.ndarray, bounds: Sequence[tuple[float, float]]) -> dict[str, dict[str, float]]:
     """Each leg's share of the Fisher information of each parameter at ``u``: sum over the leg's bins
     of (dy/dp)^2 / (sigma^2 + model var), dy/dp by central differences of ``yfun`` (1 % of the range)."""
-    var = comp.sigma2 + comp.model_var
     out: dict[str, dict[str, float]] = {}
     for k, key in enumerate(keys):
         lo, hi = bounds[k]
@@ -196,7 +198,7 @@ def constraint_shares(comp: JointComparison, yfun: Callable[[np.ndarray], np.nda
         if not b[k] > a[k]:
             continue
         dy = (yfun(b) - yfun(a)) / (b[k] - a[k])
-        info = [float(np.sum(comp.part(i, dy) ** 2 / comp.part(i, var))) for i in range(len(comp.legs))]
+        info = [leg.comp.quad(comp.part(i, dy)) for i, leg in enumerate(comp.legs)]
         total = sum(info)
         out[key] = {leg.name: (v / total if total > 0 else 0.0) for leg, v in zip(comp.legs, info)}
     return out

@@ -18,6 +18,17 @@ dataset poured on another bed) is one more realisation. The loop therefore runs 
   :mod:`regomech.calibration.uncertainty` gives the data, the anchor and every design run one each.
 - the surrogate's own error (:func:`loo_variance`): leave-one-out residuals of each increment at
   its interior design levels.
+
+**A series' common level is one error, not one per bin.** Two realisations differ mostly by a shift
+of the whole curve (a denser pour raises the whole torque of a dig), and independent per-bin
+variances would count that one shift once per bin, so that any constant offset -- a rig torque, or
+an effect that moves a channel's mean -- gets ``n`` bins' worth of evidence from one number
+(:func:`level_split`). The model noise is therefore a covariance per series (channel and group),
+``C = diag(noise^2 + s_struct^2) + s_level^2 1 1^T``: ``s_level^2`` is 2 x the variance (ddof 1) of
+the realisations' series means, ``s_struct^2`` the per-bin variance of what is left (smoothed and
+floored as above). chi2 is ``r^T C^-1 r`` (:func:`level_quad`, Sherman-Morrison per series): a
+level residual ``L`` over ``n`` bins of variance ``v`` counts ``L^2 / (s_level^2 + v / n)``, not
+``n L^2 / (v + s_level^2)``. With one replicate ``s_level^2`` rests on one difference.
 """
 from __future__ import annotations
 
@@ -32,7 +43,8 @@ if TYPE_CHECKING:  # the loop calls set_up_model_noise; it only sets the loop's 
 
 __all__ = ["DEFAULT_REPLICATES", "SMOOTH_BINS", "VAR_FLOOR_FRACTION", "replicate_role", "replicate_index",
            "is_replicate", "realisation_variance", "pair_differences", "deviations", "loo_residuals", "loo_variance",
-           "smooth_per_series", "set_up_model_noise", "NO_REPLICATES"]
+           "smooth_per_series", "set_up_model_noise", "NO_REPLICATES", "Level", "level_split", "level_solve",
+           "level_quad"]
 
 #: replicate runs of the reference with other bed seeds (N + 1 realisations in all)
 DEFAULT_REPLICATES = 3
@@ -92,6 +104,48 @@ def realisation_variance(ys: Sequence[np.ndarray], slices: Iterable[slice], wind
         raise ValueError(f"a realisation variance needs two realisations at least, got {len(ys)}")
     arr = np.vstack([np.asarray(y, dtype=float) for y in ys])
     return smooth_per_series(2.0 * np.var(arr, axis=0, ddof=1), slices, window, floor_fraction)
+
+
+#: one series' common level: its bins ``start:stop`` share an error of this variance
+Level = tuple[int, int, float]
+
+
+def level_split(ys: Sequence[np.ndarray], slices: Iterable[slice], window: int = SMOOTH_BINS,
+                floor_fraction: float = VAR_FLOOR_FRACTION) -> tuple[np.ndarray, list[Level]]:
+    """The realisations' scatter split per series into a common level and the rest (module doc):
+    the per-bin variance of the rest (:func:`realisation_variance` of each realisation minus its
+    series mean) and, per series, ``(start, stop, 2 x the variance (ddof 1) of the series means)``."""
+    if len(ys) < 2:
+        raise ValueError(f"a realisation variance needs two realisations at least, got {len(ys)}")
+    arr = np.vstack([np.asarray(y, dtype=float) for y in ys])
+    sl = [s for s in slices if s.stop > s.start]
+    rest = arr.copy()
+    levels: list[Level] = []
+    for s in sl:
+        means = arr[:, s].mean(axis=1)
+        rest[:, s] -= means[:, None]
+        if s.stop - s.start > 1:  # a one-bin series has no level apart from its bin
+            levels.append((int(s.start), int(s.stop), float(2.0 * np.var(means, ddof=1))))
+        else:
+            rest[:, s] = arr[:, s]
+    return realisation_variance(list(rest), sl, window, floor_fraction), levels
+
+
+def level_solve(v: np.ndarray, diag: np.ndarray, levels: Sequence[Level]) -> np.ndarray:
+    """``C^-1 v`` for ``C = diag(diag) + sum over levels of var 1 1^T`` on their bins (disjoint blocks)."""
+    out = np.asarray(v, dtype=float) / diag
+    for a, b, var in levels:
+        if var <= 0:
+            continue
+        w = 1.0 / diag[a:b]
+        out[a:b] -= w * (var * float(np.sum(out[a:b])) / (1.0 + var * float(np.sum(w))))
+    return out
+
+
+def level_quad(r: np.ndarray, diag: np.ndarray, levels: Sequence[Level]) -> float:
+    """``r^T C^-1 r`` (:func:`level_solve`): the chi2 of a residual with each series' common level."""
+    r = np.asarray(r, dtype=float)
+    return float(r @ level_solve(r, diag, levels))
 
 
 def pair_differences(ys: Sequence[np.ndarray]) -> list[np.ndarray]:

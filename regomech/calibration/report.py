@@ -114,6 +114,19 @@ def priors_json(lp: LoopRun) -> list[dict[str, Any]]:
     return out
 
 
+#: a signature's per-bin arrays, kept once: under rounds[].candidates[] (the flat list has the rest)
+SIGNATURE_BIN_KEYS = ("x", "residual", "change", "sigma")
+
+
+def _without_bins(c: Mapping[str, Any]) -> dict[str, Any]:
+    """A round's candidate record for the flat list: its signature's series without their bin arrays."""
+    sig = c.get("signature")
+    if not sig:
+        return dict(c)
+    series = [{k: v for k, v in x.items() if k not in SIGNATURE_BIN_KEYS} for x in sig.get("series", [])]
+    return {**c, "signature": {**sig, "series": series, "bins_in": "rounds[].candidates[].signature"}}
+
+
 def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | None, m: Measured, study_source: str,
                  used: Mapping[str, int], out: Path) -> dict[str, Any]:
     baseline: LoopState = res["baseline"]
@@ -136,7 +149,7 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
     free = {s.key: {"value": final.params.get(s.key), "sigma": unc.get(s.key, {}).get("sigma"), "bounds": [s.lo, s.hi],
                     "baseline_value": baseline.params.get(s.key), **_ident(unc.get(s.key, {}))} for s in lp.free}
     rg = ridge_into(lp, final, free)  # [states] alone, fewer numbers than free parameters: a band, no +-
-    candidates = [c for r in res["rounds"] for c in r["candidates"]]
+    candidates = [_without_bins(c) for r in res["rounds"] for c in r["candidates"]]
     pred = None
     if prediction is not None:
         pred = {k: v for k, v in prediction.items() if not k.startswith("_")}
@@ -296,7 +309,7 @@ def _fit_plots(baseline: _View, final: _View, out: Path, suffix: str) -> dict[st
             lab = _group_label(m.kind, s.group)
             ax.plot(s.centres, rb, "s--", ms=3, lw=0.8, color="C3", label="baseline" + lab)
             ax.plot(s.centres, ra, "o-", ms=3, lw=0.8, color="C0", label="final" + lab)
-            band = np.sqrt(s.sigma**2 + comp.model_var[s.offset:s.offset + len(s.meas)])
+            band = comp.marginal_sd()[s.offset:s.offset + len(s.meas)]
             ax.fill_between(s.centres, -band, band, color="0.85", lw=0)
         ax.axhline(0, color="k", lw=0.6)
         ax.set_ylabel("residual " + _LABEL.get(c, c))

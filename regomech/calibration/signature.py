@@ -2,19 +2,21 @@
 
 Why: a whole channel shifted by a constant is the one residual shape that many causes make alike --
 an apparatus offset (a rig's bearing torque), any effect that moves the channel's mean, and the
-realisation error of the bed itself (a denser pour raises the whole torque curve; per-bin
-variances count that correlated shift once per bin, so its chi2 is inflated). The *structure* of
+realisation error of the bed itself (a denser pour raises the whole torque curve; the model noise
+counts that shift once per series, not once per bin). The *structure* of
 the residual -- how it changes along time or strain, across confining pressures or slips, and
 between channels -- is what tells effects apart. A candidate is therefore also judged on that part.
 
 Definitions (:func:`signature`). ``r = measured - current model`` (what the model lacks) and
 ``d = candidate - current model`` (the candidate's fitted change: the effect and the free
-parameters re-fitted with it), per bin, with weights ``w = 1 / (noise^2 + model noise^2)``. Per
-**channel of a measurement** (all its groups together) the weighted means are the **level**; the
+parameters re-fitted with it), per bin, under the comparison's covariance ``C`` (noise^2 + model
+noise^2 per bin, plus each series' common level of the model noise:
+:mod:`regomech.calibration.realisations`). Per **channel of a measurement** (all its groups
+together) the generalised-least-squares means (``1^T C^-1 r / 1^T C^-1 1``) are the **level**; the
 rest (``r' = r - level``, ``d' = d - level_d``) the **structure**. The chi2 gain of the candidate
 splits exactly (the cross terms vanish by construction):
 
-``sum w r^2 - sum w (r - d)^2 = gain_level + gain_structured``.
+``r^T C^-1 r - (r - d)^T C^-1 (r - d) = gain_level + gain_structured``.
 
 So the structure across sigma3 of a triaxial (a strength gain that falls with sigma3) and across
 slips is structure, not level; only a constant over the whole channel is level. Per series
@@ -81,7 +83,6 @@ def signature(comp: Any, y_current: np.ndarray, y_candidate: np.ndarray, dk: int
     ``comp`` is the loop's comparison (its ``series``, ``meas``, ``sigma2``, ``model_var`` and, joint,
     ``leg_at``). Per series the record keeps the bin centres, the residual and the change, for the plot.
     """
-    w = 1.0 / (np.asarray(comp.sigma2, float) + np.asarray(comp.model_var, float))
     r = np.asarray(comp.meas, float) - np.asarray(y_current, float)
     d = np.asarray(y_candidate, float) - np.asarray(y_current, float)
     leg_at = getattr(comp, "leg_at", None)
@@ -89,37 +90,50 @@ def signature(comp: Any, y_current: np.ndarray, y_candidate: np.ndarray, dk: int
     for s in comp.series:
         sl = slice(s.offset, s.offset + len(s.meas))
         rows.append((s, sl, leg_at(s.offset) if leg_at is not None else ""))
-    # the level: one weighted mean per channel of a measurement, over all its groups
+
+    def only(v: np.ndarray, idx: Any) -> np.ndarray:
+        out = np.zeros_like(v)
+        out[idx] = v[idx]
+        return out
+
+    def dot(a: np.ndarray, b: np.ndarray) -> float:  # <a, b> under C^-1 (the comparison's covariance)
+        return float(a @ comp.solve(b))
+
+    # the level: one generalised-least-squares mean per channel of a measurement, over all its groups; C is
+    # block-diagonal by series, so the channels' levels are C^-1-orthogonal and the split stays exact
     rc, dc = r.copy(), d.copy()
     levels: dict[str, dict[str, float]] = {}
     for key in {(leg, s.channel) for s, _, leg in rows}:
         idx = np.concatenate([np.arange(sl.start, sl.stop) for s, sl, leg in rows if (leg, s.channel) == key])
-        ww = w[idx]
-        lr, ld = float(np.sum(ww * r[idx]) / np.sum(ww)), float(np.sum(ww * d[idx]) / np.sum(ww))
+        ones = only(np.ones(len(r)), idx)
+        cw = comp.solve(ones)
+        den = float(ones @ cw)
+        lr, ld = float(cw @ only(r, idx)) / den, float(cw @ only(d, idx)) / den
         rc[idx] -= lr
         dc[idx] -= ld
         levels[f"{key[0]}/{key[1]}" if key[0] else key[1]] = {"residual": lr, "change": ld}
+    sd = comp.marginal_sd()
     series = []
     for s, sl, leg in rows:
-        ws, rs, ds, rcs, dcs = w[sl], r[sl], d[sl], rc[sl], dc[sl]
-        chi2 = float(np.sum(ws * rs**2))
-        chi2_s = float(np.sum(ws * rcs**2))
-        gain_s = chi2_s - float(np.sum(ws * (rcs - dcs) ** 2))
-        change_s = float(np.sum(ws * dcs**2))
-        den = math.sqrt(chi2_s * change_s)
-        rho = float(np.sum(ws * rcs * dcs)) / den if den > 0 else None
+        rs, ds, rcs, dcs = only(r, sl), only(d, sl), only(rc, sl), only(dc, sl)
+        chi2 = dot(rs, rs)
+        chi2_s = dot(rcs, rcs)
+        gain_s = chi2_s - dot(rcs - dcs, rcs - dcs)
+        change_s = dot(dcs, dcs)
+        den = math.sqrt(max(chi2_s, 0.0) * max(change_s, 0.0))
+        rho = dot(rcs, dcs) / den if den > 0 else None
         series.append({
-            **({"measurement": leg} if leg else {}), "channel": s.channel, "group": float(s.group), "bins": len(rs),
-            "chi2_residual": chi2, "explained_fraction": _ratio(chi2 - float(np.sum(ws * (rs - ds) ** 2)), chi2),
+            **({"measurement": leg} if leg else {}), "channel": s.channel, "group": float(s.group), "bins": len(s.meas),
+            "chi2_residual": chi2, "explained_fraction": _ratio(chi2 - dot(rs - ds, rs - ds), chi2),
             "chi2_structured": chi2_s, "structured_explained": _ratio(gain_s, chi2_s),
             "shape_correlation": rho, "chi2_change_structured": change_s, "verdict": _verdict(chi2_s, gain_s, change_s, rho),
-            "x": [float(v) for v in s.centres], "residual": [float(v) for v in rs], "change": [float(v) for v in ds],
-            "sigma": [float(v) for v in 1.0 / np.sqrt(ws)],
+            "x": [float(v) for v in s.centres], "residual": [float(v) for v in r[sl]], "change": [float(v) for v in d[sl]],
+            "sigma": [float(v) for v in sd[sl]],
         })
-    chi2_all = float(np.sum(w * r**2))
-    chi2_struct = float(np.sum(w * rc**2))
-    gain_struct = chi2_struct - float(np.sum(w * (rc - dc) ** 2))
-    gain_total = chi2_all - float(np.sum(w * (r - d) ** 2))
+    chi2_all = dot(r, r)
+    chi2_struct = dot(rc, rc)
+    gain_struct = chi2_struct - dot(rc - dc, rc - dc)
+    gain_total = chi2_all - dot(r - d, r - d)
     n = int(len(r))
     out: dict[str, Any] = {"chi2_residual": chi2_all, "chi2_structured": chi2_struct, "gain_total": gain_total,
            "gain_level": gain_total - gain_struct, "gain_structured": gain_struct,

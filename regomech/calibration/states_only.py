@@ -121,6 +121,7 @@ class StateComparison(Comparison):
         self.meas = np.array([s.meas[0] for s in self.series])
         self.sigma2 = np.array([s.sigma[0] ** 2 for s in self.series])
         self.model_var = np.zeros(self.size)
+        self.levels = []  # one bin per state: no series level
         self.model_noise = {"method": "none (no replicate run)", "per_channel": {}}
 
     def _build_series(self, measured: Measured) -> list[_Series]:

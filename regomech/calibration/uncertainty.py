@@ -6,8 +6,9 @@ Per parameter, two parts, combined:
 1. **Profile likelihood** -- chi2 on the surrogate along the parameter over its fitted range
    (:data:`PROFILE_POINTS` values), every other parameter re-fitted at each value, with each bin's
    variance = measurement noise + the realisation scatter of the model (the reference and its
-   replicates at other bed seeds, :mod:`regomech.calibration.realisations`) + the surrogate's own
-   error (leave-one-out at its interior design levels). The interval is where the profile stays
+   replicates at other bed seeds, :mod:`regomech.calibration.realisations`, with each series'
+   common level as one shared error) + the surrogate's own error (leave-one-out at its interior
+   design levels). The interval is where the profile stays
    within ``Delta chi2 < T`` of its minimum, ``T = 1 x max(1, chi2_min / dof)``: the Birge ratio
    correction, which widens it by sqrt(chi2/dof) when the fit is worse than its variances say
    (a model discrepancy the seeds do not sample, e.g. another grain realisation).
@@ -135,8 +136,9 @@ def assess(value: float, grid: np.ndarray, d: np.ndarray, threshold: float, seed
 
 
 def _objective(lp: LoopRun, sur: Surrogate, specs: Sequence[PSpec], fixed: Mapping[str, float],
-               var: np.ndarray) -> Callable[[np.ndarray], float]:
-    """chi2 (with the priors' penalty) of the surrogate at ``u`` with the per-bin variance ``var``."""
+               v_sur: np.ndarray) -> Callable[[np.ndarray], float]:
+    """chi2 (with the priors' penalty) of the surrogate at ``u``: the comparison's covariance with the
+    surrogate's own per-bin variance ``v_sur`` added."""
     comp = lp.comp
     out_specs = [s for s in specs if s.role == "output"]
 
@@ -147,13 +149,13 @@ def _objective(lp: LoopRun, sur: Surrogate, specs: Sequence[PSpec], fixed: Mappi
         for s in out_specs:
             by_eff.setdefault(s.effect or "", {})[s.param or ""] = p[s.key]
         r = comp.apply_outputs(sur(p), [(lp.effect(e), v) for e, v in by_eff.items()]) - comp.meas
-        return float(np.sum(r * r / var)) + lp.penalty(p)
+        return comp.quad(r, v_sur) + lp.penalty(p)
 
     return f
 
 
 def _seed_bootstrap(lp: LoopRun, state: LoopState, keys: Sequence[str], usable: Sequence[PSpec],
-                    fixed: Mapping[str, float], var: np.ndarray, bounds: Sequence[tuple[float, float]],
+                    fixed: Mapping[str, float], v_sur: np.ndarray, bounds: Sequence[tuple[float, float]],
                     u_fit: np.ndarray, reals: Sequence[np.ndarray], n: int = BOOTSTRAP_DRAWS) -> list[np.ndarray]:
     """Re-fitted estimates, one per draw: the data, the anchor and every design run each shifted by a
     realisation error drawn from ``reals``' deviations (random sign), the surrogate rebuilt."""
@@ -172,7 +174,7 @@ def _seed_bootstrap(lp: LoopRun, state: LoopState, keys: Sequence[str], usable: 
         vecs = {cid: lp.vectors[cid] + draw() for cid in ids}
         inc = build_increments(runs, vecs, keys, state.anchor)
         sur = Surrogate(state.anchor, vecs[state.anchor.case_id] - draw(), inc)  # minus: the data's own realisation
-        out.append(fit_bounded(_objective(lp, sur, usable, fixed, var), bounds, u_fit.tolist())[0])
+        out.append(fit_bounded(_objective(lp, sur, usable, fixed, v_sur), bounds, u_fit.tolist())[0])
     return out
 
 
@@ -193,8 +195,7 @@ def uncertainties(lp: LoopRun, state: LoopState) -> dict[str, Any]:
     fixed = {k: state.params[k] for k in keys if k in state.params}
     slices = [slice(s.offset, s.offset + len(s.meas)) for s in comp.series]
     v_sur, n_loo = loo_variance([(i.xs, i.dys) for i in inc.values()], comp.size, slices)
-    var = comp.sigma2 + comp.model_var + v_sur
-    f = _objective(lp, sur, usable, fixed, var)
+    f = _objective(lp, sur, usable, fixed, v_sur)
     u = np.array([state.params.get(s.key, param_value(state.anchor.params, s.key, state.anchor.study)) for s in usable])
     bounds = [(s.lo, s.hi) for s in usable]
     u_fit, chi2_min = fit_bounded(f, bounds, u.tolist())
@@ -204,7 +205,7 @@ def uncertainties(lp: LoopRun, state: LoopState) -> dict[str, Any]:
     scale = birge_factor(chi2_min, dof)
     threshold = DELTA_CHI2_IDENTIFIED * scale
     reals = list(getattr(lp, "realisations", []))
-    draws = _seed_bootstrap(lp, state, keys, usable, fixed, var, bounds, u_fit, reals)
+    draws = _seed_bootstrap(lp, state, keys, usable, fixed, v_sur, bounds, u_fit, reals)
     sig_seed = seed_sigma(draws, u_fit)
     tf = t_factor(len(reals)) if sig_seed is not None else 0.0
     parts = {"chi2_min": chi2_min, "dof": dof, "birge_factor": scale, "threshold_delta_chi2": threshold,
