@@ -82,6 +82,9 @@ def test_outputs_written(earth_dig: tuple[dict, pd.DataFrame, Path]) -> None:
     assert (out / "wheel" / "summary.json").is_file()
     assert (out / "wheel" / "torque_sinkage.png").stat().st_size > 10_000
     assert (out / "wheel" / "torque_sinkage_angle.png").stat().st_size > 10_000
+    bins = pd.read_csv(out / "wheel" / "angle_bins.csv")  # per eighth of a revolution, the dig's samples in all
+    assert int(bins["samples"].sum()) == int((ts["phase"] == "dig").sum())
+    assert np.all(np.diff(bins["revolution_from"]) > 0) and bins["revolution_from"].iloc[0] == 0.0
     assert summary["lost_grains"] == 0
     # the steady torque's standard error by block averaging: positive, and below the spread of the samples
     assert 0.0 < summary["steady_torque_se_Nm"] < summary["steady_torque_std_Nm"]
@@ -306,3 +309,22 @@ def test_block_standard_error_of_a_correlated_series() -> None:
     walk = (walk - walk.mean()) / walk.std()
     assert block_se(walk, wheel_step.SE_BLOCKS) > 5 * walk.std(ddof=1) / np.sqrt(len(walk))
     assert np.isnan(block_se(np.ones(10), wheel_step.SE_BLOCKS))
+
+
+def test_angle_bins_average_the_dig_per_part_of_a_revolution() -> None:
+    """1.5 revolutions at a constant rate, torque rising with the angle: per-quarter means are the
+    mean angle's torque; the settle phase is left out; the last bin ends at the last angle."""
+    n = 600
+    angle = np.linspace(0.0, 3 * np.pi, n, endpoint=False)
+    ts = pd.DataFrame({"phase": ["dig"] * n, "wheel_angle_rad": 1.0 + angle, "torque_Nm": 2.0 + angle,
+                       "sinkage_m": 0.01 * angle})
+    ts = pd.concat([pd.DataFrame({"phase": ["settle"] * 5, "wheel_angle_rad": 0.0, "torque_Nm": 99.0,
+                                  "sinkage_m": 0.0}), ts], ignore_index=True)
+    bins = wheel_step.angle_bins(ts, 4)
+    assert bins["revolution_from"].tolist() == [0.0, 0.25, 0.5, 0.75, 1.0, 1.25]
+    assert int(bins["samples"].sum()) == n
+    centre = 2 * np.pi * (bins["revolution_from"] + 0.125)
+    np.testing.assert_allclose(bins["torque_mean_Nm"], 2.0 + centre, atol=0.01)
+    assert bins["revolution_to"].iloc[-1] == pytest.approx(angle[-1] / (2 * np.pi))
+    with pytest.raises(ValueError, match="bins_per_revolution"):
+        wheel_step.angle_bins(ts, 0)

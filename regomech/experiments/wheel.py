@@ -352,6 +352,31 @@ def plot_torque_sinkage(ts: pd.DataFrame, path: Path) -> Path:
     return path
 
 
+#: wheel/angle_bins.csv: torque and sinkage per eighth of a revolution
+ANGLE_BINS_PER_REVOLUTION = 8
+
+
+def angle_bins(ts: pd.DataFrame, bins_per_revolution: int = 4) -> pd.DataFrame:
+    """Torque and sinkage of the dig phase averaged in wheel-angle bins (revolutions since the spin
+    start): a dig in place has no steady state, so runs at other rates or gravities compare per
+    angle. One row per bin: ``revolution_from``, ``revolution_to``, ``torque_mean_Nm``,
+    ``sinkage_mean_m``, ``samples``."""
+    if bins_per_revolution < 1:
+        raise ValueError(f"bins_per_revolution = {bins_per_revolution} is out of range: 1 or more")
+    dig = ts[ts["phase"] == "dig"]
+    cols = ["revolution_from", "revolution_to", "torque_mean_Nm", "sinkage_mean_m", "samples"]
+    if dig.empty:
+        return pd.DataFrame(columns=cols)
+    rev = (dig["wheel_angle_rad"] - float(dig["wheel_angle_rad"].iloc[0])).to_numpy() / (2 * math.pi)
+    b = np.floor(rev * bins_per_revolution + 1e-9).astype(int)
+    g = pd.DataFrame({"b": b, "t": dig["torque_Nm"].to_numpy(), "s": dig["sinkage_m"].to_numpy()}).groupby("b")
+    out = pd.DataFrame({"revolution_from": g.size().index / bins_per_revolution,
+                        "revolution_to": np.minimum((g.size().index + 1) / bins_per_revolution, float(rev.max())),
+                        "torque_mean_Nm": g["t"].mean().to_numpy(), "sinkage_mean_m": g["s"].mean().to_numpy(),
+                        "samples": g.size().to_numpy()})
+    return out[cols].reset_index(drop=True)
+
+
 def plot_against_angle(series: Mapping[str, pd.DataFrame], path: Path, bins_per_revolution: int = 72) -> Path:
     """Torque and sinkage against wheel angle (revolutions since the spin start), one line per
     labelled run: digs at different spin rates or gravities overlay. Each line is the mean in
@@ -367,13 +392,12 @@ def plot_against_angle(series: Mapping[str, pd.DataFrame], path: Path, bins_per_
         if dig.empty:
             continue
         rev = (dig["wheel_angle_rad"] - float(dig["wheel_angle_rad"].iloc[0])).to_numpy() / (2 * math.pi)
-        b = np.floor(rev * bins_per_revolution).astype(int)
-        g = pd.DataFrame({"b": b, "t": dig["torque_Nm"].to_numpy(), "s": dig["sinkage_m"].to_numpy()}).groupby("b").mean()
-        centre = (g.index.to_numpy() + 0.5) / bins_per_revolution
+        g = angle_bins(ts, bins_per_revolution)
+        centre = g["revolution_from"].to_numpy() + 0.5 / bins_per_revolution
         colour = f"C{i % 10}"
         ax_t.plot(rev, dig["torque_Nm"], lw=0.4, alpha=0.25, color=colour)
-        ax_t.plot(centre, g["t"], lw=1.4, color=colour, label=label)
-        ax_s.plot(centre, 1e3 * g["s"], lw=1.4, color=colour, label=label)
+        ax_t.plot(centre, g["torque_mean_Nm"], lw=1.4, color=colour, label=label)
+        ax_s.plot(centre, 1e3 * g["sinkage_mean_m"], lw=1.4, color=colour, label=label)
     ax_t.set_ylabel("torque (N m)")
     ax_s.set_ylabel("sinkage (mm)")
     ax_s.set_xlabel("wheel angle since the spin start (revolutions)")
@@ -481,6 +505,7 @@ def analyse(
     write_text_atomic(run_dir / "timeseries.csv", ts.to_csv(index=False, float_format="%.10g"))
     plot_torque_sinkage(ts, run_dir / "torque_sinkage.png")
     plot_against_angle({study.name: ts}, run_dir / "torque_sinkage_angle.png")
+    write_text_atomic(run_dir / "angle_bins.csv", angle_bins(ts, ANGLE_BINS_PER_REVOLUTION).to_csv(index=False, float_format="%.8g"))
     if study.wheel.render:
         try:
             render_png(run_dir, run_dir / "render.png")
