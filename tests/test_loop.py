@@ -241,10 +241,11 @@ def crust(evaluator: Evaluator, tmp_path_factory: pytest.TempPathFactory) -> dic
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=False,
-    reason="run with the residual-signature rule (session 7, 15 DEM runs): rig_friction_torque is still named "
-    "(delta BIC -134.9, score -131.0) over the crust (-119.2, score -109.7): on this 10-bin dig the residual's "
-    "structure (26 of its 177 chi2) is not the crust's -- the crust's fitted change runs against it (torque "
-    "correlation -0.46) -- so the decision rests on the torque level, which a constant offset fits exactly",
+    reason="with each series' level as one error (session 8): rig_friction_torque is named (delta BIC -108.4, "
+    "score -133.3) over the crust (-68.7, score -60.7); the model at the crust's truth scores chi2 130 / 216 "
+    "(friction 0.45 / 0.5) against the rig torque's 51, while a fitted model's chi2 moves by 5-10 under the "
+    "replicates' realisation errors: the model's crust does not reproduce the data's (another grain "
+    "realisation), a discrepancy no candidate covers (README, wheel_crust)",
 )
 def test_crust_is_named_or_said_confounded(crust: dict[str, Any]) -> None:
     """A cohesive crust (top 2 cm) changes torque and sinkage; a rig torque is a constant offset of the
