@@ -269,9 +269,10 @@ def test_round_two_screen_admits_a_structured_signature() -> None:
     drop = 1.0 - comp.errors(y)["total"] / comp.errors(y_cur)["total"]
     assert drop < 0.15  # most of the residual is the level the candidate does not touch
     assert not passes_half_rule(-sig["gain_total"] + 2 * math.log(comp.size), drop)
-    assert passes_half_structured(sig)
-    assert not passes_half_structured({**sig, "structured_explained": 0.1})
-    assert not passes_half_structured({**sig, "delta_bic_structured": -4.0})
+    dbic = -sig["gain_total"] + 2 * math.log(comp.size)
+    assert passes_half_structured(dbic, sig)
+    assert not passes_half_structured(dbic, {**sig, "structured_explained": 0.1})
+    assert not passes_half_structured(dbic, {**sig, "delta_bic_structured": -4.0})
 
 
 def test_summary_keeps_a_signature_bins_once() -> None:

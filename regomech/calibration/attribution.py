@@ -21,7 +21,8 @@ What would separate them (``separated_by``):
 - the measurement kinds one effect acts on and the other does not (the effects' ``kinds``):
   "a triaxial measurement would separate them" -- flagged when the loop has no such measurement;
 - where their fitted predictions differ most on the data at hand: the series (measurement,
-  channel, group) with the largest sum (y_a - y_b)^2 / sigma^2 (sigma^2: noise + model noise),
+  channel, group) with the largest (y_a - y_b)^T C^-1 (y_a - y_b) over its bins (C: noise + model
+  noise, with the series' common level),
   i.e. the measurement and channel that a more precise or longer measurement would use.
 """
 from __future__ import annotations

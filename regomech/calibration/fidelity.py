@@ -258,12 +258,14 @@ def passes_half_rule(delta_bic: float | None, error_drop: float | None) -> bool:
             and error_drop >= SCREEN_FACTOR * MIN_ERROR_DROP)
 
 
-def passes_half_structured(sig: Mapping[str, Any]) -> bool:
-    """A predicted signature whose structured part alone passes half of both thresholds: such a
-    candidate could be significant by its signature (:func:`~regomech.calibration.signature.structured`)
-    even where its total error drop is predicted below half the required one."""
+def passes_half_structured(delta_bic: float | None, sig: Mapping[str, Any]) -> bool:
+    """Predicted to pass half of the delta BIC threshold with a signature whose structured part alone
+    passes half of both its thresholds: such a candidate could be significant by its signature
+    (:func:`~regomech.calibration.signature.structured`) even where its total error drop is predicted
+    below half the required one."""
     frac = sig.get("structured_explained")
-    return bool(sig["delta_bic_structured"] < SCREEN_FACTOR * DELTA_BIC_MAX and frac is not None
+    return bool(delta_bic is not None and delta_bic < SCREEN_FACTOR * DELTA_BIC_MAX
+                and sig["delta_bic_structured"] < SCREEN_FACTOR * DELTA_BIC_MAX and frac is not None
                 and frac >= SCREEN_FACTOR * MIN_ERROR_DROP)
 
 
@@ -386,8 +388,7 @@ def screen_and_confirm(lp: LoopRun, state: LoopState, remaining: Sequence[Effect
         sig = signature(lp.comp, cur.y, y, k - cur.k)
         pred["predicted_delta_bic_structured"] = sig["delta_bic_structured"]
         fits[e.name] = {**fits.get(e.name, {}), "predicted": pred}
-        if passes_half_rule(bic_pred - cur.bic, drop) or (bic_pred - cur.bic < SCREEN_FACTOR * DELTA_BIC_MAX
-                                                          and passes_half_structured(sig)):
+        if passes_half_rule(bic_pred - cur.bic, drop) or passes_half_structured(bic_pred - cur.bic, sig):
             reqs.append((lp.confirm_request(p, [x for x in effects if lp.effect(x).needs_dem]), f"screen:{e.name}"))
         else:
             fits[e.name]["screen"] = (f"surrogate predicts error {err['total']:.4g} (drop {drop:+.0%}), "

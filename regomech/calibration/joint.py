@@ -188,7 +188,7 @@ def combine_legs(params: Mapping[str, float], role: str, outs: Sequence[RunOutpu
 def constraint_shares(comp: JointComparison, yfun: Callable[[np.ndarray], np.ndarray], keys: Sequence[str],
                       u: np.ndarray, bounds: Sequence[tuple[float, float]]) -> dict[str, dict[str, float]]:
     """Each leg's share of the Fisher information of each parameter at ``u``: sum over the leg's bins
-    of (dy/dp)^2 / (sigma^2 + model var), dy/dp by central differences of ``yfun`` (1 % of the range)."""
+    of dy/dp under the leg's covariance (dy^T C^-1 dy), dy/dp by central differences of ``yfun`` (1 % of the range)."""
     out: dict[str, dict[str, float]] = {}
     for k, key in enumerate(keys):
         lo, hi = bounds[k]

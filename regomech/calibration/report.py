@@ -302,6 +302,7 @@ def _fit_plots(baseline: _View, final: _View, out: Path, suffix: str) -> dict[st
     # residuals
     fig = _figure(7.5, 2.4 * len(chans))
     axes = np.atleast_1d(fig.subplots(len(chans), 1, sharex=True))
+    sd = comp.marginal_sd()
     for ax, c in zip(axes, chans):
         for s in [s for s in comp.series if s.channel == c]:
             rb = baseline.y[s.offset:s.offset + len(s.meas)] - s.meas
@@ -309,7 +310,7 @@ def _fit_plots(baseline: _View, final: _View, out: Path, suffix: str) -> dict[st
             lab = _group_label(m.kind, s.group)
             ax.plot(s.centres, rb, "s--", ms=3, lw=0.8, color="C3", label="baseline" + lab)
             ax.plot(s.centres, ra, "o-", ms=3, lw=0.8, color="C0", label="final" + lab)
-            band = comp.marginal_sd()[s.offset:s.offset + len(s.meas)]
+            band = sd[s.offset:s.offset + len(s.meas)]
             ax.fill_between(s.centres, -band, band, color="0.85", lw=0)
         ax.axhline(0, color="k", lw=0.6)
         ax.set_ylabel("residual " + _LABEL.get(c, c))

@@ -370,11 +370,11 @@ def angle_bins(ts: pd.DataFrame, bins_per_revolution: int = 4) -> pd.DataFrame:
     rev = (dig["wheel_angle_rad"] - float(dig["wheel_angle_rad"].iloc[0])).to_numpy() / (2 * math.pi)
     b = np.floor(rev * bins_per_revolution + 1e-9).astype(int)
     g = pd.DataFrame({"b": b, "t": dig["torque_Nm"].to_numpy(), "s": dig["sinkage_m"].to_numpy()}).groupby("b")
-    out = pd.DataFrame({"revolution_from": g.size().index / bins_per_revolution,
-                        "revolution_to": np.minimum((g.size().index + 1) / bins_per_revolution, float(rev.max())),
-                        "torque_mean_Nm": g["t"].mean().to_numpy(), "sinkage_mean_m": g["s"].mean().to_numpy(),
-                        "samples": g.size().to_numpy()})
-    return out[cols].reset_index(drop=True)
+    n = g.size()
+    return pd.DataFrame({"revolution_from": n.index / bins_per_revolution,
+                         "revolution_to": np.minimum((n.index + 1) / bins_per_revolution, float(rev.max())),
+                         "torque_mean_Nm": g["t"].mean().to_numpy(), "sinkage_mean_m": g["s"].mean().to_numpy(),
+                         "samples": n.to_numpy()}).reset_index(drop=True)
 
 
 def plot_against_angle(series: Mapping[str, pd.DataFrame], path: Path, bins_per_revolution: int = 72) -> Path:
