@@ -241,11 +241,13 @@ def crust(evaluator: Evaluator, tmp_path_factory: pytest.TempPathFactory) -> dic
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=False,
-    reason="with each series' level as one error (session 8): rig_friction_torque is named (delta BIC -108.4, "
-    "score -133.3) over the crust (-68.7, score -60.7); the model at the crust's truth scores chi2 130 / 216 "
-    "(friction 0.45 / 0.5) against the rig torque's 51, while a fitted model's chi2 moves by 5-10 under the "
-    "replicates' realisation errors: the model's crust does not reproduce the data's (another grain "
-    "realisation), a discrepancy no candidate covers (README, wheel_crust)",
+    reason="rig_friction_torque is named (delta BIC -108.4, score -133.3) over the crust (-68.7, score -60.7). "
+    "Measured by bench/crust_noise.py (session 9): a crusted bed's torque scatters between bed seeds 5-12 x more "
+    "in level than the plain bed's the loop scores every candidate under (sd 0.018-0.040 against 0.0033 N m); under "
+    "its own scatter (chi2 + ln det C) the model at the data's truth scores delta BIC -128 (leave-one-out median), "
+    "ahead of the rig torque's -108.4 (not of its score -133.3), and the crust's fit misses the truth (best "
+    "design run -87.5 own, the surrogate's confirming run -43): a shared covariance, a structure bonus and a 4-run crust design, "
+    "not a model discrepancy",
 )
 def test_crust_is_named_or_said_confounded(crust: dict[str, Any]) -> None:
     """A cohesive crust (top 2 cm) changes torque and sinkage; a rig torque is a constant offset of the

@@ -172,6 +172,25 @@ def test_level_quad_is_the_dense_covariance_chi2() -> None:
     assert level_quad(r, diag, []) == pytest.approx(float(np.sum(r * r / diag)))
 
 
+def test_log_det_is_the_dense_covariances() -> None:
+    """``Comparison.log_det`` (per series ``det D (1 + var sum 1/d)``) equals ``slogdet`` of C built
+    densely, on a shipped dataset's bins with its levels; a larger scatter raises it."""
+    comp = Comparison(load_measured(MEASURED / "wheel_plain.toml"))
+    rng = np.random.default_rng(3)
+    y0 = comp.meas.copy()
+    reps = [y0 + 0.02 * rng.normal() * np.abs(y0) + 0.01 * rng.normal(size=comp.size) * np.abs(y0) for _ in range(3)]
+    comp.set_model_noise(y0, *reps)
+    assert comp.levels and all(var > 0 for _, _, var in comp.levels)
+    cov = np.diag(comp.variance())
+    for a, b, var in comp.levels:
+        cov[a:b, a:b] += var
+    sign, dense = np.linalg.slogdet(cov)
+    assert sign > 0 and comp.log_det() == pytest.approx(dense, rel=1e-10, abs=1e-8)
+    small = comp.log_det()
+    comp.set_model_noise(y0, *[y0 + 3 * (r - y0) for r in reps])
+    assert comp.log_det() > small
+
+
 def test_a_level_counts_once_not_once_per_bin() -> None:
     """A constant residual L over n bins: n L^2 / v per bin alone, but L^2 / (s_L^2 + v / n) with the
     series' level; with the realisations shifted as wholes, the level carries their scatter."""

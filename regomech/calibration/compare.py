@@ -231,6 +231,17 @@ class Comparison:
         """``r^T C^-1 r`` of a residual (or any difference of bin vectors), ``extra`` per-bin variance added."""
         return level_quad(r, self.variance(extra), self.levels)
 
+    def log_det(self) -> float:
+        """``ln det C`` (the Gaussian deviance's normalisation): per series with a common level,
+        ``det(D + var 1 1^T) = det D (1 + var sum 1/d)``. Two models compared under different
+        covariances differ by it as well as by chi2 (:mod:`regomech.calibration.own_noise`)."""
+        d = self.variance()
+        out = float(np.sum(np.log(d)))
+        for a, b, var in self.levels:
+            if var > 0:
+                out += math.log1p(var * float(np.sum(1.0 / d[a:b])))
+        return out
+
     def marginal_sd(self) -> np.ndarray:
         """Each bin's whole standard deviation (its own variance and its series' level), for bands."""
         v = self.variance().copy()
