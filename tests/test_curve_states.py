@@ -151,3 +151,40 @@ def test_consolidated_void_ratio_is_read_per_confining_pressure() -> None:
     assert e[0] == pytest.approx(summary["tests"][0]["consolidated"]["void_ratio"])
     with pytest.raises(KeyError, match="7000"):
         read(summary, ScalarState("consolidated_void_ratio", 0.5, noise, 7000.0))
+
+
+def test_the_beds_bulk_density_is_a_state_read_from_the_runs_bed(tmp_path: Path) -> None:
+    """``bed_bulk_density_kgm3`` (wheel, slip curve): the model's value is the run's filled bed
+    (``RunOutput.bed``, from its bed.json), one more bin in chi2; missing, an error names the state."""
+    side = _measurement(tmp_path, states=False)
+    side.write_text(side.read_text() + '[states]\nbed_bulk_density_kgm3 = { value = 1660.0, sd = "1%" }\n')
+    m = load_measured(side)
+    comp = comparison_for(m)
+    assert comp.series[-1].channel == "state:bed_bulk_density_kgm3" and comp.sigma2[-1] == pytest.approx(16.6**2)
+    sd = read_study_dict(BASE_WHEEL)
+    run = _run_output("c-1", {}, sd, "reference", 0.5, 0.2)
+    run.bed = {"bulk_density_kgm3": 1610.0, "n_grains": 1500}
+    y = comp.bins_of(model_frame(run, m))
+    assert y[-1] == pytest.approx(1610.0)
+    assert comp.chi2(y) - comp.inner.chi2(y[:-1]) == pytest.approx((50.0 / 16.6) ** 2)
+    run.bed = {}
+    with pytest.raises(EngineError, match="bed_bulk_density_kgm3"):
+        model_frame(run, m)
+
+
+def test_a_states_gain_counts_as_structure_in_the_signature(tmp_path: Path) -> None:
+    """A scalar state has no axis to take a level along: a candidate that moves only the state gains
+    structure, never level, and the split stays exact."""
+    from regomech.calibration.signature import signature
+
+    side = _measurement(tmp_path, states=False)
+    side.write_text(side.read_text() + '[states]\nbed_bulk_density_kgm3 = { value = 1660.0, sd = 10.0 }\n')
+    comp = comparison_for(load_measured(side))
+    y_cur = comp.meas.copy()
+    y_cur[-1] = 1600.0  # the model's bed 6 sigma too loose; the curves fit
+    y_new = y_cur.copy()
+    y_new[-1] = 1655.0  # a denser pour
+    s = signature(comp, y_cur, y_new, 1)
+    assert s["gain_total"] == pytest.approx(36.0 - 0.25, rel=1e-9)
+    assert s["gain_level"] == pytest.approx(0.0, abs=1e-9) and s["gain_structured"] == pytest.approx(s["gain_total"])
+    assert s["structured"] and "state:bed_bulk_density_kgm3" not in s["levels"]

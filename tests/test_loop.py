@@ -209,10 +209,11 @@ def _confounded_or_added(s: dict[str, Any], effect: str, rivals: tuple[str, ...]
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=False,
-    reason="run on the new layout (session 4): the loop adds nothing and says nothing -- bed compaction is the best "
-    "candidate (error 0.27 -> 0.20, a 27 % drop, below MIN_ERROR_DROP = 30 %; pour friction at its bound 0.0), so it "
-    "is neither significant nor confounded: the missed effect of issue #15 (residual-signature rule, joint wheel + "
-    "triaxial data), not a wrong name",
+    reason="session 9, with each series' level one error: the dig alone does not carry the compaction. The "
+    "baseline at friction 0.66 fits it with chi2 5.4 on 20 bins (bed_compaction delta BIC +8.2, rig +2.3): a denser "
+    "bed mostly lowers the sinkage as a whole, within the bed-to-bed level scatter, and a higher friction does the "
+    "same, so nothing is added and friction's interval [0.555, 0.7] misses the truth 0.45. With the bed's measured "
+    "density beside the dig (wheel_compaction_density, below) the loop names it",
 )
 def test_compaction_is_attributed_to_the_soil_or_said_confounded(compaction: dict[str, Any]) -> None:
     """A denser bed sinks less. On this small dig bed compaction and rolling resistance (and cohesion)
@@ -229,6 +230,32 @@ def test_compaction_is_attributed_to_the_soil_or_said_confounded(compaction: dic
     # the bed it ends with is at least as dense as the baseline's (each run's fill reports its density;
     # 0.5 % is the fill's own scatter between pours)
     assert compaction["final"]["bed"]["bulk_density_kgm3"] >= 0.995 * compaction["baseline"]["bed"]["bulk_density_kgm3"]
+
+
+@pytest.fixture(scope="module")
+def compaction_density(evaluator: Evaluator, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    return _loop("wheel_compaction_density", "base_wheel.toml", tmp_path_factory.mktemp("compaction_density"), evaluator,
+                 WHEEL_CANDIDATES)
+
+
+@pytest.mark.engine
+@pytest.mark.slow
+def test_compaction_is_named_when_the_beds_density_is_measured(compaction_density: dict[str, Any]) -> None:
+    """The same dig with the bed's bulk density beside it, as a laboratory weighs its bin (a state, sd 1 %):
+    the loop names bed compaction with the pour friction that made the data, the friction's interval
+    covers the truth, and the model's bed ends at the measured density within its sigma."""
+    s = compaction_density
+    assert _added(s) and _added(s)[0] == "bed_compaction" and "rig_friction_torque" not in _added(s)
+    t = truth("wheel_compaction")
+    assert _value(s, "bed_compaction", "pour_friction") == pytest.approx(
+        t["effects"]["bed_compaction"]["pour_friction"], abs=POUR_FRICTION_ABS_TOL)
+    lo, hi = s["uncertainties"]["contact.friction"]["interval"]
+    assert lo <= t["free"]["contact.friction"] <= hi
+    (st,) = s["final"]["states"]
+    assert st["state"] == "bed_bulk_density_kgm3" and abs(st["z"]) < 2.0
+    assert s["final"]["bed"]["bulk_density_kgm3"] >= 1.03 * s["baseline"]["bed"]["bulk_density_kgm3"]
+    assert s["channels_after"]["sinkage_m"] <= 0.5 * s["channels_before"]["sinkage_m"]
+    assert s["final_error"] <= 0.6 * s["baseline_error"]
 
 
 @pytest.fixture(scope="module")

@@ -73,7 +73,7 @@ def _triax(tmp: Path, csv: str = TRIAX_CSV, sidecar: str = TRIAX_SIDECAR) -> Pat
 
 # ---------------------------------------------------------------- good files
 SHIPPED = ["wheel_plain", "wheel_rig_torque", "wheel_compaction", "wheel_cohesion", "wheel_rolling", "wheel_crust",
-           "triax_rolling", "triax_plain", "triax_cohesion", "pair_wheel", "pair_triax"]
+           "triax_rolling", "triax_plain", "triax_cohesion", "pair_wheel", "pair_triax", "wheel_compaction_density"]
 SHIPPED_SLIP = ["slip_plain"]
 BASE_OF_KIND = {"wheel": "base_wheel.toml", "triaxial": "base_triaxial.toml", "slip_curve": "base_testbed.toml"}
 
@@ -97,6 +97,17 @@ def test_shipped_datasets_load(name: str) -> None:
     text = repr({k: side.get(k) for k in ("conditions", "noise", "free", "description")})
     for word in ("rig_", "pour_friction", "fill_friction", "rolling", "cohesion", "compaction", "consolidation_friction"):
         assert word not in text
+
+
+def test_the_derived_dataset_is_its_sources_data_with_the_beds_measured_density() -> None:
+    """wheel_compaction_density (make_datasets.py DERIVED): wheel_compaction's rows, plus the density of
+    the bed that made them (its truth record) as a state with a 1 % sd."""
+    src, der = load_measured(MEASURED / "wheel_compaction.toml"), load_measured(MEASURED / "wheel_compaction_density.toml")
+    pd.testing.assert_frame_equal(src.frame, der.frame)
+    truth = __import__("json").loads((MEASURED / "wheel_compaction.truth.json").read_text())
+    (st,) = der.states
+    assert st.name == "bed_bulk_density_kgm3" and st.value == round(truth["bed"]["bulk_density_kgm3"])
+    assert st.sigma == pytest.approx(0.01 * st.value) and not src.states
 
 
 @pytest.mark.parametrize("name", SHIPPED_SLIP)

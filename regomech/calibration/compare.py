@@ -37,7 +37,7 @@ def model_frame(run: RunOutput, measured: Measured) -> pd.DataFrame:
     if measured.states:  # states next to the curve: the same run's values (regomech.calibration.curve_states)
         from regomech.calibration.curve_states import STATES_ATTR, model_states
 
-        frame.attrs[STATES_ATTR] = model_states(run.summary, measured, run.case_id)
+        frame.attrs[STATES_ATTR] = model_states({**run.summary, "bed": run.bed}, measured, run.case_id)
     return frame
 
 

@@ -48,6 +48,10 @@ def _static_sinkage(summary: Mapping[str, Any], st: ScalarState) -> float:
     return float(summary["static_sinkage_m"])  # a slip curve's: the mean over its point runs
 
 
+def _bed_bulk_density(summary: Mapping[str, Any], st: ScalarState) -> float:
+    return float(summary["bed"]["bulk_density_kgm3"])  # the run's filled bed (bed.json), as the model frame passes it
+
+
 def _consolidated_void_ratio(summary: Mapping[str, Any], st: ScalarState) -> float:
     assert st.sigma3_Pa is not None
     tests = [t for t in summary.get("tests", []) if abs(float(t["sigma3_Pa"]) - st.sigma3_Pa) <= 0.02 * st.sigma3_Pa]
@@ -59,6 +63,7 @@ def _consolidated_void_ratio(summary: Mapping[str, Any], st: ScalarState) -> flo
 #: state name -> the model's value from a run's summary (states compared next to a curve)
 MODEL_STATES: dict[str, Callable[[Mapping[str, Any], ScalarState], float]] = {
     "static_sinkage_m": _static_sinkage,
+    "bed_bulk_density_kgm3": _bed_bulk_density,
     "consolidated_void_ratio": _consolidated_void_ratio,
 }
 

@@ -6,6 +6,7 @@ Declared in a measurement's sidecar, next to its curves, each with a 1-sigma ``s
 
     [states]                                            # wheel, slip_curve
     static_sinkage_m = { value = 0.0042, sd = 0.0003 }  # sinkage under the load before the spin
+    bed_bulk_density_kgm3 = { value = 1660.0, sd = "1%" } # the prepared bed's (mass over volume of the bin)
 
     [states.consolidated_void_ratio]                    # triaxial: one per confining pressure (Pa)
     "2000" = { value = 0.712, sd = 0.01 }
@@ -38,6 +39,7 @@ __all__ = ["STATES", "ScalarState", "parse_states"]
 #: state name -> (kinds it belongs to, per confining pressure?, allowed (low, high), model summary field)
 STATES: dict[str, tuple[tuple[str, ...], bool, tuple[float, float], str]] = {
     "static_sinkage_m": (("wheel", "slip_curve"), False, (-0.05, 1.0), "sinkage_at_spin_start_m"),
+    "bed_bulk_density_kgm3": (("wheel", "slip_curve"), False, (100.0, 5000.0), "bed.bulk_density_kgm3"),
     "consolidated_void_ratio": (("triaxial",), True, (0.05, 5.0), "cells[].consolidated.void_ratio"),
     "friction_angle_peak_deg": (("triaxial",), False, (1.0, 80.0), "friction_angle_peak_deg"),
     "friction_angle_critical_deg": (("triaxial",), False, (1.0, 80.0), "friction_angle_critical_deg"),

@@ -13,8 +13,10 @@ parameters re-fitted with it), per bin, under the comparison's covariance ``C`` 
 noise^2 per bin, plus each series' common level of the model noise:
 :mod:`regomech.calibration.realisations`). Per **channel of a measurement** (all its groups
 together) the generalised-least-squares means (``1^T C^-1 r / 1^T C^-1 1``) are the **level**; the
-rest (``r' = r - level``, ``d' = d - level_d``) the **structure**. The chi2 gain of the candidate
-splits exactly (the cross terms vanish by construction):
+rest (``r' = r - level``, ``d' = d - level_d``) the **structure**. A channel of one bin (a scalar
+state given as data, e.g. the bed's bulk density or the static sinkage) has no axis to take a level
+along: it is all structure, as specific to the effects that move it as a curve's shape. The chi2
+gain of the candidate splits exactly (the cross terms vanish by construction):
 
 ``r^T C^-1 r - (r - d)^T C^-1 (r - d) = gain_level + gain_structured``.
 
@@ -105,6 +107,8 @@ def signature(comp: Any, y_current: np.ndarray, y_candidate: np.ndarray, dk: int
     levels: dict[str, dict[str, float]] = {}
     for key in {(leg, s.channel) for s, _, leg in rows}:
         idx = np.concatenate([np.arange(sl.start, sl.stop) for s, sl, leg in rows if (leg, s.channel) == key])
+        if len(idx) < 2:  # one number (a scalar state: a bed density, a static sinkage): no axis to take a level along
+            continue
         ones = only(np.ones(len(r)), idx)
         cw = comp.solve(ones)
         den = float(ones @ cw)

@@ -48,6 +48,9 @@ Datasets:
                      way); the two confining pressures of the triaxial separate a pressure-independent
                      strength (cohesion) from a pressure-proportional one (friction): only the pair
                      pins both.
+  wheel_compaction_density
+                     wheel_compaction's data with the bed's bulk density measured beside it, as a
+                     laboratory weighs its prepared bin ([states] bed_bulk_density_kgm3, sd 1 %; DERIVED)
   slip_plain         a slip curve from the single-wheel testbed (base_testbed.toml, a tiny bed),
                      no injected effect (friction 0.47): a few (slip) points, steady means with
                      their standard errors and relative noise
@@ -153,6 +156,36 @@ DATASETS = {
 }
 
 
+#: datasets made from another's data with a datum a laboratory measures beside the test: the prepared
+#: bed's bulk density (its value from the run that made the data, rounded to 1 kg/m3), with its sd
+#: (1 %: a bin weighed and measured). No DEM run: the sidecar and the truth are written from the source's.
+DERIVED = {"wheel_compaction_density": ("wheel_compaction", {"bed_bulk_density_kgm3": "1%"})}
+
+
+def write_derived(name: str, out: Path) -> tuple[Path, Path]:
+    """``NAME.toml`` (the source's sidecar, its data file, plus ``[states]``) and ``NAME.truth.json``."""
+    import json
+
+    source, states = DERIVED[name]
+    truth = json.loads((out / f"{source}.truth.json").read_text())
+    lines = []
+    for line in (out / f"{source}.toml").read_text().splitlines():
+        if line.startswith("# Synthetic"):
+            line = (f"# Synthetic wheel measurement '{name}' (studies/measured/make_datasets.py DERIVED): the data of "
+                    f"'{source}' with the bed's bulk density measured")
+        elif line.startswith("name = "):
+            line = f'name = "{name}"'
+        lines.append(line)
+    lines += ["", "[states]"]
+    values = {"bed_bulk_density_kgm3": round(float(truth["bed"]["bulk_density_kgm3"]))}
+    lines += [f'{k} = {{ value = {float(values[k])!r}, sd = "{sd}" }}' for k, sd in states.items()]
+    side = out / f"{name}.toml"
+    side.write_text("\n".join(lines) + "\n")
+    tpath = out / f"{name}.truth.json"
+    tpath.write_text(json.dumps({**truth, "name": name, "derived_from": source, "states": values}, indent=2) + "\n")
+    return side, tpath
+
+
 def realisation(name: str) -> dict:
     """The generator-only soil realisation of dataset ``name``: its own bed seed, the split sizes."""
     return {"bed": {"seed": DATA_SEED0 + list(DATASETS).index(name)}, "grains": {"size": DATA_SIZES}}
@@ -165,11 +198,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=None)
     ap.add_argument("--out", type=Path, default=HERE)
     args = ap.parse_args(argv)
-    names = args.only.split(",") if args.only else list(DATASETS)
+    names = args.only.split(",") if args.only else [*DATASETS, *DERIVED]
+    names += [d for d, (src, _) in DERIVED.items() if src in names and d not in names]  # a source's derived follow it
     ev = Evaluator(args.cache, jobs=args.jobs, log=print)
     bases = {"wheel": read_study_dict(HERE / "base_wheel.toml"), "triaxial": read_study_dict(HERE / "base_triaxial.toml"),
              "slip_curve": read_study_dict(HERE / "base_testbed.toml")}
     for name in names:
+        if name in DERIVED:
+            side, _ = write_derived(name, args.out)
+            print(f"{name}: from {DERIVED[name][0]} -> {side.name}", flush=True)
+            continue
         spec = dict(DATASETS[name])
         kind = spec.pop("kind")
         t0 = time.monotonic()
