@@ -72,6 +72,7 @@ The sidecar (``NAME.toml``)
 
     [states]                            # optional: scalar states as data, with a 1-sigma sd
     static_sinkage_m = { value = 0.004, sd = 0.0003 }   # (see regomech.calibration.measured_states)
+    bed_bulk_density_kgm3 = { value = 1660.0, sd = "1%" } # the prepared bed's, weighed
 
     [effects]                           # optional: candidates left out, bounds changed
     exclude = ["dense_layer_at_depth"]
