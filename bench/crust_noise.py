@@ -23,6 +23,7 @@ dig on a cold cache (~1 min each alone).
 """
 from __future__ import annotations
 
+import argparse
 import copy
 import json
 import math
@@ -60,7 +61,7 @@ def scatter(comp: Any, ys: list[Any]) -> dict[str, dict[str, float]]:
 
 
 def main() -> int:
-    p = __import__("argparse").ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cache", type=Path, default=OUT / "crust_noise_cache")
     p.add_argument("--replicates", type=int, default=3)
     args = p.parse_args()

@@ -234,7 +234,8 @@ class Comparison:
     def log_det(self) -> float:
         """``ln det C`` (the Gaussian deviance's normalisation): per series with a common level,
         ``det(D + var 1 1^T) = det D (1 + var sum 1/d)``. Two models compared under different
-        covariances differ by it as well as by chi2 (:mod:`regomech.calibration.own_noise`)."""
+        covariances differ by it as well as by chi2 (``bench/crust_noise.py``: each candidate under its own
+        realisation scatter)."""
         d = self.variance()
         out = float(np.sum(np.log(d)))
         for a, b, var in self.levels:
