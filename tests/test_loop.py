@@ -266,21 +266,26 @@ def crust(evaluator: Evaluator, tmp_path_factory: pytest.TempPathFactory) -> dic
 
 @pytest.mark.engine
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=False,
-    reason="rig_friction_torque is named (delta BIC -108.4, score -133.3) over the crust (-68.7, score -60.7). "
-    "Measured by bench/crust_noise.py (session 9): a crusted bed's torque scatters between bed seeds 5-12 x more "
-    "in level than the plain bed's the loop scores every candidate under (sd 0.018-0.040 against 0.0033 N m); under "
-    "its own scatter (chi2 + ln det C) the model at the data's truth scores delta BIC -128 (leave-one-out median), "
-    "ahead of the rig torque's -108.4 (not of its score -133.3), and the crust's fit misses the truth (best "
-    "design run -87.5 own, the surrogate's confirming run -43): a shared covariance, a structure bonus and a 4-run crust design, "
-    "not a model discrepancy",
-)
 def test_crust_is_named_or_said_confounded(crust: dict[str, Any]) -> None:
     """A cohesive crust (top 2 cm) changes torque and sinkage; a rig torque is a constant offset of the
-    torque alone. The loop names the crust, or says confounded naming the crust and adds neither."""
+    torque alone. The loop names the crust, or says confounded naming the crust and adds neither.
+    A crusted bed's torque scatters between bed seeds 5-12 x more than the plain bed's
+    (bench/crust_noise.py): the three pass under the plain bed's scatter, so round 1 scores each under
+    its own (regomech.calibration.contention), and what is added comes with intervals that hold the truth."""
     assert "rig_friction_torque" not in _added(crust)
-    _confounded_or_added(crust, "crust", ("cohesion", "rig_friction_torque"))
+    rec = _round1(crust).get("contention")
+    assert rec and {"crust", "rig_friction_torque"} <= set(rec["contenders"]) and rec["replicate_runs"] > 0
+    if _confounded_or_added(crust, "crust", ("cohesion", "rig_friction_torque")):
+        return
+    t = truth("wheel_crust")
+    own = {c["name"]: c for c in _round1(crust)["candidates"]}
+    assert own["crust"]["own_scatter"]["realisations"] >= 2
+    for key, value in [("contact.friction", t["free"]["contact.friction"]),
+                       *((f"crust:{k}", float(v)) for k, v in t["effects"]["crust"].items())]:
+        u = crust["uncertainties"][key]
+        lo, hi = u["interval"] if u.get("interval") else u["range"]
+        assert lo <= value <= hi, (key, u)
+    assert crust["final_error"] <= 0.5 * crust["baseline_error"]
 
 
 @pytest.mark.engine

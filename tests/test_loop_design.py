@@ -82,7 +82,12 @@ def test_the_design_size_sets_the_planned_run_counts(design: str, batch1: int, p
     assert len(plan["runs"]) == pl["batch1"] == pl["batch1_full"] == batch1 and pl["batch1_cheap"] == 0
     assert pl["per_candidate"]["rig_friction_torque"]["design"] == 0  # apparatus: no design run
     assert all(pl["per_candidate"][c]["total"] == per_candidate for c in ("cohesion", "rolling_resistance", "bed_compaction"))
-    assert pl["round1"] == {"min": round1, "max": round1}
+    r = make_design(design).replicates
+    # contention at most: each DEM candidate's points (design + best) replicated and a refined fit with its
+    # replicates; the rig torque's best run replicated
+    contention = 3 * (per_candidate * r + 1 + r) + r
+    assert pl["contention"]["max"] == contention
+    assert pl["round1"] == {"min": round1, "max": round1, "max_with_contention": round1 + contention}
     roles = [r["role"] for r in plan["runs"]]
     assert roles.count("baseline-design") == make_design(design).levels - 1
     assert sum(r.startswith("replicate") for r in roles) == make_design(design).replicates
@@ -252,7 +257,10 @@ def test_screening_confirms_only_the_top_candidate(tmp_path: Path) -> None:
     # the plan said as much before anything ran
     pl = plan_loop(m, BASE, candidates=["cohesion", "rolling_resistance", "rig_friction_torque"],
                    design=make_design("small"), screen=CHEAP)["planned"]
-    assert len(ev.requests) == pl["round1"]["max"], " ".join(roles)
+    # both candidates passed (rig torque and cohesion): the contention's runs come on top, within the plan's bound
+    extra = [r for r in roles if r.startswith("refine:") or (r.startswith("replicate") and ":" in r)]
+    assert len(ev.requests) - len(extra) == pl["round1"]["max"], " ".join(roles)
+    assert len(ev.requests) <= pl["round1"]["max_with_contention"] and pl["contention"]["max"] > 0
     assert any("screened on a cheap fidelity" in n for n in s["notes"])
 
 

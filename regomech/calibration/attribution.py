@@ -49,7 +49,8 @@ def evaluate_candidate(lp: LoopRun, state: LoopState, e: Effect, fit: Mapping[st
     fam = lp.family(lp._dem_effects(effects))
     base = {"name": e.name, "kind": "apparatus" if not e.soil else "soil", "needs_dem": e.needs_dem,
             "description": e.description}
-    failed = [r for r in lp.runs if not r.ok and r.role in (f"design:{e.name}", f"confirm:{e.name}", f"screen:{e.name}")]
+    roles = (f"design:{e.name}", f"confirm:{e.name}", f"screen:{e.name}", f"refine:{e.name}")
+    failed = [r for r in lp.runs if not r.ok and r.role in roles]
     if not fam:
         why = failed[0].reason.splitlines()[0] if failed else "no run"
         status = "failed" if failed else "screened out"
@@ -73,7 +74,7 @@ def evaluate_candidate(lp: LoopRun, state: LoopState, e: Effect, fit: Mapping[st
               f"{sig['delta_bic_structured']:+.1f}, {sig['structured_explained']:.0%} of it explained)") if significant else (
         "not significant: " + ("error drop below {:.0%}".format(MIN_ERROR_DROP) if d_bic < DELTA_BIC_MAX else
                                f"delta BIC {d_bic:+.1f} not below {DELTA_BIC_MAX:g}"))
-    runs_used = [r for r in lp.runs if r.role in (f"design:{e.name}", f"confirm:{e.name}", f"screen:{e.name}")]
+    runs_used = [r for r in lp.runs if r.role in roles]
     return {**base, "status": status, "significant": significant, "values": values,
             "free": {s.key: sc.run.params.get(s.key) for s in lp.free},
             "error": sc.total, "channels": sc.errors["channels"], "chi2": sc.chi2, "bic": sc.bic, "aic": sc.aic,

@@ -155,6 +155,12 @@ def planned_runs(lp: LoopRun, ref: Mapping[str, float]) -> dict[str, Any]:
             row["note"] = "design + confirm at full fidelity only if the cheap screen ranks it among the top"
         per[e.name] = row
     first = len(full) + len(cheap)
+    # contention (regomech.calibration.contention): only when two or more candidates pass and one is a DEM
+    # effect; at most the replicates of each candidate's points and a refined fit with its replicates
+    reps = lp.n_replicates
+    cont = 0
+    if reps and len(lp.cands) > 1 and any(e.needs_dem for e in lp.cands):
+        cont = sum((per[e.name]["design"] + 1) * reps + 1 + reps if e.needs_dem else reps for e in lp.cands)
     r1: dict[str, Any]
     if lp.cheap is None or lp.screen is None:
         r1 = {"min": first + 1 + len(per), "max": first + 1 + len(per)}
@@ -165,8 +171,12 @@ def planned_runs(lp: LoopRun, ref: Mapping[str, float]) -> dict[str, Any]:
         r1 = {"min": low, "max": low + sum(top),
               "note": f"max with the top {n_top} candidate(s) confirmed (more only when others are within the "
                       "confounding margin of the last one)"}
+    r1["max_with_contention"] = r1["max"] + cont
     return {"design": lp.design.as_json(), "batch1": first, "batch1_full": len(full), "batch1_cheap": len(cheap),
             "per_candidate": per, "round1": r1,
+            "contention": {"max": cont, "note": "only when two or more candidates pass and one changes the DEM: "
+                                                f"{reps} replicate(s) of each contender's points, one refined fit each "
+                                                "with its replicates (regomech.calibration.contention)"},
             "later_rounds": "round >= 2: at most one confirming run per remaining candidate the surrogate predicts to pass"}
 
 

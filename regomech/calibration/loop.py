@@ -47,7 +47,10 @@ leg against one measurement (:mod:`regomech.calibration.measured`) and predicts 
    candidate is ``1 - SS_candidate / SS_current`` of the normalised squared residuals. With a
    cheap screen (:mod:`regomech.calibration.fidelity`) the DEM candidates' design runs are first
    made at a cheap fidelity (a shorter dig on a shorter bed) and ranked there; only the top ones get
-   full design and confirming runs.
+   full design and confirming runs. When two or more candidates pass and one of them changes the
+   DEM, each is first scored under its own realisation scatter (:mod:`regomech.calibration.contention`:
+   replicates at its points, a refit on the ensembles' means, chi2 + ln det C); one added that way
+   brings its covariance to the next round.
 
 6. **Other test.** The calibrated soil (``contact`` and ``grains.shape``; apparatus effects and the
    packing of this test's bed are not soil properties of the other test) runs the other test: a
@@ -112,12 +115,13 @@ from regomech.calibration.priors import apply_ties, prior_bounds
 from regomech.calibration.loop_priors import joint_anchor, prior_penalty
 from regomech.calibration.predict import OTHER_TEST, predict_other
 from regomech.calibration.surrogate import (
-    PSpec, Surrogate, build_increments, fit_bounded, param_value, surrogate_objective,
+    PSpec, Surrogate, build_increments, build_interactions, fit_bounded, param_value, surrogate_objective,
 )
 from regomech.calibration.report import report_markdown, summary_dict, write_plots
 from regomech.calibration.uncertainty import uncertainties
 from regomech.calibration.realisations import DEFAULT_REPLICATES, is_replicate, replicate_index, set_up_model_noise
 from regomech.calibration.attribution import decide, evaluate_candidate
+from regomech.calibration.contention import adopt, contend
 
 __all__ = ["DELTA_BIC_MAX", "MIN_ERROR_DROP", "Comparison", "Evaluator", "RunOutput", "model_study_dict", "run_loop", "loop_from_files"]
 
@@ -313,19 +317,21 @@ class LoopRun:
         return self.comp.bins_of_legs(frames) if isinstance(self.comp, JointComparison) else self.comp.bins_of(frames[0])
 
     # -- scoring
-    def score(self, run: RunOutput, output_effects: Sequence[str], k: int) -> Score:
+    def score(self, run: RunOutput, output_effects: Sequence[str], k: int, comp: Comparison | None = None) -> Score:
+        """``run`` scored with ``output_effects`` fitted exactly, under ``comp``'s covariance (default the loop's)."""
+        comp = self.comp if comp is None else comp
         y = self.vectors[run.case_id]
         specs = [s for e in output_effects for s in self.effect_specs(self.effect(e), run.study)]
         fitted: dict[str, dict[str, float]] = {}
         if specs:
-            f = surrogate_objective(self.comp, None, y, specs, {}, [], self.effect, self.penalty)
+            f = surrogate_objective(comp, None, y, specs, {}, [], self.effect, self.penalty)
             u, _ = fit_bounded(f, [(s.lo, s.hi) for s in specs])
             for s, v in zip(specs, u):
                 fitted.setdefault(s.effect or "", {})[s.param or ""] = float(v)
-        yo = self.comp.apply_outputs(y, [(self.effect(e), v) for e, v in fitted.items()])
+        yo = comp.apply_outputs(y, [(self.effect(e), v) for e, v in fitted.items()])
         out_keys = {f"{e}:{par}": v for e, vals in fitted.items() for par, v in vals.items()}
-        chi2 = self.comp.chi2(yo) + self.penalty({**run.params, **out_keys})
-        return Score(run, chi2, k, self.comp.size, self.comp.errors(yo), fitted, yo)
+        chi2 = comp.chi2(yo) + self.penalty({**run.params, **out_keys})
+        return Score(run, chi2, k, comp.size, comp.errors(yo), fitted, yo)
 
     def family(self, dem_effects: set[str]) -> list[RunOutput]:
         return [r for r in self.runs if r.ok and not is_replicate(r.role) and set(r.effects) == dem_effects]
@@ -335,15 +341,30 @@ class LoopRun:
         return min(scores, key=lambda s: s.chi2) if scores else None
 
     # -- surrogate fit of a model (free + effects) around an anchor
+    def surrogate(self, anchor: RunOutput, effects: Sequence[str], specs: Sequence[PSpec],
+                  vectors: Mapping[str, np.ndarray] | None = None) -> Surrogate:
+        """The surrogate around ``anchor`` of the DEM keys of ``specs``: the star families' increments,
+        and the interaction of each joint-design effect's pair (:func:`build_interactions`); on
+        ``vectors`` (default the runs' own: the contention stage passes its ensembles' means)."""
+        vecs = self.vectors if vectors is None else vectors
+        dem_keys = [s.key for s in specs if s.role != "output"]
+        inc = build_increments(self.runs, vecs, dem_keys, anchor)
+        sur = Surrogate(anchor, vecs[anchor.case_id], inc)
+        pairs = [tuple(e.key(p.name) for p in e.params) for e in map(self.effect, effects)
+                 if e.joint_design and e.needs_dem and len(e.params) == 2]
+        sur.interactions = build_interactions(sur, self.runs, vecs, [(a, b) for a, b in pairs])
+        return sur
+
     def surrogate_fit(
-        self, anchor: RunOutput, effects: Sequence[str], start: Mapping[str, float]
+        self, anchor: RunOutput, effects: Sequence[str], start: Mapping[str, float],
+        vectors: Mapping[str, np.ndarray] | None = None,
     ) -> tuple[dict[str, float], float, list[PSpec], Callable[[np.ndarray], float], np.ndarray]:
         anchor = joint_anchor(self, anchor, effects)
         specs: list[PSpec] = list(self.free)
         for e in effects:
             specs += self.effect_specs(self.effect(e), anchor.study)
-        dem_keys = [s.key for s in specs if s.role != "output"]
-        inc = build_increments(self.runs, self.vectors, dem_keys, anchor)
+        sur = self.surrogate(anchor, effects, specs, vectors)
+        inc = sur.inc
         fit_specs = []
         for s in specs:
             if s.role == "output":
@@ -356,7 +377,6 @@ class LoopRun:
                 else:
                     lo, hi = s.lo, s.hi
                 fit_specs.append(PSpec(s.key, lo, hi, s.role, s.effect, s.param, s.unit))
-        sur = Surrogate(anchor, self.vectors[anchor.case_id], inc)
         fixed = {s.key: param_value(anchor.params, s.key, anchor.study) for s in specs if s.role != "output"}
         f = surrogate_objective(self.comp, sur, None, fit_specs, fixed, [], self.effect, self.penalty)
         x0 = [start.get(s.key, fixed.get(s.key, 0.5 * (s.lo + s.hi))) for s in fit_specs]
@@ -439,10 +459,12 @@ class LoopRun:
                 screen_and_confirm(self, state, remaining, fits)
             for e in remaining:
                 results.append(evaluate_candidate(self, state, e, fits.get(e.name, {})))
+            contention = contend(self, state, results, rnd)  # two or more significant, one a DEM effect
             chosen, confounded = decide(results, self.effect, self.comp, [leg.m.kind for leg in self.legs])
             rounds.append({"round": rnd, "current_error": state.score.total, "current_bic": state.score.bic,
-                           "candidates": [{k: v for k, v in r.items() if k != "_score"} for r in results],
-                           "added": chosen["name"] if chosen else None, "confounded": confounded})
+                           "candidates": [{k: v for k, v in r.items() if not k.startswith("_")} for r in results],
+                           "added": chosen["name"] if chosen else None, "confounded": confounded,
+                           **({"contention": contention} if contention else {})})
             if confounded:
                 log(f"  round {rnd}: {confounded['message']}")
             for r in sorted(results, key=lambda r: r.get("error", math.inf)):
@@ -451,6 +473,7 @@ class LoopRun:
                     f"{r['explained_fraction']:.0%} [{r['status']}]" if r.get("error") is not None else f"[{r['status']}]"))
             if chosen is None:
                 break
+            adopt(self, chosen)  # added on its own scatter: the loop's comparison is now its
             sc: Score = chosen["_score"]
             params = {**sc.run.params}
             for eff, vals in sc.outputs.items():

@@ -24,7 +24,7 @@ from typing import Any
 from regomech.execution.layout import CASE_JSON, Event, case_dir, read_record
 
 #: Role prefixes that name the effect a run was made for (``design:bed_compaction``).
-EFFECT_ROLES = ("design", "confirm", "screen")
+EFFECT_ROLES = ("design", "confirm", "screen", "refine")
 #: The group of runs made for no effect (reference, baseline designs, replicates, the prediction).
 BASELINE = "baseline"
 _SECONDS = re.compile(r"^\s*([0-9.]+)\s*s\b")
@@ -43,7 +43,8 @@ def role_effect(role: str) -> str:
     """The effect a role is for (``confirm:wall_friction``, ``cheap/design:wall_friction`` -> ``wall_friction``),
     else ``baseline``."""
     head, sep, tail = role.removeprefix(CHEAP_PREFIX).partition(":")
-    return tail if sep and head in EFFECT_ROLES and tail else BASELINE
+    replicate = head == "replicate" or head.startswith("replicate-")  # an effect's point's replicate: replicate-2:crust
+    return tail if sep and (head in EFFECT_ROLES or replicate) and tail else BASELINE
 
 
 def format_duration(seconds: float) -> str:

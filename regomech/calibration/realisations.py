@@ -58,15 +58,18 @@ NO_REPLICATES = ("not measured: the design has 0 replicates, so the model's real
                  "BIC use the measurement noise alone (delta BIC is overstated) and the intervals have no seed part")
 
 
-def replicate_role(k: int) -> str:
-    """The role of replicate ``k`` (1-based; bed seed + k): ``replicate``, ``replicate-2``, ..."""
+def replicate_role(k: int, effect: str = "") -> str:
+    """The role of replicate ``k`` (1-based; bed seed + k): ``replicate``, ``replicate-2``, ...; made for
+    an effect's point (:mod:`regomech.calibration.contention`): ``replicate-2:crust``."""
     if k < 1:
         raise ValueError(f"replicate index must be >= 1, got {k}")
-    return REPLICATE if k == 1 else f"{REPLICATE}-{k}"
+    base = REPLICATE if k == 1 else f"{REPLICATE}-{k}"
+    return f"{base}:{effect}" if effect else base
 
 
 def replicate_index(role: str) -> int:
     """``k`` of a replicate role (its bed seed offset); 0 for any other role."""
+    role = role.split(":", 1)[0]
     if role == REPLICATE:
         return 1
     head, sep, tail = role.partition("-")

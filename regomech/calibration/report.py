@@ -16,6 +16,7 @@ from regomech.util import save_figure_atomic
 from regomech.calibration.criteria import CONFOUND_MARGIN_BIC, DELTA_BIC_MAX, MIN_ERROR_DROP, SCREEN_FACTOR, fmt_value
 from regomech.calibration.compare import model_frame
 from regomech.calibration.states_only import ridge_into, ridge_markdown
+from regomech.calibration.contention import contention_markdown
 from regomech.calibration.signature import signature_markdown, signature_plots
 
 if TYPE_CHECKING:  # the loop calls the report; the report only reads its state
@@ -467,6 +468,7 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
              "Measurement noise: "
              + ", ".join(f"{c} {v:.3g} ({s['noise']['source'][c].split(' (')[0]})" for c, v in s["noise"]["sigma"].items())
              + ".\n")
+    L += contention_markdown(s["rounds"])
     L += signature_markdown(s, plots)
     p = s.get("prediction")
     if p:

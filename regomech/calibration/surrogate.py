@@ -67,20 +67,86 @@ class Increment:
         return float(self.xs.min()), float(self.xs.max())
 
 
-class Surrogate:
-    """Additive output-space surrogate around an anchor run: y(p) = y_A + sum_j [D_j(p_j) - D_j(a_j)]."""
+@dataclass(frozen=True)
+class Interaction:
+    """The interaction of two parameters that act only together (a crust's thickness and cohesion):
+    ``phi_a phi_b dy``, ``phi = (p - p_anchor) / (p_corner - p_anchor)``, with ``dy`` the additive
+    surrogate's miss at the factorial's far corner (the run differing from the anchor in both). It
+    is zero along both axes through the anchor, so the additive part stays as it was there, and the
+    surrogate passes through all four corners of a 2 x 2 factorial: bilinear in the pair."""
 
-    def __init__(self, anchor: RunOutput, y_anchor: np.ndarray, increments: dict[str, Increment]) -> None:
+    key_a: str
+    key_b: str
+    a0: float
+    a1: float
+    b0: float
+    b1: float
+    dy: np.ndarray
+
+    def __call__(self, p: Mapping[str, float]) -> np.ndarray:
+        if self.key_a not in p or self.key_b not in p:
+            return np.zeros_like(self.dy)
+        fa = (float(p[self.key_a]) - self.a0) / (self.a1 - self.a0)
+        fb = (float(p[self.key_b]) - self.b0) / (self.b1 - self.b0)
+        return fa * fb * self.dy
+
+
+class Surrogate:
+    """Output-space surrogate around an anchor run: y(p) = y_A + sum_j [D_j(p_j) - D_j(a_j)] (additive),
+    plus the :class:`Interaction` of any pair of parameters that act only together."""
+
+    def __init__(self, anchor: RunOutput, y_anchor: np.ndarray, increments: dict[str, Increment],
+                 interactions: Sequence[Interaction] = ()) -> None:
         self.anchor, self.y_anchor, self.inc = anchor, y_anchor, increments
         self.a = {k: param_value(anchor.params, k, anchor.study) for k in increments}
         self._d0 = {k: inc(self.a[k]) for k, inc in increments.items()}
+        self.interactions = list(interactions)
 
-    def __call__(self, p: Mapping[str, float]) -> np.ndarray:
+    def additive(self, p: Mapping[str, float]) -> np.ndarray:
         y = self.y_anchor.copy()
         for k, inc in self.inc.items():
             if k in p:
                 y = y + inc(p[k]) - self._d0[k]
         return y
+
+    def __call__(self, p: Mapping[str, float]) -> np.ndarray:
+        y = self.additive(p)
+        for term in self.interactions:
+            y = y + term(p)
+        return y
+
+
+def build_interactions(sur: Surrogate, runs: Sequence[RunOutput], vectors: Mapping[str, np.ndarray],
+                       pairs: Sequence[tuple[str, str]]) -> list[Interaction]:
+    """Each pair's :class:`Interaction` around ``sur``'s anchor: from the run that differs from the
+    anchor in both keys of the pair only, both within the increments' hulls (the nearest such run,
+    in units of the hulls); none where the pair has no such run or an increment is missing."""
+    out = []
+    anchor = sur.anchor
+    usable = [r for r in runs if r.ok and not is_replicate(r.role) and r.case_id in vectors]
+    for ka, kb in pairs:
+        if ka not in sur.inc or kb not in sur.inc:
+            continue
+        a0, b0 = sur.a[ka], sur.a[kb]
+        (la, ha), (lb, hb) = sur.inc[ka].hull, sur.inc[kb].hull
+        best: tuple[float, RunOutput] | None = None
+        for r in usable:
+            if differing_params(anchor, r) != {ka, kb}:
+                continue
+            xa, xb = param_value(r.params, ka, r.study), param_value(r.params, kb, r.study)
+            if not (la - 1e-12 <= xa <= ha + 1e-12 and lb - 1e-12 <= xb <= hb + 1e-12):
+                continue
+            dist = math.hypot((xa - a0) / ((ha - la) or 1.0), (xb - b0) / ((hb - lb) or 1.0))
+            if best is None or dist < best[0]:
+                best = (dist, r)
+        if best is None:
+            continue
+        r = best[1]
+        xa, xb = param_value(r.params, ka, r.study), param_value(r.params, kb, r.study)
+        p = {k: param_value(r.params, k, r.study) for k in sur.inc}
+        dy = np.asarray(vectors[r.case_id], dtype=float) - sur.additive(p)
+        out.append(Interaction(ka, kb, a0, xa, b0, xb, dy))
+    return out
 
 
 def build_increments(runs: Sequence[RunOutput], vectors: Mapping[str, np.ndarray], keys: Sequence[str],

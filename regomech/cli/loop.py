@@ -238,6 +238,9 @@ def _print_planned(plan: dict[str, Any], max_rounds: int) -> None:
     r1 = pl["round1"]
     span = f"{r1['min']}" if r1["min"] == r1["max"] else f"{r1['min']} to {r1['max']} ({r1['note']})"
     print(f"round 1 in all (batch 1, the baseline's and the candidates' confirmations): {span} DEM run(s)")
+    if pl["contention"]["max"]:
+        print(f"  + at most {pl['contention']['max']} DEM run(s) of contention ({pl['contention']['note']}): "
+              f"{r1['max_with_contention']} in all")
     print(f"later batches (round >= 2, up to --max-rounds {max_rounds} effects; the prediction) "
           "depend on these results; nothing was run")
 
