@@ -24,7 +24,6 @@ dig on a cold cache (~1 min each alone).
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import math
 import statistics
@@ -37,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import OUT, STUDIES, machine, machine_line, table, write_results  # noqa: E402
 
 from regomech.calibration.attribution import evaluate_candidate  # noqa: E402
+from regomech.calibration.contention import own_comparison, own_deviance  # noqa: E402
 from regomech.calibration.evaluator import Evaluator  # noqa: E402
 from regomech.calibration.loop import LoopRun, load_inputs  # noqa: E402
 from regomech.calibration.realisations import replicate_role  # noqa: E402
@@ -73,8 +73,7 @@ def main() -> int:
     lp = LoopRun(ms, bases, ev, CANDIDATES, lambda msg: print(msg, flush=True), 1, True, sources, args.replicates, None, None)
     res = lp.execute()
     state = res["baseline"]
-    n = lp.comp.size
-    d0 = state.score.chi2 + lp.comp.log_det() + state.score.k * math.log(n)
+    d0 = own_deviance(lp.comp, state.score.y, state.score.k)
     truth = json.loads(DATA.with_suffix(".truth.json").read_text())
     truth_params = {**truth["free"], **{f"crust:{k}": float(v) for k, v in truth["effects"]["crust"].items()}}
 
@@ -82,17 +81,15 @@ def main() -> int:
         reqs = [] if first is not None else [(params, "bench-point")]
         outs = lp.run(reqs + [(params, replicate_role(i)) for i in range(1, args.replicates + 1)])
         ys = ([lp.vectors[first.case_id]] if first is not None else []) + [lp.vectors[o.case_id] for o in outs if o.ok]
-        c = copy.deepcopy(lp.comp)
-        c.set_model_noise(*ys)
+        c = own_comparison(lp.comp, ys)
         row: dict[str, Any] = {"params": params, "runs": len(ys), "scatter": scatter(lp.comp, ys),
                                "chi2_shared": [lp.comp.chi2(y) for y in ys], "chi2_own": [c.chi2(y) for y in ys],
                                "log_det_own": c.log_det(),
-                               "delta_bic_own": [c.chi2(y) + c.log_det() + k * math.log(n) - d0 for y in ys]}
+                               "delta_bic_own": [own_deviance(c, y, k) - d0 for y in ys]}
         loo = []
         for i in range(len(ys)):
-            c2 = copy.deepcopy(lp.comp)
-            c2.set_model_noise(*[y for j, y in enumerate(ys) if j != i])
-            loo.append(c2.chi2(ys[i]) + c2.log_det() + k * math.log(n) - d0)
+            c2 = own_comparison(lp.comp, [y for j, y in enumerate(ys) if j != i])
+            loo.append(own_deviance(c2, ys[i], k) - d0)
         row["delta_bic_own_loo"] = loo
         return row
 

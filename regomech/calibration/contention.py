@@ -57,7 +57,7 @@ if TYPE_CHECKING:  # the loop calls these; they only read and extend its state
     from regomech.calibration.compare import Comparison
     from regomech.calibration.loop import LoopRun, LoopState
 
-__all__ = ["contenders", "contend", "adopt", "contention_markdown"]
+__all__ = ["contenders", "contend", "adopt", "own_comparison", "own_deviance", "contention_markdown"]
 
 REFINE = "refine"
 
@@ -98,10 +98,22 @@ def _points(lp: LoopRun, state: LoopState, r: Mapping[str, Any]) -> list[RunOutp
     return pts + ([best] if all(p.case_id != best.case_id for p in pts) else [])
 
 
+def own_comparison(comp: Comparison, realisations: Sequence[np.ndarray]) -> Comparison:
+    """A copy of ``comp`` whose model noise is these realisations' (bin vectors of one point at
+    several bed seeds): the covariance a point is scored under, its own."""
+    out = copy.deepcopy(comp)
+    out.set_model_noise(*realisations)
+    return out
+
+
+def own_deviance(comp: Comparison, y: np.ndarray, k: int) -> float:
+    """The Gaussian deviance of a model vector under ``comp``'s covariance with its normalisation,
+    ``chi2 + ln det C + k ln n``: comparable between covariances, as chi2 alone is not."""
+    return comp.chi2(y) + comp.log_det() + k * math.log(comp.size)
+
+
 def _own_comp(lp: LoopRun, members: Sequence[RunOutput]) -> Comparison:
-    comp = copy.deepcopy(lp.comp)
-    comp.set_model_noise(*[lp.vectors[m.case_id] for m in members])
-    return comp
+    return own_comparison(lp.comp, [lp.vectors[m.case_id] for m in members])
 
 
 def _score_point(lp: LoopRun, state: LoopState, name: str, run: RunOutput, d0: float) -> dict[str, Any] | None:
@@ -112,12 +124,11 @@ def _score_point(lp: LoopRun, state: LoopState, name: str, run: RunOutput, d0: f
     comp = _own_comp(lp, members)
     effects = (*state.effects, name)
     outs, k = lp._output_effects(effects), lp._k(effects)
-    n = comp.size
     log_det = comp.log_det()
     rows = []
     for m in members:
         sc = lp.score(m, outs, k, comp)
-        d_bic = sc.chi2 + log_det + k * math.log(n) - d0
+        d_bic = sc.chi2 - comp.chi2(sc.y) + own_deviance(comp, sc.y, k) - d0  # the priors' penalty kept
         sig = signature(comp, state.score.y, sc.y, k - state.score.k)
         rows.append({"case_id": m.case_id, "role": m.role, "seed_offset": replicate_index(m.role), "delta_bic": d_bic,
                      "gain_structured": sig["gain_structured"], "score": d_bic - sig["gain_structured"],
@@ -170,7 +181,7 @@ def contend(lp: LoopRun, state: LoopState, results: list[dict[str, Any]], rnd: i
         lp.run(refine)
     # 2. own-covariance scores
     n = lp.comp.size
-    d0 = state.score.chi2 + lp.comp.log_det() + state.score.k * math.log(n)
+    d0 = state.score.chi2 - lp.comp.chi2(state.score.y) + own_deviance(lp.comp, state.score.y, state.score.k)
     record: dict[str, Any] = {"round": rnd, "contenders": names,
                               "current": {"chi2": state.score.chi2, "log_det": lp.comp.log_det(), "k": state.score.k,
                                           "bins": n}, "replicate_runs": len(reqs) + sum(
