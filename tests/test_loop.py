@@ -266,6 +266,7 @@ def crust(evaluator: Evaluator, tmp_path_factory: pytest.TempPathFactory) -> dic
 
 @pytest.mark.engine
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # its fixture runs the loop with the contention's replicates: 10 min alone on 2 cores
 def test_crust_is_named_or_said_confounded(crust: dict[str, Any]) -> None:
     """A cohesive crust (top 2 cm) changes torque and sinkage; a rig torque is a constant offset of the
     torque alone. The loop names the crust, or says confounded naming the crust and adds neither.
@@ -290,6 +291,7 @@ def test_crust_is_named_or_said_confounded(crust: dict[str, Any]) -> None:
 
 @pytest.mark.engine
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # the cell's loops run the contention's replicates: 6.5 min alone on 2 cores
 @pytest.mark.parametrize(
     ("fixture", "dataset", "effect", "parameter", "tolerance"),
     [

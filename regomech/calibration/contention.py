@@ -22,8 +22,8 @@ significant candidates and at least one of them needs DEM runs (and the design h
    (``set_model_noise``: per series a level and per bin the rest, as for ``C0``) by the Gaussian
    deviance. Per realisation ``i`` of the point,
    ``delta BIC_i = chi2_C(y_i) + ln det C + k ln n - (chi2_C0(y_current) + ln det C0 + k_current ln n)``,
-   with the structured gain ``g_i`` of its signature under the same ``C``
-   (:func:`~regomech.calibration.signature.signature`). The point's score is the (lower) **median**
+   with the structured gain ``g_i`` of its signature under the current model's covariance ``C0``
+   (:func:`~regomech.calibration.signature.signature`; why, below). The point's score is the (lower) **median**
    over its realisations of ``delta BIC_i - g_i`` (one run at a noisy point is as likely lucky as
    not; the median is not the selected best), and the candidate's is its best point's. The candidate's
    record takes that realisation's delta BIC and signature, so
@@ -35,9 +35,14 @@ significant candidates and at least one of them needs DEM runs (and the design h
    its realisations the loop's, so the next round, and the intervals, are scored under the model
    the loop now has (:func:`adopt`).
 
-The structure bonus when the covariances differ: each candidate's structured gain is measured under
-the covariance its deviance is scored under (its own), so its score stays one number of one
-Gaussian model of the data.
+The structure bonus when the covariances differ: the deviance is each candidate's own, but the
+structured gain is measured for all of them under the current model's covariance. It says how much
+of the residual's structure (data - current model) a candidate explains, and that residual, its
+structure and its scatter are the current model's, the same for every contender. Measured under a
+candidate's own covariance instead, a candidate with a tight scatter has every chi2 of the residual
+inflated and its gain with it: on ``triax_cohesion`` rolling resistance's own structured gain came to
+935 against cohesion's 575 (under C0: 336 and 352), and rolling resistance was named for an injected
+cohesion.
 """
 from __future__ import annotations
 
@@ -129,7 +134,7 @@ def _score_point(lp: LoopRun, state: LoopState, name: str, run: RunOutput, d0: f
     for m in members:
         sc = lp.score(m, outs, k, comp)
         d_bic = sc.chi2 - comp.chi2(sc.y) + own_deviance(comp, sc.y, k) - d0  # the priors' penalty kept
-        sig = signature(comp, state.score.y, sc.y, k - state.score.k)
+        sig = signature(lp.comp, state.score.y, sc.y, k - state.score.k)  # the structure: the current model's covariance
         rows.append({"case_id": m.case_id, "role": m.role, "seed_offset": replicate_index(m.role), "delta_bic": d_bic,
                      "gain_structured": sig["gain_structured"], "score": d_bic - sig["gain_structured"],
                      "_sig": sig, "_sc": sc})
