@@ -54,6 +54,26 @@ def test_every_effect_declares_kinds_params_and_why_not() -> None:
         fx.Effect("x", "x", ("dig",), (fx.Param("a", "-", 0, 1, 0),))
 
 
+def test_grain_size_scale_scales_every_radius_and_the_step_with_it() -> None:
+    """The coarse-graining scale: radii x scale, mass fractions kept, a log-normal's median scaled,
+    the study untouched at 1; the automatic step is linear in the radius (Rayleigh and Hertz times
+    both scale with r at a fixed stress), so it scales by the same factor."""
+    from regomech.study.timestep import decide_timestep
+
+    e = fx.get_effect("grain_size_scale")
+    assert set(e.kinds) == {"wheel", "triaxial", "slip_curve"} and e.needs_dem and e.soil
+    d = _wheel()
+    big = _valid(e.study(d, {"scale": 1.2}))
+    base = _valid(d)
+    assert big.grains.size.radii_m == pytest.approx(tuple(1.2 * r for r in base.grains.size.radii_m))
+    assert big.grains.size.mass_fractions == base.grains.size.mass_fractions
+    assert _valid(e.study(d, e.off_values(d))).param_hash() == base.param_hash()
+    assert decide_timestep(big, "wheel").dt_s == pytest.approx(1.2 * decide_timestep(base, "wheel").dt_s, rel=1e-9)
+    logn = copy.deepcopy(d)
+    logn["grains"]["size"] = {"kind": "lognormal", "median_radius_m": 0.004, "sigma": 0.2}
+    assert _valid(e.study(logn, {"scale": 0.9})).grains.size.median_radius_m == pytest.approx(0.0036)
+
+
 def test_considered_lists_every_effect_with_a_reason() -> None:
     rows = fx.considered(["triaxial"])
     assert [e.name for e, _, _ in rows] == list(fx.CATALOGUE)

@@ -66,8 +66,9 @@ def test_catalogue_has_the_effects_each_off_in_the_baseline() -> None:
             assert study_from_dict(copy.deepcopy(off)).param_hash() == study_from_dict(copy.deepcopy(d)).param_hash(), e.name
     assert not fx.get_effect("rig_friction_torque").needs_dem
     assert not fx.get_effect("rig_friction_torque").soil
-    assert [e.name for e in fx.effects_for("triaxial")] == ["cohesion", "rolling_resistance", "bed_compaction"]
-    assert len(fx.effects_for("wheel")) == 9
+    assert [e.name for e in fx.effects_for("triaxial")] == ["cohesion", "rolling_resistance", "bed_compaction",
+                                                            "grain_size_scale"]
+    assert len(fx.effects_for("wheel")) == 10
 
 
 def test_effects_render_as_valid_studies() -> None:

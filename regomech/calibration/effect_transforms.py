@@ -106,6 +106,22 @@ def apply_elongated(d: StudyDict, v: Mapping[str, float]) -> StudyDict:
     return d
 
 
+def apply_size_scale(d: StudyDict, v: Mapping[str, float]) -> StudyDict:
+    """Every grain radius x ``scale`` (a discrete distribution's radii, a log-normal's median; mass
+    fractions and the spread kept): the coarse-graining scale of the DEM soil. At 1 the study is
+    left as declared."""
+    f = float(v["scale"])
+    if abs(f - 1.0) <= 1e-12:
+        return d
+    size = dict(get_dotted(d, "grains.size") or {})
+    if size.get("kind", "discrete") == "lognormal":
+        size["median_radius_m"] = float(f"{float(size['median_radius_m']) * f:.12g}")
+    else:
+        size["radii_m"] = [float(f"{float(r) * f:.12g}") for r in size["radii_m"]]
+    set_dotted(d, "grains.size", size)
+    return d
+
+
 def pour_field(d: Mapping[str, Any]) -> str:
     return "triaxial.consolidation_friction" if kind_of(d) == "triaxial" else "bed.fill_friction"
 

@@ -39,7 +39,8 @@ from regomech.errors import ConfigError
 from regomech.util import get_dotted
 from regomech.calibration.effect_transforms import (
     DENSE_LAYER_FILL_FRICTION, LOAD_SINKAGE_EXPONENT, MEASUREMENT_KINDS, StudyDict, apply_cohesion, apply_compaction,
-    apply_crust, apply_dense_layer, apply_elongated, apply_rolling, apply_wall_friction, aspect_start,
+    apply_crust, apply_dense_layer, apply_elongated, apply_rolling, apply_size_scale, apply_wall_friction,
+    aspect_start,
     depth_off, dp_offset_output, pour_off, rig_output, rolling_start, sinkage_offset_output, slip_load_output,
     soil_cohesion, start, kind_of, study_default,
 )
@@ -317,6 +318,14 @@ CATALOGUE: dict[str, Effect] = {
                           design=(0.5, 1.0), start_field="contact.wall_friction"),),
             apply=apply_wall_friction,
             not_for={"triaxial": _NO_CELL_WALL_FRICTION},
+        ),
+        Effect(
+            name="grain_size_scale",
+            description="the grains' size, the coarse-graining scale of the DEM soil: every radius in grains.size x scale "
+            "(mass fractions and spread kept; the time step follows the smallest grain)",
+            kinds=("wheel", "triaxial", "slip_curve"),
+            params=(Param("scale", "-", 0.8, 1.25, 1.0, "factor on every grain radius", design=(0.5, 0.9)),),
+            apply=apply_size_scale,
         ),
         Effect(
             name="rig_friction_torque",
