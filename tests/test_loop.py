@@ -208,20 +208,25 @@ def _confounded_or_added(s: dict[str, Any], effect: str, rivals: tuple[str, ...]
 
 @pytest.mark.engine
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=False,
-    reason="session 9, with each series' level one error: the dig alone does not carry the compaction. The "
-    "baseline at friction 0.66 fits it with chi2 5.4 on 20 bins (bed_compaction delta BIC +8.2, rig +2.3): a denser "
-    "bed mostly lowers the sinkage as a whole, within the bed-to-bed level scatter, and a higher friction does the "
-    "same, so nothing is added and friction's interval [0.555, 0.7] misses the truth 0.45. With the bed's measured "
-    "density beside the dig (wheel_compaction_density, below) the loop names it",
-)
 def test_compaction_is_attributed_to_the_soil_or_said_confounded(compaction: dict[str, Any]) -> None:
     """A denser bed sinks less. On this small dig bed compaction and rolling resistance (and cohesion)
     both lower the sinkage and differ in torque by about the DEM scatter. The loop either names bed
     compaction, with the right pour friction, or says "confounded" naming it and a rival and adds
-    neither; it never blames the rig, and never names a rival alone."""
+    neither; it never blames the rig, and never names a rival alone. Or, as this dig alone does (a
+    denser bed mostly lowers the sinkage as a whole, within the bed-to-bed scatter, as a higher
+    friction does): it adds nothing and says bed compaction is confounded with the friction, whose
+    interval holds only without it, the compaction's fit moving the friction toward the truth, and
+    the bed's measured density as what would separate them (wheel_compaction_density, below)."""
     assert "rig_friction_torque" not in _added(compaction)
+    with_free = compaction["confounded_with_free"]
+    if not _added(compaction) and with_free:
+        (c,) = [c for c in with_free if c["effect"] == "bed_compaction"]
+        m = c["free"]["contact.friction"]
+        mu = truth("wheel_compaction")["free"]["contact.friction"]
+        assert abs(m["with_effect"] - mu) < abs(m["without"] - mu)
+        assert compaction["uncertainties"]["contact.friction"]["confounded_with"][0]["effect"] == "bed_compaction"
+        assert "bulk density" in c["message"] and abs(c["delta_chi2"]) < c["margin"]
+        return
     if _confounded_or_added(compaction, "bed_compaction", ("rolling_resistance", "cohesion")):
         return
     assert compaction["channels_after"]["sinkage_m"] <= 0.3 * compaction["channels_before"]["sinkage_m"]

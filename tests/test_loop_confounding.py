@@ -97,3 +97,48 @@ def test_loop_reports_confounded_candidates(tmp_path: Path, monkeypatch: pytest.
 def test_margin_is_strict(gap: float) -> None:
     chosen, info = decide([_result("cohesion", -50.0), _result("bed_compaction", -50.0 + gap)], get_effect, None, ["wheel"])
     assert chosen is None and info is not None
+
+
+def _stand_in_loop(chi2: float, params: dict[str, float]) -> tuple[Any, Any]:
+    from types import SimpleNamespace
+
+    final = SimpleNamespace(score=SimpleNamespace(chi2=chi2), params=params)
+    return SimpleNamespace(effect=get_effect, realisations=[]), final
+
+
+def _last_round(cand_chi2: float, friction: float, significant: bool = False) -> list[dict[str, Any]]:
+    c = {"name": "bed_compaction", "significant": significant, "chi2": cand_chi2, "delta_bic": cand_chi2 - 5.0 + 3.0,
+         "values": {"pour_friction": 0.1}, "free": {"contact.friction": friction}}
+    return [{"round": 1, "added": None, "candidates": [c]}]
+
+
+def test_an_effect_the_free_parameter_trades_against_is_said_confounded_with_it() -> None:
+    """A candidate as good as the current model within the margin (not better), whose fit moves a
+    free parameter outside that parameter's interval: the pair is named, the span over both fits and
+    what would separate them are given, and nothing else is claimed."""
+    from regomech.calibration.attribution import confounded_with_free
+
+    lp, final = _stand_in_loop(5.0, {"contact.friction": 0.66})
+    unc = {"contact.friction": {"interval": [0.555, 0.7]}}
+    (c,) = confounded_with_free(lp, final, _last_round(5.0 + 0.5 * CONFOUND_MARGIN_BIC, 0.45), unc)
+    assert c["effect"] == "bed_compaction" and c["delta_chi2"] == pytest.approx(0.5 * CONFOUND_MARGIN_BIC)
+    m = c["free"]["contact.friction"]
+    assert m["with_effect"] == 0.45 and m["without"] == 0.66 and m["span"] == [0.45, 0.7]
+    assert c["message"].startswith("confounded: bed_compaction and contact.friction")
+    assert "bulk density" in c["message"] and "neither is decided" in c["message"]
+
+
+@pytest.mark.parametrize("case", ["inside", "worse", "significant", "added"])
+def test_no_confounding_is_claimed_where_the_data_decide(case: str) -> None:
+    """Not claimed when the candidate's free parameter stays inside the interval, when its chi2 is
+    worse by the margin or more (the data exclude it), when it is significant (then it is decided
+    elsewhere), or in a round that added an effect."""
+    from regomech.calibration.attribution import confounded_with_free
+
+    lp, final = _stand_in_loop(5.0, {"contact.friction": 0.66})
+    unc = {"contact.friction": {"interval": [0.555, 0.7]}}
+    rounds = {"inside": _last_round(6.0, 0.6), "worse": _last_round(5.0 + CONFOUND_MARGIN_BIC, 0.45),
+              "significant": _last_round(6.0, 0.45, significant=True), "added": _last_round(6.0, 0.45)}[case]
+    if case == "added":
+        rounds[-1]["added"] = "cohesion"
+    assert confounded_with_free(lp, final, rounds, unc) == []

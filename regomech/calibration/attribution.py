@@ -33,14 +33,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from regomech.calibration.compare import Comparison
-from regomech.calibration.criteria import CONFOUND_MARGIN_BIC, DELTA_BIC_MAX, MIN_ERROR_DROP
+from regomech.calibration.criteria import CONFOUND_MARGIN_BIC, DELTA_BIC_MAX, MIN_ERROR_DROP, fmt_value
 from regomech.calibration.effects import Effect
 from regomech.calibration.signature import ranking_score, signature
 
 if TYPE_CHECKING:  # the loop calls these; they only read its state
     from regomech.calibration.loop import LoopRun, LoopState
 
-__all__ = ["evaluate_candidate", "decide", "separation"]
+__all__ = ["evaluate_candidate", "decide", "separation", "confounded_with_free"]
 
 
 def evaluate_candidate(lp: LoopRun, state: LoopState, e: Effect, fit: Mapping[str, Any]) -> dict[str, Any]:
@@ -155,3 +155,55 @@ def decide(results: list[dict[str, Any]], effect: Callable[[str], Effect], comp:
             "bic": {r["name"]: r["bic"] for r in group}, "score": {r["name"]: ranking_score(r) for r in group},
             "separated_by": seps, "message": _say(group, sep)}
     return None, info
+
+
+def confounded_with_free(lp: LoopRun, final: LoopState, rounds: Sequence[Mapping[str, Any]],
+                         unc: Mapping[str, Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Effects the data do not exclude and the free parameters cannot be told from.
+
+    In the last round (where nothing was added), a candidate that is not significant but whose best
+    fit is as good as the current model within the realisations' noise -- its chi2 within the larger of
+    :data:`~regomech.calibration.criteria.CONFOUND_MARGIN_BIC` and the spread of chi2 over the
+    reference's realisations (the same model on other beds), only not better -- while a free parameter sits
+    there outside that parameter's interval: the interval holds only if the effect is absent, which
+    the data do not say. Each such pair is reported as confounded, with the span of the parameter
+    over both fits and what would separate them (the effect's ``separated_by``), and the parameter's
+    uncertainty record says so. Nothing is added: the data cannot ask for the effect."""
+    if not rounds or rounds[-1].get("added") is not None:
+        return []
+    # how far the bed's realisation alone moves chi2: the reference and its replicates, one model
+    spread = 0.0
+    if len(lp.realisations) >= 2:
+        chis = [lp.comp.chi2(y) for y in lp.realisations]
+        spread = float(max(chis) - min(chis))
+    margin = max(CONFOUND_MARGIN_BIC, spread)
+    out = []
+    for c in rounds[-1]["candidates"]:
+        if c.get("significant") or c.get("chi2") is None or not c.get("free"):
+            continue
+        d_chi2 = float(c["chi2"]) - final.score.chi2
+        if abs(d_chi2) >= margin:
+            continue
+        moved: dict[str, dict[str, Any]] = {}
+        for key, v in c["free"].items():
+            iv = (unc.get(key) or {}).get("interval") or (unc.get(key) or {}).get("range")
+            if v is None or not iv or iv[0] <= v <= iv[1]:
+                continue
+            moved[key] = {"with_effect": float(v), "without": final.params.get(key), "interval": list(iv),
+                          "span": [min(float(iv[0]), float(v)), max(float(iv[1]), float(v))]}
+        if not moved:
+            continue
+        e = lp.effect(c["name"])
+        hint = e.separated_by
+        values = ", ".join(f"{k} {fmt_value(v)}" for k, v in (c.get("values") or {}).items())
+        msg = (f"confounded: {c['name']} and {', '.join(moved)} on this data: {c['name']}'s best fit ({values}; "
+               + ", ".join(f"{k} = {fmt_value(m['with_effect'])}" for k, m in moved.items())
+               + f") is within {margin:.3g} of the current model in chi2 ({d_chi2:+.1f}; delta BIC "
+               f"{c['delta_bic']:+.1f} with its parameters), so the data do not exclude it, and "
+               + "; ".join(f"{k}'s interval [{fmt_value(m['interval'][0])}, {fmt_value(m['interval'][1])}] holds only "
+                           f"without it (over both: [{fmt_value(m['span'][0])}, {fmt_value(m['span'][1])}])"
+                           for k, m in moved.items())
+               + "; neither is decided" + (f"; {hint} would separate them" if hint else ""))
+        out.append({"effect": c["name"], "free": moved, "delta_chi2": d_chi2, "delta_bic": c["delta_bic"],
+                    "margin": margin, "realisation_chi2_spread": spread, "separated_by": hint, "message": msg})
+    return out

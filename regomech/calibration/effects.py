@@ -104,7 +104,9 @@ class Effect:
     measurement's apparatus. ``excluded_by``: study fields whose declaration conflicts with how the
     effect is built (not a candidate then). ``settings`` are fixed values the fit does not touch.
     ``joint_design``: the parameters act only together (a crust needs a thickness and a cohesion),
-    so :meth:`design_points` varies them together.
+    so :meth:`design_points` varies them together. ``separated_by``: the measurement that would tell
+    the effect from the free parameters it trades against, said when the data cannot
+    (:func:`~regomech.calibration.attribution.confounded_with_free`).
     """
 
     name: str
@@ -118,6 +120,7 @@ class Effect:
     not_for: Mapping[str, str] = field(default_factory=dict)
     settings: Mapping[str, Any] = field(default_factory=dict)
     joint_design: bool = False
+    separated_by: str = ""  # what would tell the effect from the free parameters it trades against
 
     def __post_init__(self) -> None:
         bad = [k for k in self.kinds if k not in MEASUREMENT_KINDS]
@@ -279,6 +282,8 @@ CATALOGUE: dict[str, Effect] = {
                       design=(0.5, 1.0), toward="lo"),
             ),
             apply=apply_compaction,
+            separated_by="the prepared bed's bulk density measured beside the test ([states] bed_bulk_density_kgm3; for a "
+            "cell, consolidated_void_ratio)",
             excluded_by=("bed.target_bulk_density_kgm3", "bed.target_porosity", "bed.fill_friction",
                          "bed.layers", "triaxial.consolidation_friction"),
         ),

@@ -120,7 +120,7 @@ from regomech.calibration.surrogate import (
 from regomech.calibration.report import report_markdown, summary_dict, write_plots
 from regomech.calibration.uncertainty import uncertainties
 from regomech.calibration.realisations import DEFAULT_REPLICATES, is_replicate, replicate_index, set_up_model_noise
-from regomech.calibration.attribution import decide, evaluate_candidate
+from regomech.calibration.attribution import confounded_with_free, decide, evaluate_candidate
 from regomech.calibration.contention import adopt, contend
 
 __all__ = ["DELTA_BIC_MAX", "MIN_ERROR_DROP", "Comparison", "Evaluator", "RunOutput", "model_study_dict", "run_loop", "loop_from_files"]
@@ -484,9 +484,14 @@ class LoopRun:
             log(f"round {rnd}: added {chosen['name']} -> error {sc.total:.4g}")
         final = state
         unc = uncertainties(self, final)
+        with_free = confounded_with_free(self, final, rounds, unc)  # an effect the free parameters cannot be told from
+        for c in with_free:
+            log(f"  round {rounds[-1]['round']}: {c['message']}")
+            for key, m in c["free"].items():
+                unc[key].setdefault("confounded_with", []).append({"effect": c["effect"], **m})
         wall = time.monotonic() - t0
         return {"baseline": baseline, "final": final, "rounds": rounds, "uncertainties": unc, "wall_s": wall,
-                "notes": self.notes()}
+                "notes": self.notes(), "confounded_with_free": with_free}
 
     def _dem_effects(self, effects: Sequence[str]) -> set[str]:
         return {e for e in effects if self.effect(e).needs_dem}

@@ -160,6 +160,7 @@ def summary_dict(lp: LoopRun, res: dict[str, Any], prediction: dict[str, Any] | 
         "measurements": measurements_json(lp, baseline, final, out),
         "constrained_by": {k: u["constrained_by"] for k, u in unc.items() if "constrained_by" in u},
         "confounded": [{"round": r["round"], **r["confounded"]} for r in res["rounds"] if r.get("confounded")],
+        "confounded_with_free": res.get("confounded_with_free", []),
         "measured": measured_json(m, out),
         "study": relative(study_source, out),
         "kind": m.kind,
@@ -413,6 +414,8 @@ def report_markdown(s: dict[str, Any], plots: Mapping[str, str]) -> str:
     L.append("")
     for c in s.get("confounded", []):
         L.append(f"**Round {c['round']}, {c['message']}.**\n")
+    for c in s.get("confounded_with_free", []):
+        L.append(f"**{c['message'][0].upper()}{c['message'][1:]}.**\n")
     if s.get("priors"):
         L.append("## Priors and ties\n")
         for pr in s["priors"]:
