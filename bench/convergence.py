@@ -36,7 +36,7 @@ collision times at the experiment's peak overlap).
   the larger end of the interval, at 95 %).
 
 Run: ``.venv/bin/python bench/convergence.py [--quick] [--only triaxial|wheel|testbed]
-[--repeats N] [--resume] [--budget-s S]``. The triaxial sweep writes results/convergence.json,
+[--repeats N] [--resume] [--budget-s S] [--jobs J]``. The triaxial sweep writes results/convergence.json,
 the ensembles results/convergence_ensemble.json (``--only`` keeps the other experiments'
 recorded results).
 """
@@ -50,6 +50,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, as_completed, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -269,51 +270,71 @@ def wait_for_load(ours_just_ran: bool, max_load: float = MAX_LOAD) -> None:
         time.sleep(30)
 
 
+def _run_one(ex: Ensemble, base: Study, auto: float, bed_dir: Path, k: int, f: float, resume: bool) -> dict[str, Any]:
+    """Replicate ``k`` at ``f`` x the automatic step, or its record when ``resume`` finds it for this study."""
+    gap = k * GAP_STEP_M
+    st = with_gap(at_step(base, f * auto), ex.name, gap)
+    out = C.OUT / "convergence" / "ensemble" / f"{ex.name}_{f:g}_rep{k}"
+    rec = out / "quantities.json"
+    h = study_hash(st)
+    if resume and rec.is_file() and json.loads(rec.read_text()).get("study_hash") == h:
+        row = json.loads(rec.read_text())
+        row["resumed"] = True
+        return row
+    t0 = time.monotonic()
+    row = {"experiment": ex.name, "factor": f, "dt_s": f * auto, "replicate": k,
+           "start_gap_plus_um": gap * 1e6, "study_hash": h, "error": None}
+    try:
+        row.update(ex.run(st, out, bed_dir))
+    except EngineError as e:  # keep the failure; the ensemble statistics leave it out
+        row["error"] = str(e).splitlines()[0]
+    row["wall_s"] = time.monotonic() - t0
+    row["loadavg_after"] = C.loadavg()
+    out.mkdir(parents=True, exist_ok=True)
+    rec.write_text(json.dumps(row, indent=1))
+    return row
+
+
 def ensemble_rows(ex: Ensemble, mode: str, n: int, resume: bool, budget_s: float | None,
-                  factors: tuple[float, ...] = ENSEMBLE_FACTORS, max_load: float = MAX_LOAD) -> list[dict[str, Any]]:
-    """Run ``n`` replicates at each of ``factors`` x the automatic step, interleaved.
+                  factors: tuple[float, ...] = ENSEMBLE_FACTORS, max_load: float = MAX_LOAD,
+                  jobs: int = 1) -> list[dict[str, Any]]:
+    """Run ``n`` replicates at each of ``factors`` x the automatic step, interleaved, ``jobs`` at a time.
 
     With ``resume`` a run whose recorded quantities match its study (hash) is not rerun. With
-    ``budget_s`` no further replicate is started once the time spent plus the last replicate's
-    time would exceed it."""
+    ``budget_s`` no further run is started once the time spent plus the mean time of a finished
+    run would exceed it. Each run is one engine rank on the same bed restart, so runs in parallel
+    give the same numbers as in series (the engine is deterministic for a given rank count)."""
     base = ex.base(mode)
     bed_dir = C.ensure_bed(base, ranks=1, engine=C.make_engine(1, rusage=False))
     auto = base.dt_s(ex.name)
-    rows: list[dict[str, Any]] = []
-    t_start, last_rep_s, ran = time.monotonic(), 0.0, False
-    for k in range(n):
-        if budget_s is not None and k and time.monotonic() - t_start + last_rep_s > budget_s:
-            print(f"  {ex.name}: budget {budget_s:.0f} s reached after {k} replicates per step", flush=True)
-            break
-        t_rep = time.monotonic()
-        for f in factors:
-            gap = k * GAP_STEP_M
-            st = with_gap(at_step(base, f * auto), ex.name, gap)
-            out = C.OUT / "convergence" / "ensemble" / f"{ex.name}_{f:g}_rep{k}"
-            rec = out / "quantities.json"
-            h = study_hash(st)
-            if resume and rec.is_file() and json.loads(rec.read_text()).get("study_hash") == h:
-                row = json.loads(rec.read_text())
-                row["resumed"] = True
-            else:
-                wait_for_load(ran, max_load)
-                t0 = time.monotonic()
-                row = {"experiment": ex.name, "factor": f, "dt_s": f * auto, "replicate": k,
-                       "start_gap_plus_um": gap * 1e6, "study_hash": h, "error": None}
-                try:
-                    row.update(ex.run(st, out, bed_dir))
-                except EngineError as e:  # keep the failure; the ensemble statistics leave it out
-                    row["error"] = str(e).splitlines()[0]
-                row["wall_s"] = time.monotonic() - t0
-                row["loadavg_after"] = C.loadavg()
-                out.mkdir(parents=True, exist_ok=True)
-                rec.write_text(json.dumps(row, indent=1))
-                ran = True
-            rows.append(row)
-            q = ", ".join(f"{x.key} {row[x.key] * x.scale:{x.fmt}}" for x in ex.quantities if row.get(x.key) is not None)
-            print(f"  {ex.name} x{f:g} rep {k}: {q or row.get('error')} ({row.get('wall_s', 0):.0f} s)", flush=True)
-        last_rep_s = time.monotonic() - t_rep
-    return rows
+    tasks = [(k, f) for k in range(n) for f in factors]
+    rows: dict[tuple[int, float], dict[str, Any]] = {}
+    t_start = time.monotonic()
+
+    def show(row: dict[str, Any]) -> None:
+        q = ", ".join(f"{x.key} {row[x.key] * x.scale:{x.fmt}}" for x in ex.quantities if row.get(x.key) is not None)
+        print(f"  {ex.name} x{row['factor']:g} rep {row['replicate']}: {q or row.get('error')} "
+              f"({row.get('wall_s', 0):.0f} s)", flush=True)
+
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+        pending: dict[Future[dict[str, Any]], tuple[int, float]] = {}
+        for k, f in tasks:
+            # the first run alone: it builds the wheel mesh (gmsh's state is per process) into the cache
+            while len(pending) >= (max(1, jobs) if rows else 1):
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    rows[pending.pop(fut)] = row = fut.result()
+                    show(row)
+            ran = [r.get("wall_s", 0.0) for r in rows.values() if not r.get("resumed")]
+            if budget_s is not None and ran and time.monotonic() - t_start + sum(ran) / len(ran) > budget_s:
+                print(f"  {ex.name}: budget {budget_s:.0f} s reached at replicate {k}", flush=True)
+                break
+            wait_for_load(bool(ran) or bool(pending), max_load + len(pending))
+            pending[pool.submit(_run_one, ex, base, auto, bed_dir, k, f, resume)] = (k, f)
+        for fut in as_completed(list(pending)):
+            rows[pending[fut]] = row = fut.result()
+            show(row)
+    return [rows[t] for t in tasks if t in rows]
 
 
 def t975(df: float) -> float:
@@ -424,7 +445,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="ensembles: step factors, largest first (default 1,0.5); each is compared with the next")
     p.add_argument("--max-load", type=float, default=MAX_LOAD,
                    help=f"ensembles: start a run only below this load average (default {MAX_LOAD}; the quantities do not depend on it)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="ensembles: runs at a time, one engine rank each (default 1)")
     args = p.parse_args(argv)
+    if args.jobs < 1:
+        p.error(f"--jobs {args.jobs}: at least 1")
     ens_factors = tuple(float(x) for x in args.factors.split(","))
     if len(ens_factors) < 2 or list(ens_factors) != sorted(ens_factors, reverse=True) or min(ens_factors) <= 0:
         p.error(f"--factors {args.factors}: at least two positive factors, largest first")
@@ -454,7 +479,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n{name}: ensembles of {n} at {' and '.join(f'{f:g}' for f in ens_factors)} x the automatic step",
               flush=True)
         t0 = time.monotonic()
-        rows = ensemble_rows(ex, mode, n, args.resume, args.budget_s, ens_factors, args.max_load)
+        rows = ensemble_rows(ex, mode, n, args.resume, args.budget_s, ens_factors, args.max_load, args.jobs)
         by_pair = {}
         for f1, f2 in zip(ens_factors, ens_factors[1:]):
             comps = [compare(rows, q, f1, f2) for q in ex.quantities]
