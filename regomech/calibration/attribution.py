@@ -33,14 +33,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from regomech.calibration.compare import Comparison
-from regomech.calibration.criteria import CONFOUND_MARGIN_BIC, DELTA_BIC_MAX, MIN_ERROR_DROP, fmt_value
+from regomech.calibration.criteria import CONFOUND_MARGIN_BIC, DELTA_BIC_MAX, MIN_ERROR_DROP, Score, fmt_value
 from regomech.calibration.effects import Effect
+from regomech.calibration.progress import EFFECT_ROLES
 from regomech.calibration.signature import ranking_score, signature
 
 if TYPE_CHECKING:  # the loop calls these; they only read its state
     from regomech.calibration.loop import LoopRun, LoopState
 
-__all__ = ["evaluate_candidate", "decide", "separation", "confounded_with_free"]
+__all__ = ["evaluate_candidate", "fitted_values", "decide", "separation", "confounded_with_free"]
 
 
 def evaluate_candidate(lp: LoopRun, state: LoopState, e: Effect, fit: Mapping[str, Any]) -> dict[str, Any]:
@@ -49,7 +50,7 @@ def evaluate_candidate(lp: LoopRun, state: LoopState, e: Effect, fit: Mapping[st
     fam = lp.family(lp._dem_effects(effects))
     base = {"name": e.name, "kind": "apparatus" if not e.soil else "soil", "needs_dem": e.needs_dem,
             "description": e.description}
-    roles = (f"design:{e.name}", f"confirm:{e.name}", f"screen:{e.name}", f"refine:{e.name}")
+    roles = tuple(f"{head}:{e.name}" for head in EFFECT_ROLES)
     failed = [r for r in lp.runs if not r.ok and r.role in roles]
     if not fam:
         why = failed[0].reason.splitlines()[0] if failed else "no run"
@@ -67,20 +68,25 @@ def evaluate_candidate(lp: LoopRun, state: LoopState, e: Effect, fit: Mapping[st
     explained = 1.0 - sc.errors["ss"] / cur.errors["ss"] if cur.errors["ss"] > 0 else 0.0
     sig = signature(lp.comp, cur.y, sc.y, sc.k - cur.k)
     significant = d_bic < DELTA_BIC_MAX and (drop >= MIN_ERROR_DROP or sig["structured"])
-    values = {k.split(":", 1)[1]: v for k, v in sc.run.params.items() if k.startswith(e.name + ":")}
-    values.update(sc.outputs.get(e.name, {}))
     status = ("significant" if drop >= MIN_ERROR_DROP else
               f"significant by its signature (error drop below {MIN_ERROR_DROP:.0%}; structured part delta BIC "
               f"{sig['delta_bic_structured']:+.1f}, {sig['structured_explained']:.0%} of it explained)") if significant else (
         "not significant: " + ("error drop below {:.0%}".format(MIN_ERROR_DROP) if d_bic < DELTA_BIC_MAX else
                                f"delta BIC {d_bic:+.1f} not below {DELTA_BIC_MAX:g}"))
     runs_used = [r for r in lp.runs if r.role in roles]
-    return {**base, "status": status, "significant": significant, "values": values,
-            "free": {s.key: sc.run.params.get(s.key) for s in lp.free},
+    return {**base, "status": status, "significant": significant, **fitted_values(lp, e.name, sc),
             "error": sc.total, "channels": sc.errors["channels"], "chi2": sc.chi2, "bic": sc.bic, "aic": sc.aic,
             "delta_bic": d_bic, "error_drop": drop, "explained_fraction": explained, "signature": sig,
             "run": sc.run.case_id, "dem_runs": len({r.case_id for r in runs_used}),
             "bed": sc.run.bed, "_score": sc}
+
+
+def fitted_values(lp: LoopRun, effect: str, sc: Score) -> dict[str, dict[str, Any]]:
+    """A candidate's fitted values as its record keeps them: ``values``, the effect's parameters (its
+    DEM keys and its fitted outputs), and ``free``, the free parameters at the same run."""
+    values = {k.split(":", 1)[1]: v for k, v in sc.run.params.items() if k.startswith(effect + ":")}
+    values.update(sc.outputs.get(effect, {}))
+    return {"values": values, "free": {s.key: sc.run.params.get(s.key) for s in lp.free}}
 
 
 def _kinds(e: Effect) -> set[str]:

@@ -54,7 +54,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from regomech.calibration.criteria import DELTA_BIC_MAX, MIN_ERROR_DROP, fmt_value
+from regomech.calibration.attribution import fitted_values
 from regomech.calibration.evaluator import RunOutput
+from regomech.calibration.progress import EFFECT_ROLES
 from regomech.calibration.realisations import is_replicate, replicate_index, replicate_role
 from regomech.calibration.signature import signature, structured
 
@@ -180,18 +182,18 @@ def contend(lp: LoopRun, state: LoopState, results: list[dict[str, Any]], rnd: i
         req = lp.confirm_request(p, effects)
         refine.append((req, f"{REFINE}:{r['name']}"))
         refine += [(dict(req), replicate_role(k, r["name"])) for k in range(1, lp.n_replicates + 1)]
+    n_refine = sum(1 for _, role in refine if role.startswith(REFINE))
     if refine:
-        log(f"  round {rnd}: contention: {sum(1 for _, role in refine if role.startswith(REFINE))} refined fit(s) "
-            "on the ensembles' means, each run with its replicates")
+        log(f"  round {rnd}: contention: {n_refine} refined fit(s) on the ensembles' means, each run with its replicates")
         lp.run(refine)
     # 2. own-covariance scores
     n = lp.comp.size
     d0 = state.score.chi2 - lp.comp.chi2(state.score.y) + own_deviance(lp.comp, state.score.y, state.score.k)
     record: dict[str, Any] = {"round": rnd, "contenders": names,
                               "current": {"chi2": state.score.chi2, "log_det": lp.comp.log_det(), "k": state.score.k,
-                                          "bins": n}, "replicate_runs": len(reqs) + sum(
-        1 for _, role in refine if not role.startswith(REFINE)), "refine_runs": sum(
-        1 for _, role in refine if role.startswith(REFINE)), "candidates": {}}
+                                          "bins": n},
+                              "replicate_runs": len(reqs) + len(refine) - n_refine, "refine_runs": n_refine,
+                              "candidates": {}}
     for r in group:
         pts = [p for p in (_score_point(lp, state, r["name"], run, d0) for run in _points(lp, state, r)) if p]
         if not pts:
@@ -226,9 +228,7 @@ def _apply(lp: LoopRun, state: LoopState, r: dict[str, Any], point: Mapping[str,
     r.update({"delta_bic": d_bic, "bic": cur.bic + d_bic, "signature": sig, "significant": significant,
               "error": base.total, "channels": base.errors["channels"], "error_drop": drop, "chi2": base.chi2,
               "run": base.run.case_id, "bed": base.run.bed, "_score": base,
-              "values": {**{k.split(":", 1)[1]: v for k, v in base.run.params.items() if k.startswith(r["name"] + ":")},
-                         **base.outputs.get(r["name"], {})},
-              "free": {s.key: base.run.params.get(s.key) for s in lp.free},
+              **fitted_values(lp, r["name"], base),
               "own_scatter": {"realisations": point["realisations"], "points": n_points, "log_det": point["log_det"],
                               "score": point["score"], "delta_bic_median": point["delta_bic_median"]},
               "_own": {"comp": point["_comp"], "members": point["_members"]},
@@ -237,7 +237,7 @@ def _apply(lp: LoopRun, state: LoopState, r: dict[str, Any], point: Mapping[str,
                                                           if d_bic >= DELTA_BIC_MAX else
                                                           f"error drop below {MIN_ERROR_DROP:.0%}"))})
     r["dem_runs"] = len({x.case_id for x in lp.runs if x.role.endswith(":" + r["name"]) and (
-        x.role.split(":", 1)[0] in ("design", "confirm", "screen", REFINE) or is_replicate(x.role))})
+        x.role.split(":", 1)[0] in EFFECT_ROLES or is_replicate(x.role))})
 
 
 def adopt(lp: LoopRun, chosen: Mapping[str, Any]) -> None:

@@ -102,7 +102,7 @@ from regomech.calibration.criteria import (
 )
 from regomech.calibration.design import Design, design_notes, design_summary, first_batch, make_design
 from regomech.calibration.fidelity import (
-    Fidelity, cheap_loop, check_screenable, run_together, screen_and_confirm, screen_candidates, screen_requests,
+    Fidelity, cheap_loop, run_together, screen_and_confirm, screen_candidates, screen_requests,
 )
 from regomech.calibration.model import model_notes, model_points, model_study_dict, slip_points, soil_of
 from regomech.calibration.evaluator import Evaluator, RunOutput
@@ -122,6 +122,7 @@ from regomech.calibration.uncertainty import uncertainties
 from regomech.calibration.realisations import DEFAULT_REPLICATES, is_replicate, replicate_index, set_up_model_noise
 from regomech.calibration.attribution import confounded_with_free, decide, evaluate_candidate
 from regomech.calibration.contention import adopt, contend
+from regomech.calibration.loop_inputs import as_lists, check_inputs, load_inputs
 
 __all__ = ["DELTA_BIC_MAX", "MIN_ERROR_DROP", "Comparison", "Evaluator", "RunOutput", "model_study_dict", "run_loop", "loop_from_files"]
 
@@ -350,9 +351,9 @@ class LoopRun:
         dem_keys = [s.key for s in specs if s.role != "output"]
         inc = build_increments(self.runs, vecs, dem_keys, anchor)
         sur = Surrogate(anchor, vecs[anchor.case_id], inc)
-        pairs = [tuple(e.key(p.name) for p in e.params) for e in map(self.effect, effects)
+        pairs = [(e.key(e.params[0].name), e.key(e.params[1].name)) for e in map(self.effect, effects)
                  if e.joint_design and e.needs_dem and len(e.params) == 2]
-        sur.interactions = build_interactions(sur, self.runs, vecs, [(a, b) for a, b in pairs])
+        sur.interactions = build_interactions(sur, self.runs, vecs, pairs)
         return sur
 
     def surrogate_fit(
@@ -504,28 +505,6 @@ class LoopRun:
 
 
 # ---------------------------------------------------------------- entry points
-def _as_lists(measured: Measured | Sequence[Measured], base: Mapping[str, Any] | Sequence[Mapping[str, Any]]
-              ) -> tuple[list[Measured], list[Mapping[str, Any]]]:
-    ms = [measured] if isinstance(measured, Measured) else list(measured)
-    bases = [base] * len(ms) if isinstance(base, Mapping) else list(base)
-    if not ms or len(bases) != len(ms):
-        raise ConfigError(f"the loop needs one base study per measurement (got {len(ms)} measurement(s), {len(bases)} "
-                          "base stud(ies))")
-    return ms, bases
-
-
-def _check(ms: Sequence[Measured], bases: Sequence[Mapping[str, Any]], candidates: Sequence[str] | None,
-           screen: Fidelity | None = None) -> None:
-    from regomech.calibration.checks import check_loop_inputs
-
-    for m, b in zip(ms, bases):
-        check_loop_inputs(m, model_study_dict(b, m))
-    for c in candidates or ():
-        get_effect(c)
-    if screen is not None:
-        check_screenable(ms, [model_study_dict(b, m) for m, b in zip(ms, bases)], screen)
-
-
 def run_loop(
     measured: Measured | Sequence[Measured],
     base: Mapping[str, Any] | Sequence[Mapping[str, Any]],
@@ -555,9 +534,9 @@ def run_loop(
     Returns the summary (as written).
     """
     log = log or (lambda msg: None)
-    ms, bases = _as_lists(measured, base)
+    ms, bases = as_lists(measured, base)
     sources = [study_source] * len(ms) if isinstance(study_source, str) else list(study_source)
-    _check(ms, bases, candidates, screen)  # before anything is written or run
+    check_inputs(ms, bases, candidates, screen)  # before anything is written or run
     other_kind = OTHER_TEST.get(ms[0].kind) if len(ms) == 1 else None
     if other is not None and other.kind != other_kind:
         raise ConfigError(f"{other.sidecar_path}: the other measurement of a {ms[0].kind} calibration must be a "
@@ -583,23 +562,6 @@ def run_loop(
         f"{', '.join(e['name'] for e in summary['effects_added']) or 'none'}; {summary['dem_runs']} DEM run(s); "
         f"report in {out / 'report.md'}")
     return summary
-
-
-def load_inputs(measured_paths: Sequence[Path], study_path: Path | None
-                ) -> tuple[list[Measured], list[dict[str, Any]], list[str]]:
-    """Measurements and their base studies: a sidecar's own ``study`` key (relative to it), else
-    ``study_path``; ConfigError naming a sidecar that has neither."""
-    ms, bases, sources = [], [], []
-    for p in measured_paths:
-        m = load_measured(p)
-        sp = m.study_path or study_path
-        if sp is None:
-            raise ConfigError(f"{m.sidecar_path}: no base study: give study = \"...\" in the sidecar (relative to it) "
-                              "or --study")
-        ms.append(m)
-        bases.append(read_study_dict(sp))
-        sources.append(str(sp))
-    return ms, bases, sources
 
 
 def loop_from_files(measured_path: Path | Sequence[Path], study_path: Path | None, out_dir: Path, *,

@@ -8,7 +8,8 @@ from regomech.calibration.criteria import MAX_ROUNDS
 from regomech.calibration.design import Design, planned_runs
 from regomech.calibration.evaluator import Evaluator
 from regomech.calibration.fidelity import Fidelity, screen_requests
-from regomech.calibration.loop import LoopRun, _as_lists, _check
+from regomech.calibration.loop import LoopRun
+from regomech.calibration.loop_inputs import as_lists, check_inputs
 from regomech.calibration.measured import Measured
 from regomech.calibration.realisations import DEFAULT_REPLICATES
 from regomech.errors import ConfigError
@@ -35,8 +36,8 @@ def plan_loop(
     writes nothing. Later batches depend on the first one's results."""
     from regomech.experiments.cost import estimate_cost
 
-    ms, bases = _as_lists(measured, base)
-    _check(ms, bases, candidates, screen)
+    ms, bases = as_lists(measured, base)
+    check_inputs(ms, bases, candidates, screen)
     # no evaluator: the dry run only builds requests, it never runs one
     lp = LoopRun(ms, bases, cast(Evaluator, None), candidates, lambda msg: None, MAX_ROUNDS, model_noise,
                  replicates=replicates, design=design, screen=screen)

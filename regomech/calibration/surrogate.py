@@ -129,7 +129,7 @@ def build_interactions(sur: Surrogate, runs: Sequence[RunOutput], vectors: Mappi
             continue
         a0, b0 = sur.a[ka], sur.a[kb]
         (la, ha), (lb, hb) = sur.inc[ka].hull, sur.inc[kb].hull
-        best: tuple[float, RunOutput] | None = None
+        best: tuple[float, RunOutput, float, float] | None = None
         for r in usable:
             if differing_params(anchor, r) != {ka, kb}:
                 continue
@@ -138,11 +138,10 @@ def build_interactions(sur: Surrogate, runs: Sequence[RunOutput], vectors: Mappi
                 continue
             dist = math.hypot((xa - a0) / ((ha - la) or 1.0), (xb - b0) / ((hb - lb) or 1.0))
             if best is None or dist < best[0]:
-                best = (dist, r)
+                best = (dist, r, xa, xb)
         if best is None:
             continue
-        r = best[1]
-        xa, xb = param_value(r.params, ka, r.study), param_value(r.params, kb, r.study)
+        _, r, xa, xb = best
         p = {k: param_value(r.params, k, r.study) for k in sur.inc}
         dy = np.asarray(vectors[r.case_id], dtype=float) - sur.additive(p)
         out.append(Interaction(ka, kb, a0, xa, b0, xb, dy))

@@ -168,11 +168,11 @@ def _measured_paths(args: argparse.Namespace) -> list[Path]:
 
 def _check_inputs(args: argparse.Namespace, screen: Any = None) -> None:
     from regomech.calibration.joint import Leg, merge_free
-    from regomech.calibration.loop import _check, load_inputs
+    from regomech.calibration.loop_inputs import check_inputs, load_inputs
     from regomech.calibration.points import comparison_for
 
     ms, bases, _ = load_inputs(_measured_paths(args), args.study)
-    _check(ms, bases, None, screen)
+    check_inputs(ms, bases, None, screen)
     if len(ms) > 1:
         merge_free([Leg(m, b, {}, comparison_for(m)) for m, b in zip(ms, bases)])
 
@@ -180,7 +180,7 @@ def _check_inputs(args: argparse.Namespace, screen: Any = None) -> None:
 def _dry_run(args: argparse.Namespace, candidates: list[str] | None, design: Any, screen: Any) -> int:
     """Validate everything and print the first batch of DEM runs with their cost; run nothing."""
     from regomech.study.load import read_study_dict
-    from regomech.calibration.loop import load_inputs
+    from regomech.calibration.loop_inputs import load_inputs
     from regomech.calibration.plan import plan_loop
     from regomech.calibration.measured import load_measured
 
