@@ -162,7 +162,8 @@ def mark(rows: list[dict[str, Any]], keys: list[str], group: str | None) -> None
 #: the steps of an ensemble comparison, as factors of the automatic step
 ENSEMBLE_FACTORS = (1.0, 0.5)
 #: replicates per step (``--repeats`` overrides)
-REPLICATES = {"quick": {"wheel": 2, "testbed": 2}, "default": {"wheel": 4, "testbed": 6}}
+REPLICATES = {"quick": {"wheel": 2, "testbed": 2, "cylinder_ensemble": 2},
+              "default": {"wheel": 4, "testbed": 6, "cylinder_ensemble": 6}}
 #: replicate k starts the wheel k x GAP_STEP_M higher (runs 10 um apart are known to decorrelate)
 GAP_STEP_M = 1e-5
 #: the testbed's averaging window: the last TESTBED_WINDOW of the drive (by time: equal travel)
@@ -190,8 +191,18 @@ class Ensemble:
 
     name: str
     base: Callable[[str], Study]
-    run: Callable[[Study, Path, Path], dict[str, Any]]
+    run: Callable[[Study, Path, Path | None], dict[str, Any]]
     quantities: tuple[Quantity, ...]
+    #: (study at its step, replicate k) -> (replicate k's study, what was perturbed, for the record);
+    #: None: the wheel's start gap, k x GAP_STEP_M higher (section ``name``)
+    perturb: Callable[[Study, int], tuple[Study, dict[str, Any]]] | None = None
+    #: (study, out dir) -> the quantities again from a finished run's files (a resumed record
+    #: that lacks a quantity added since it ran gets it without a rerun)
+    reread: Callable[[Study, Path], dict[str, Any]] | None = None
+    #: whether the run starts from the study's filled bed (a poured triaxial cell does not)
+    needs_bed: bool = True
+    #: the experiment whose automatic step is halved (``Study.dt_s``); "" for ``name``
+    experiment: str = ""
 
 
 def wheel_study(mode: str) -> Study:
@@ -202,7 +213,8 @@ def wheel_study(mode: str) -> Study:
     return C.study(d)
 
 
-def run_wheel(st: Study, out: Path, bed_dir: Path) -> dict[str, Any]:
+def run_wheel(st: Study, out: Path, bed_dir: Path | None) -> dict[str, Any]:
+    assert bed_dir is not None  # Ensemble.needs_bed
     s = wheel_step.run(st, out, C.make_engine(1, rusage=False), None, bed_dir)
     ts = pd.read_csv(out / "wheel" / "timeseries.csv")
     dig = ts[ts["phase"] == "dig"]
@@ -230,17 +242,80 @@ def testbed_study(mode: str) -> Study:
     return C.study(TESTBED)
 
 
-def run_testbed(st: Study, out: Path, bed_dir: Path) -> dict[str, Any]:
-    summ = tb_step.run(st, out, C.make_engine(1, rusage=False), None, bed_dir)
+def testbed_quantities(out: Path, load_N: float) -> dict[str, Any]:
+    """A finished testbed run's quantities, from its timeseries: torque, sinkage and DP/W over the
+    whole drive (all of it: a longer mean, half the per-run scatter of the window's) and over the
+    last TESTBED_WINDOW of it (the steady part)."""
     ts = pd.read_csv(out / "testbed" / "timeseries.csv")
     drive = ts[ts["phase"] == "drive"]
     t0, t1 = float(drive["time_s"].iloc[0]), float(drive["time_s"].iloc[-1])
     win = drive[drive["time_s"] >= t1 - TESTBED_WINDOW * (t1 - t0)]
-    load = float(summ.get("load_N") or st.testbed.normal_load_N)
     return {"torque_Nm": float(win["torque_Nm"].mean()), "sinkage_m": float(win["sinkage_m"].mean()),
-            "dp_coefficient": float(win["drawbar_pull_N"].mean()) / load, "window_samples": int(len(win)),
-            "steady": summ.get("steady"), "own_window_dp_coefficient": summ.get("drawbar_pull_coefficient"),
-            "engine_wall_s": summ.get("wall_s")}
+            "dp_coefficient": float(win["drawbar_pull_N"].mean()) / load_N, "window_samples": int(len(win)),
+            "drive_torque_Nm": float(drive["torque_Nm"].mean()), "drive_sinkage_m": float(drive["sinkage_m"].mean()),
+            "drive_dp_coefficient": float(drive["drawbar_pull_N"].mean()) / load_N, "drive_samples": int(len(drive))}
+
+
+def run_testbed(st: Study, out: Path, bed_dir: Path | None) -> dict[str, Any]:
+    assert bed_dir is not None  # Ensemble.needs_bed
+    summ = tb_step.run(st, out, C.make_engine(1, rusage=False), None, bed_dir)
+    load = float(summ.get("load_N") or st.testbed.normal_load_N)
+    return {**testbed_quantities(out, load), "steady": summ.get("steady"),
+            "own_window_dp_coefficient": summ.get("drawbar_pull_coefficient"), "engine_wall_s": summ.get("wall_s")}
+
+
+def reread_testbed(st: Study, out: Path) -> dict[str, Any]:
+    if st.testbed.normal_load_N is None:
+        raise ValueError("testbed.normal_load_N: the ensemble's study sets the load")
+    return testbed_quantities(out, st.testbed.normal_load_N)
+
+
+#: the cylinder ensemble's pressures (the shipped study's)
+CYLINDER_PRESSURES_PA = tuple(float(p) for p in CYLINDER["triaxial"]["confining_pressures_Pa"])
+#: replicate k's specimen is poured from bed.seed + k x SEED_STEP (the same cloud at every step)
+SEED_STEP = 1
+
+
+def cylinder_study(mode: str) -> Study:
+    d = copy.deepcopy(CYLINDER)
+    d["engine"] = {"ranks": 1}
+    return C.study(d)
+
+
+def seed_perturbation(st: Study, k: int) -> tuple[Study, dict[str, Any]]:
+    """Replicate k: a specimen poured from another grain cloud (bed.seed + k), the same at every step."""
+    seed = st.bed.seed + k * SEED_STEP
+    return st.model_copy(update={"bed": st.bed.model_copy(update={"seed": seed})}), {"seed": seed}
+
+
+def _kpa(s3: float) -> str:
+    return f"{s3 / 1000:g}kPa"
+
+
+def run_cylinder(st: Study, out: Path, bed_dir: Path | None) -> dict[str, Any]:
+    """The shipped cylinder's quantities: q at 5 %, peak q and void ratio after consolidation per
+    sigma3, and the fitted peak friction angle."""
+    s = triaxial.run(st, out, C.make_engine(1, rusage=False), None, None)
+    c = pd.read_csv(out / "triaxial" / "curves.csv")
+    row: dict[str, Any] = {"friction_angle_peak_deg": float(s["friction_angle_peak_deg"]), "engine_wall_s": s.get("wall_s")}
+    for s3, g in c.groupby("sigma3_Pa"):
+        i5 = (g["axial_strain"] - 0.05).abs().idxmin()
+        ipk = g["deviator_stress_Pa"].idxmax()
+        row[f"q5_{_kpa(float(s3))}_Pa"] = float(g.loc[i5, "deviator_stress_Pa"])
+        row[f"qpeak_{_kpa(float(s3))}_Pa"] = float(g.loc[ipk, "deviator_stress_Pa"])
+        row[f"strain_at_peak_{_kpa(float(s3))}"] = float(g.loc[ipk, "axial_strain"])
+        row[f"e_{_kpa(float(s3))}"] = float(g["void_ratio"].iloc[0])
+    return row
+
+
+def _cylinder_quantities() -> tuple[Quantity, ...]:
+    qs = [Quantity("friction_angle_peak_deg", "peak friction angle (deg)", BAND, False, ".2f")]
+    for s3 in CYLINDER_PRESSURES_PA:
+        k = _kpa(s3)
+        qs += [Quantity(f"qpeak_{k}_Pa", f"peak q at {k[:-3]} kPa (Pa)", BAND, False, ".0f"),
+               Quantity(f"q5_{k}_Pa", f"q at 5 % at {k[:-3]} kPa (Pa)", BAND, False, ".0f"),
+               Quantity(f"e_{k}", f"e after consolidation at {k[:-3]} kPa", BAND, False, ".4f")]
+    return tuple(qs)
 
 
 ENSEMBLES: dict[str, Ensemble] = {
@@ -250,13 +325,25 @@ ENSEMBLES: dict[str, Ensemble] = {
     "testbed": Ensemble("testbed", testbed_study, run_testbed, (
         Quantity("torque_Nm", "steady torque (N m)", BAND, False, ".4f"),
         Quantity("sinkage_m", "sinkage (mm)", BAND, False, ".2f", 1e3),
-        Quantity("dp_coefficient", "DP/W", 0.02, True, ".3f"))),
+        Quantity("dp_coefficient", "DP/W", 0.02, True, ".3f"),
+        Quantity("drive_torque_Nm", "whole-drive torque (N m)", BAND, False, ".4f"),
+        Quantity("drive_sinkage_m", "whole-drive sinkage (mm)", BAND, False, ".2f", 1e3),
+        Quantity("drive_dp_coefficient", "whole-drive DP/W", 0.02, True, ".3f")), reread=reread_testbed),
+    "cylinder_ensemble": Ensemble("cylinder_ensemble", cylinder_study, run_cylinder, _cylinder_quantities(),
+                                  perturb=seed_perturbation, needs_bed=False, experiment="triaxial"),
 }
 
 
 def with_gap(st: Study, section: str, gap: float) -> Study:
     sec = getattr(st, section)
     return st.model_copy(update={section: sec.model_copy(update={"start_gap_m": sec.start_gap_m + gap})})
+
+
+def gap_perturbation(section: str) -> Callable[[Study, int], tuple[Study, dict[str, Any]]]:
+    """Replicate k starts the wheel k x GAP_STEP_M higher (same bed restart: common random numbers)."""
+    def perturb(st: Study, k: int) -> tuple[Study, dict[str, Any]]:
+        return with_gap(st, section, k * GAP_STEP_M), {"start_gap_plus_um": k * GAP_STEP_M * 1e6}
+    return perturb
 
 
 def study_hash(st: Study) -> str:
@@ -270,20 +357,33 @@ def wait_for_load(ours_just_ran: bool, max_load: float = MAX_LOAD) -> None:
         time.sleep(30)
 
 
-def _run_one(ex: Ensemble, base: Study, auto: float, bed_dir: Path, k: int, f: float, resume: bool) -> dict[str, Any]:
-    """Replicate ``k`` at ``f`` x the automatic step, or its record when ``resume`` finds it for this study."""
-    gap = k * GAP_STEP_M
-    st = with_gap(at_step(base, f * auto), ex.name, gap)
-    out = C.OUT / "convergence" / "ensemble" / f"{ex.name}_{f:g}_rep{k}"
+def _replicate(ex: Ensemble, base: Study, auto: float, k: int, f: float) -> tuple[Study, dict[str, Any], Path]:
+    """Replicate ``k``'s study at ``f`` x the automatic step, what was perturbed, and its run directory."""
+    st, perturbed = (ex.perturb or gap_perturbation(ex.name))(at_step(base, f * auto), k)
+    return st, perturbed, C.OUT / "convergence" / "ensemble" / f"{ex.name}_{f:g}_rep{k}"
+
+
+def _recorded(ex: Ensemble, st: Study, out: Path) -> dict[str, Any] | None:
+    """The run's recorded quantities if they are for this study (hash), else None."""
     rec = out / "quantities.json"
-    h = study_hash(st)
-    if resume and rec.is_file() and json.loads(rec.read_text()).get("study_hash") == h:
-        row = json.loads(rec.read_text())
-        row["resumed"] = True
+    if not rec.is_file() or json.loads(rec.read_text()).get("study_hash") != study_hash(st):
+        return None
+    row: dict[str, Any] = json.loads(rec.read_text())
+    if ex.reread is not None and row.get("error") is None and any(q.key not in row for q in ex.quantities):
+        row.update(ex.reread(st, out))
+        rec.write_text(json.dumps(row, indent=1))
+    row["resumed"] = True
+    return row
+
+
+def _run_one(ex: Ensemble, base: Study, auto: float, bed_dir: Path | None, k: int, f: float, resume: bool) -> dict[str, Any]:
+    """Replicate ``k`` at ``f`` x the automatic step, or its record when ``resume`` finds it for this study."""
+    st, perturbed, out = _replicate(ex, base, auto, k, f)
+    if resume and (row := _recorded(ex, st, out)) is not None:
         return row
     t0 = time.monotonic()
     row = {"experiment": ex.name, "factor": f, "dt_s": f * auto, "replicate": k,
-           "start_gap_plus_um": gap * 1e6, "study_hash": h, "error": None}
+           **perturbed, "study_hash": study_hash(st), "error": None}
     try:
         row.update(ex.run(st, out, bed_dir))
     except EngineError as e:  # keep the failure; the ensemble statistics leave it out
@@ -291,23 +391,31 @@ def _run_one(ex: Ensemble, base: Study, auto: float, bed_dir: Path, k: int, f: f
     row["wall_s"] = time.monotonic() - t0
     row["loadavg_after"] = C.loadavg()
     out.mkdir(parents=True, exist_ok=True)
-    rec.write_text(json.dumps(row, indent=1))
+    (out / "quantities.json").write_text(json.dumps(row, indent=1))
     return row
 
 
 def ensemble_rows(ex: Ensemble, mode: str, n: int, resume: bool, budget_s: float | None,
                   factors: tuple[float, ...] = ENSEMBLE_FACTORS, max_load: float = MAX_LOAD,
-                  jobs: int = 1) -> list[dict[str, Any]]:
+                  jobs: int = 1, recorded_only: bool = False) -> list[dict[str, Any]]:
     """Run ``n`` replicates at each of ``factors`` x the automatic step, interleaved, ``jobs`` at a time.
 
     With ``resume`` a run whose recorded quantities match its study (hash) is not rerun. With
     ``budget_s`` no further run is started once the time spent plus the mean time of a finished
     run would exceed it. Each run is one engine rank on the same bed restart, so runs in parallel
-    give the same numbers as in series (the engine is deterministic for a given rank count)."""
+    give the same numbers as in series (the engine is deterministic for a given rank count). With
+    ``recorded_only`` nothing runs: the recorded runs of this study, up to ``n`` per factor."""
     base = ex.base(mode)
-    bed_dir = C.ensure_bed(base, ranks=1, engine=C.make_engine(1, rusage=False))
-    auto = base.dt_s(ex.name)
+    bed_dir = C.ensure_bed(base, ranks=1, engine=C.make_engine(1, rusage=False)) if ex.needs_bed else None
+    auto = base.dt_s(ex.experiment or ex.name)
     tasks = [(k, f) for k in range(n) for f in factors]
+    if recorded_only:
+        found = []
+        for k, f in tasks:
+            st, _, out = _replicate(ex, base, auto, k, f)
+            if (row := _recorded(ex, st, out)) is not None:
+                found.append(row)
+        return found
     rows: dict[tuple[int, float], dict[str, Any]] = {}
     t_start = time.monotonic()
 
@@ -437,7 +545,7 @@ def report_cell(name: str, result: str, rows: list[dict[str, Any]], mode: str, m
 
 def main(argv: list[str] | None = None) -> int:
     p = C.mode_from_argv(argv, __doc__.splitlines()[0])
-    p.add_argument("--only", choices=("triaxial", *CELL_PROBES, "wheel", "testbed"),
+    p.add_argument("--only", choices=("triaxial", *CELL_PROBES, "wheel", "testbed", "cylinder_ensemble"),
                    help="run one experiment; keep the others' recorded results")
     p.add_argument("--resume", action="store_true", help="reuse ensemble runs already recorded for the same study")
     p.add_argument("--budget-s", type=float, default=None, help="per ensemble: start no replicate that would run past this")
@@ -445,6 +553,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="ensembles: step factors, largest first (default 1,0.5); each is compared with the next")
     p.add_argument("--max-load", type=float, default=MAX_LOAD,
                    help=f"ensembles: start a run only below this load average (default {MAX_LOAD}; the quantities do not depend on it)")
+    p.add_argument("--recorded-only", action="store_true",
+                   help="ensembles: run nothing; report the runs recorded for the same study (up to --repeats per factor)")
     p.add_argument("--jobs", type=int, default=1,
                    help="ensembles: runs at a time, one engine rank each (default 1)")
     args = p.parse_args(argv)
@@ -463,28 +573,33 @@ def main(argv: list[str] | None = None) -> int:
         pressures = [10000.0, 40000.0] if mode == "quick" else [10000.0, 20000.0, 40000.0]
         report_cell("triaxial", "convergence", triaxial_rows(factors, pressures), mode, mach, factors)
     for name, (rig, pressures) in CELL_PROBES.items():
-        if args.only == name or (args.only is None and name == "cylinder"):
+        if args.only == name or (args.only is None and name == "cylinder"):  # single runs per step
             print(f"{name}: factors of the automatic step {factors}", flush=True)
             report_cell(name, f"convergence_{name}", triaxial_rows(factors, pressures, rig, name), mode, mach, factors)
     names = [n for n in ENSEMBLES if args.only in (None, n)]
     if not names:
         return 0
     recorded = C.RESULTS / f"convergence_ensemble{suffix}.json"
-    data = json.loads(recorded.read_text()) if args.only and recorded.is_file() else {}
-    data.update({"mode": mode, "machine": mach, "factors": list(ens_factors), "gap_step_um": GAP_STEP_M * 1e6,
-                 "testbed_window_fraction": TESTBED_WINDOW})
+    header = {"mode": mode, "machine": mach, "factors": list(ens_factors), "gap_step_um": GAP_STEP_M * 1e6,
+              "testbed_window_fraction": TESTBED_WINDOW}
+    data: dict[str, Any] = {}
     for name in names:
         ex = ENSEMBLES[name]
         n = args.repeats or REPLICATES[mode][name]
         print(f"\n{name}: ensembles of {n} at {' and '.join(f'{f:g}' for f in ens_factors)} x the automatic step",
               flush=True)
         t0 = time.monotonic()
-        rows = ensemble_rows(ex, mode, n, args.resume, args.budget_s, ens_factors, args.max_load, args.jobs)
+        rows = ensemble_rows(ex, mode, n, args.resume, args.budget_s, ens_factors, args.max_load, args.jobs,
+                             args.recorded_only)
         by_pair = {}
         for f1, f2 in zip(ens_factors, ens_factors[1:]):
             comps = [compare(rows, q, f1, f2) for q in ex.quantities]
             by_pair[f"{f1:g}-{f2:g}"] = comps
             print(ensemble_table(ex, comps), flush=True)
+        # read just before writing: another --only campaign may have written its own key meanwhile
+        if args.only and recorded.is_file():
+            data = {**json.loads(recorded.read_text()), **{k: v for k, v in data.items() if k in ENSEMBLES}}
+        data.update(header)
         data[name] = {"runs": rows, "comparison": next(iter(by_pair.values())), "comparisons": by_pair,
                       "campaign_wall_s": time.monotonic() - t0,
                       "engine_wall_s": sum(r.get("wall_s", 0.0) for r in rows if not r.get("resumed")),
