@@ -26,6 +26,14 @@ collision times at the experiment's peak overlap).
     averaged over one fixed window, the last 60 % of the drive (48 mm; the run's own adaptive
     steady window varies from run to run and would add scatter).
 
+  - testbed, also over the whole drive (``drive_*``: twice the samples, about half the per-run
+    scatter, and a step effect on the approach to steady state counts too);
+  - cylinder_ensemble: the shipped dense cylinder (``triaxial_cylinder.toml``), replicate k
+    poured from bed.seed + k (the same grain cloud at both steps; specimen-to-specimen scatter
+    stays in the per-run scatter but is common to the pair): peak friction angle, peak q, q at 5 %
+    and void ratio after consolidation at each sigma3.
+  ``--bed-seed S`` repeats an ensemble on another bed (own run directories and results key).
+
   Per quantity: ensemble mean +- standard error (std/sqrt(N)) at each step, the difference
   dt - dt/2 with its SE (Welch), its 95 % interval (Student t, Welch-Satterthwaite degrees of
   freedom) and a verdict. Torque and sinkage use a relative band (2 % of the dt/2 mean; the
@@ -35,14 +43,15 @@ collision times at the experiment's peak overlap).
   wholly outside; otherwise "not resolved" with the bound the ensemble gives (|difference| <
   the larger end of the interval, at 95 %).
 
-Run: ``.venv/bin/python bench/convergence.py [--quick] [--only triaxial|wheel|testbed]
-[--repeats N] [--resume] [--budget-s S] [--jobs J]``. The triaxial sweep writes results/convergence.json,
+Run: ``.venv/bin/python bench/convergence.py [--quick] [--only triaxial|wheel|testbed|cylinder_ensemble|...]
+[--repeats N] [--resume | --recorded-only] [--budget-s S] [--jobs J] [--bed-seed S]``. The triaxial sweep writes results/convergence.json,
 the ensembles results/convergence_ensemble.json (``--only`` keeps the other experiments'
 recorded results).
 """
 from __future__ import annotations
 
 import copy
+import dataclasses
 import hashlib
 import json
 import math
@@ -203,6 +212,42 @@ class Ensemble:
     needs_bed: bool = True
     #: the experiment whose automatic step is halved (``Study.dt_s``); "" for ``name``
     experiment: str = ""
+    #: replicate k shares its specimen at both steps (a seed, not a chaotic start gap): the verdict
+    #: comes from the paired interval
+    paired: bool = False
+    #: appended to ``name`` in run directories and the results key (another bed: ``_bed<seed>``)
+    tag: str = ""
+
+
+def with_settings(ex: Ensemble, settings: list[str]) -> Ensemble:
+    """The ensemble with ``section.field=value`` settings (value: JSON) on its study: a probe of a
+    deck setting (``testbed.output_every_s=0.005``), with its own runs and results key."""
+    parsed: list[tuple[str, str, Any]] = []
+    for item in settings:
+        key, sep, value = item.partition("=")
+        section, dot, fld = key.partition(".")
+        if not sep or not dot:
+            raise ValueError(f"--set {item!r}: expected section.field=value")
+        parsed.append((section, fld, json.loads(value)))
+
+    def base(mode: str) -> Study:
+        st = ex.base(mode)
+        for section, fld, value in parsed:
+            sec = getattr(st, section)
+            if fld not in type(sec).model_fields:
+                raise ValueError(f"--set {section}.{fld}: {section} has no field {fld!r}")
+            st = st.model_copy(update={section: sec.model_copy(update={fld: value})})
+        return st
+    tag = "_set-" + "-".join(f"{fld}{value:g}" if isinstance(value, float) else f"{fld}{value}" for _, fld, value in parsed)
+    return dataclasses.replace(ex, base=base, tag=ex.tag + tag)
+
+
+def on_bed(ex: Ensemble, seed: int) -> Ensemble:
+    """The same ensemble on the bed (or specimen clouds) of another seed: its own runs and results key."""
+    def base(mode: str) -> Study:
+        st = ex.base(mode)
+        return st.model_copy(update={"bed": st.bed.model_copy(update={"seed": seed})})
+    return dataclasses.replace(ex, base=base, tag=f"_bed{seed}")
 
 
 def wheel_study(mode: str) -> Study:
@@ -330,7 +375,7 @@ ENSEMBLES: dict[str, Ensemble] = {
         Quantity("drive_sinkage_m", "whole-drive sinkage (mm)", BAND, False, ".2f", 1e3),
         Quantity("drive_dp_coefficient", "whole-drive DP/W", 0.02, True, ".3f")), reread=reread_testbed),
     "cylinder_ensemble": Ensemble("cylinder_ensemble", cylinder_study, run_cylinder, _cylinder_quantities(),
-                                  perturb=seed_perturbation, needs_bed=False, experiment="triaxial"),
+                                  perturb=seed_perturbation, needs_bed=False, experiment="triaxial", paired=True),
 }
 
 
@@ -360,7 +405,7 @@ def wait_for_load(ours_just_ran: bool, max_load: float = MAX_LOAD) -> None:
 def _replicate(ex: Ensemble, base: Study, auto: float, k: int, f: float) -> tuple[Study, dict[str, Any], Path]:
     """Replicate ``k``'s study at ``f`` x the automatic step, what was perturbed, and its run directory."""
     st, perturbed = (ex.perturb or gap_perturbation(ex.name))(at_step(base, f * auto), k)
-    return st, perturbed, C.OUT / "convergence" / "ensemble" / f"{ex.name}_{f:g}_rep{k}"
+    return st, perturbed, C.OUT / "convergence" / "ensemble" / f"{ex.name}{ex.tag}_{f:g}_rep{k}"
 
 
 def _recorded(ex: Ensemble, st: Study, out: Path) -> dict[str, Any] | None:
@@ -382,7 +427,7 @@ def _run_one(ex: Ensemble, base: Study, auto: float, bed_dir: Path | None, k: in
     if resume and (row := _recorded(ex, st, out)) is not None:
         return row
     t0 = time.monotonic()
-    row = {"experiment": ex.name, "factor": f, "dt_s": f * auto, "replicate": k,
+    row = {"experiment": ex.name + ex.tag, "factor": f, "dt_s": f * auto, "replicate": k,
            **perturbed, "study_hash": study_hash(st), "error": None}
     try:
         row.update(ex.run(st, out, bed_dir))
@@ -421,7 +466,7 @@ def ensemble_rows(ex: Ensemble, mode: str, n: int, resume: bool, budget_s: float
 
     def show(row: dict[str, Any]) -> None:
         q = ", ".join(f"{x.key} {row[x.key] * x.scale:{x.fmt}}" for x in ex.quantities if row.get(x.key) is not None)
-        print(f"  {ex.name} x{row['factor']:g} rep {row['replicate']}: {q or row.get('error')} "
+        print(f"  {ex.name}{ex.tag} x{row['factor']:g} rep {row['replicate']}: {q or row.get('error')} "
               f"({row.get('wall_s', 0):.0f} s)", flush=True)
 
     with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
@@ -457,10 +502,25 @@ def mean_se(xs: list[float]) -> tuple[float, float]:
     return m, se
 
 
+def verdict_of(lo: float, hi: float, q: Quantity) -> str:
+    """The 95 % interval [lo, hi] of a difference against the quantity's band."""
+    bound = max(abs(lo), abs(hi))
+    unit = "" if q.absolute else " %"
+    show = (lambda x: f"{x:.3f}") if q.absolute else (lambda x: f"{100 * x:.1f}")
+    if not math.isfinite(bound):
+        return "too few runs"
+    if -q.band <= lo and hi <= q.band:
+        return f"within {show(q.band)}{unit}"
+    if lo > q.band or hi < -q.band:
+        return f"moves by more than {show(q.band)}{unit}"
+    return f"not resolved: difference within +-{show(bound)}{unit} (95 %)"
+
+
 def compare(rows: list[dict[str, Any]], q: Quantity, f1: float = ENSEMBLE_FACTORS[0],
-            f2: float = ENSEMBLE_FACTORS[1]) -> dict[str, Any]:
+            f2: float = ENSEMBLE_FACTORS[1], paired_design: bool = False) -> dict[str, Any]:
     """Ensemble means at f1 x dt and f2 x dt (f2 = f1 / 2 by default), their difference with SE,
-    95 % interval, verdict."""
+    95 % interval, verdict: from the unpaired (Welch) interval, or with ``paired_design`` (replicate
+    k shares its specimen at both steps) from the paired one."""
     vals = {f: [r[q.key] for r in rows if r["factor"] == f and not r.get("error") and r.get(q.key) is not None]
             for f in (f1, f2)}
     (m1, se1), (m2, se2) = mean_se(vals[f1]), mean_se(vals[f2])
@@ -471,35 +531,28 @@ def compare(rows: list[dict[str, Any]], q: Quantity, f1: float = ENSEMBLE_FACTOR
     norm = 1.0 if q.absolute else abs(m2)
     diff, se_diff = d / norm, se_d / norm
     lo, hi = diff - t * se_diff, diff + t * se_diff
-    bound = max(abs(lo), abs(hi))
-    unit = "" if q.absolute else " %"
-    show = (lambda x: f"{x:.3f}") if q.absolute else (lambda x: f"{100 * x:.1f}")
-    if not math.isfinite(bound):
-        verdict = "too few runs"
-    elif -q.band <= lo and hi <= q.band:
-        verdict = f"within {show(q.band)}{unit}"
-    elif lo > q.band or hi < -q.band:
-        verdict = f"moves by more than {show(q.band)}{unit}"
-    else:
-        verdict = f"not resolved: difference within +-{show(bound)}{unit} (95 %)"
     # paired correlation of replicate k at both steps (same start gap): near 0 means the step change
     # itself decorrelates the runs, so the unpaired (Welch) comparison is the right one
     pairs = [(a[q.key], b[q.key]) for a in rows for b in rows
              if a["factor"] == f1 and b["factor"] == f2 and a["replicate"] == b["replicate"]
-             and not a.get("error") and not b.get("error")]
+             and not a.get("error") and not b.get("error") and a.get(q.key) is not None and b.get(q.key) is not None]
     corr = float(pd.DataFrame(pairs).corr().iloc[0, 1]) if len(pairs) > 2 else float("nan")
-    # the paired statistic: replicate k at both steps share a bed and a start gap
+    # the paired statistic: replicate k at both steps share a bed and a start gap (or a specimen)
     dpair = [a - b for a, b in pairs]
     pm, pse = mean_se(dpair) if dpair else (float("nan"), float("nan"))
     ptt = t975(len(dpair) - 1) if len(dpair) > 1 else float("nan")
-    paired = {"n": len(dpair), "difference": pm / norm, "difference_se": pse / norm,
-              "ci95": [(pm - ptt * pse) / norm, (pm + ptt * pse) / norm]}
+    plo, phi = (pm - ptt * pse) / norm, (pm + ptt * pse) / norm
+    paired = {"n": len(dpair), "difference": pm / norm, "difference_se": pse / norm, "ci95": [plo, phi],
+              "verdict": verdict_of(plo, phi, q)}
+    unpaired_verdict = verdict_of(lo, hi, q)
     return {"quantity": q.key, "label": q.label, "absolute_band": q.absolute, "band": q.band,
             "factors": [f1, f2], "paired": paired,
             "n_dt": n1, "mean_dt": m1, "se_dt": se1, "n_half": n2, "mean_half": m2, "se_half": se2,
-            "difference": diff, "difference_se": se_diff, "welch_df": df, "ci95": [lo, hi], "bound95": bound,
+            "difference": diff, "difference_se": se_diff, "welch_df": df, "ci95": [lo, hi],
+            "bound95": max(abs(lo), abs(hi)),
             "replicate_std_rel_dt": (statistics.stdev(vals[f1]) / abs(m1)) if n1 > 1 and not q.absolute else None,
-            "paired_correlation": corr, "verdict": verdict}
+            "paired_correlation": corr, "unpaired_verdict": unpaired_verdict, "verdict_from": "paired" if paired_design else "unpaired",
+            "verdict": paired["verdict"] if paired_design else unpaired_verdict}
 
 
 def ensemble_table(ex: Ensemble, comps: list[dict[str, Any]]) -> str:
@@ -521,8 +574,9 @@ def ensemble_table(ex: Ensemble, comps: list[dict[str, Any]]) -> str:
         k = 1.0 if q.absolute else 100.0
         pp = (f"{k * pr['difference']:+.3g} +- {k * pr['difference_se']:.2g} ([{k * pr['ci95'][0]:+.3g}, "
               f"{k * pr['ci95'][1]:+.3g}]){'' if q.absolute else ' %'}") if pr.get("n", 0) > 1 else "-"
+        how = " (paired)" if c.get("verdict_from") == "paired" else ""
         lines.append(f"| {q.label} | {v(c['mean_dt'])} +- {v(c['se_dt'])} ({c['n_dt']}) | "
-                     f"{v(c['mean_half'])} +- {v(c['se_half'])} ({c['n_half']}) | {dd} | {ci} | {c['verdict']} | {pp} |")
+                     f"{v(c['mean_half'])} +- {v(c['se_half'])} ({c['n_half']}) | {dd} | {ci} | {c['verdict']}{how} | {pp} |")
     return "\n".join(lines)
 
 
@@ -553,6 +607,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="ensembles: step factors, largest first (default 1,0.5); each is compared with the next")
     p.add_argument("--max-load", type=float, default=MAX_LOAD,
                    help=f"ensembles: start a run only below this load average (default {MAX_LOAD}; the quantities do not depend on it)")
+    p.add_argument("--bed-seed", type=int, default=None,
+                   help="ensembles: another bed (bed.seed), with its own run directories and results key")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="ensembles: a study setting to probe (JSON value; repeatable), with its own runs and results key")
     p.add_argument("--recorded-only", action="store_true",
                    help="ensembles: run nothing; report the runs recorded for the same study (up to --repeats per factor)")
     p.add_argument("--jobs", type=int, default=1,
@@ -561,8 +619,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.jobs < 1:
         p.error(f"--jobs {args.jobs}: at least 1")
     ens_factors = tuple(float(x) for x in args.factors.split(","))
-    if len(ens_factors) < 2 or list(ens_factors) != sorted(ens_factors, reverse=True) or min(ens_factors) <= 0:
-        p.error(f"--factors {args.factors}: at least two positive factors, largest first")
+    if list(ens_factors) != sorted(ens_factors, reverse=True) or min(ens_factors) <= 0:
+        p.error(f"--factors {args.factors}: positive factors, largest first")
     mode = "quick" if args.quick else "default"
     factors = FACTORS[mode]
     mach = C.machine()
@@ -584,23 +642,28 @@ def main(argv: list[str] | None = None) -> int:
               "testbed_window_fraction": TESTBED_WINDOW}
     data: dict[str, Any] = {}
     for name in names:
-        ex = ENSEMBLES[name]
+        ex = ENSEMBLES[name] if args.bed_seed is None else on_bed(ENSEMBLES[name], args.bed_seed)
+        if args.set:
+            ex = with_settings(ex, args.set)
         n = args.repeats or REPLICATES[mode][name]
-        print(f"\n{name}: ensembles of {n} at {' and '.join(f'{f:g}' for f in ens_factors)} x the automatic step",
+        print(f"\n{name}{ex.tag}: ensembles of {n} at {' and '.join(f'{f:g}' for f in ens_factors)} x the automatic step",
               flush=True)
         t0 = time.monotonic()
         rows = ensemble_rows(ex, mode, n, args.resume, args.budget_s, ens_factors, args.max_load, args.jobs,
                              args.recorded_only)
         by_pair = {}
-        for f1, f2 in zip(ens_factors, ens_factors[1:]):
-            comps = [compare(rows, q, f1, f2) for q in ex.quantities]
+        # each step against the next, and the largest against every other (1 - 0.25 as well)
+        pairs = list(zip(ens_factors, ens_factors[1:]))
+        pairs += [(ens_factors[0], f) for f in ens_factors[2:]]
+        for f1, f2 in pairs:
+            comps = [compare(rows, q, f1, f2, ex.paired) for q in ex.quantities]
             by_pair[f"{f1:g}-{f2:g}"] = comps
             print(ensemble_table(ex, comps), flush=True)
         # read just before writing: another --only campaign may have written its own key meanwhile
         if args.only and recorded.is_file():
-            data = {**json.loads(recorded.read_text()), **{k: v for k, v in data.items() if k in ENSEMBLES}}
+            data = {**json.loads(recorded.read_text()), **{k: v for k, v in data.items() if k not in header}}
         data.update(header)
-        data[name] = {"runs": rows, "comparison": next(iter(by_pair.values())), "comparisons": by_pair,
+        data[name + ex.tag] = {"runs": rows, "comparison": next(iter(by_pair.values()), []), "comparisons": by_pair,
                       "campaign_wall_s": time.monotonic() - t0,
                       "engine_wall_s": sum(r.get("wall_s", 0.0) for r in rows if not r.get("resumed")),
                       "machine_at_start": mach, "loadavg_at_end": C.loadavg()}
