@@ -366,7 +366,8 @@ def _cylinder_quantities() -> tuple[Quantity, ...]:
 ENSEMBLES: dict[str, Ensemble] = {
     "wheel": Ensemble("wheel", wheel_study, run_wheel, (
         Quantity("dig_torque_Nm", "mean dig torque (N m)", BAND, False, ".4f"),
-        Quantity("final_sinkage_m", "final sinkage (mm)", BAND, False, ".2f", 1e3))),
+        Quantity("final_sinkage_m", "final sinkage (mm)", BAND, False, ".2f", 1e3),
+        Quantity("last_half_torque_Nm", "last-half torque (N m; the run's steady window)", BAND, False, ".4f"))),
     "testbed": Ensemble("testbed", testbed_study, run_testbed, (
         Quantity("torque_Nm", "steady torque (N m)", BAND, False, ".4f"),
         Quantity("sinkage_m", "sinkage (mm)", BAND, False, ".2f", 1e3),
