@@ -26,8 +26,8 @@ collision times at the experiment's peak overlap).
     averaged over one fixed window, the last 60 % of the drive (48 mm; the run's own adaptive
     steady window varies from run to run and would add scatter).
 
-  - testbed, also over the whole drive (``drive_*``: twice the samples, about half the per-run
-    scatter, and a step effect on the approach to steady state counts too);
+  - testbed, also over the whole drive (``drive_*``: twice the samples, about two thirds of the
+    per-run scatter, and a step effect on the approach to steady state counts too);
   - cylinder_ensemble: the shipped dense cylinder (``triaxial_cylinder.toml``), replicate k
     poured from bed.seed + k (the same grain cloud at both steps; specimen-to-specimen scatter
     stays in the per-run scatter but is common to the pair): peak friction angle, peak q, q at 5 %
@@ -219,6 +219,12 @@ class Ensemble:
     tag: str = ""
 
 
+def with_field(st: Study, section: str, fld: str, value: Any) -> Study:
+    """The study with ``section.fld`` replaced (not re-validated: probes may leave the caps)."""
+    sec = getattr(st, section)
+    return st.model_copy(update={section: sec.model_copy(update={fld: value})})
+
+
 def with_settings(ex: Ensemble, settings: list[str]) -> Ensemble:
     """The ensemble with ``section.field=value`` settings (value: JSON) on its study: a probe of a
     deck setting (``testbed.output_every_s=0.005``), with its own runs and results key."""
@@ -233,10 +239,9 @@ def with_settings(ex: Ensemble, settings: list[str]) -> Ensemble:
     def base(mode: str) -> Study:
         st = ex.base(mode)
         for section, fld, value in parsed:
-            sec = getattr(st, section)
-            if fld not in type(sec).model_fields:
+            if fld not in type(getattr(st, section)).model_fields:
                 raise ValueError(f"--set {section}.{fld}: {section} has no field {fld!r}")
-            st = st.model_copy(update={section: sec.model_copy(update={fld: value})})
+            st = with_field(st, section, fld, value)
         return st
     tag = "_set-" + "-".join(f"{fld}{value:g}" if isinstance(value, float) else f"{fld}{value}" for _, fld, value in parsed)
     return dataclasses.replace(ex, base=base, tag=ex.tag + tag)
@@ -245,9 +250,8 @@ def with_settings(ex: Ensemble, settings: list[str]) -> Ensemble:
 def on_bed(ex: Ensemble, seed: int) -> Ensemble:
     """The same ensemble on the bed (or specimen clouds) of another seed: its own runs and results key."""
     def base(mode: str) -> Study:
-        st = ex.base(mode)
-        return st.model_copy(update={"bed": st.bed.model_copy(update={"seed": seed})})
-    return dataclasses.replace(ex, base=base, tag=f"_bed{seed}")
+        return with_field(ex.base(mode), "bed", "seed", seed)
+    return dataclasses.replace(ex, base=base, tag=ex.tag + f"_bed{seed}")
 
 
 def wheel_study(mode: str) -> Study:
@@ -289,7 +293,7 @@ def testbed_study(mode: str) -> Study:
 
 def testbed_quantities(out: Path, load_N: float) -> dict[str, Any]:
     """A finished testbed run's quantities, from its timeseries: torque, sinkage and DP/W over the
-    whole drive (all of it: a longer mean, half the per-run scatter of the window's) and over the
+    whole drive (all of it: a longer mean, two thirds of the window's per-run scatter) and over the
     last TESTBED_WINDOW of it (the steady part)."""
     ts = pd.read_csv(out / "testbed" / "timeseries.csv")
     drive = ts[ts["phase"] == "drive"]
@@ -330,7 +334,7 @@ def cylinder_study(mode: str) -> Study:
 def seed_perturbation(st: Study, k: int) -> tuple[Study, dict[str, Any]]:
     """Replicate k: a specimen poured from another grain cloud (bed.seed + k), the same at every step."""
     seed = st.bed.seed + k * SEED_STEP
-    return st.model_copy(update={"bed": st.bed.model_copy(update={"seed": seed})}), {"seed": seed}
+    return with_field(st, "bed", "seed", seed), {"seed": seed}
 
 
 def _kpa(s3: float) -> str:
@@ -381,8 +385,7 @@ ENSEMBLES: dict[str, Ensemble] = {
 
 
 def with_gap(st: Study, section: str, gap: float) -> Study:
-    sec = getattr(st, section)
-    return st.model_copy(update={section: sec.model_copy(update={"start_gap_m": sec.start_gap_m + gap})})
+    return with_field(st, section, "start_gap_m", getattr(st, section).start_gap_m + gap)
 
 
 def gap_perturbation(section: str) -> Callable[[Study, int], tuple[Study, dict[str, Any]]]:
@@ -412,9 +415,11 @@ def _replicate(ex: Ensemble, base: Study, auto: float, k: int, f: float) -> tupl
 def _recorded(ex: Ensemble, st: Study, out: Path) -> dict[str, Any] | None:
     """The run's recorded quantities if they are for this study (hash), else None."""
     rec = out / "quantities.json"
-    if not rec.is_file() or json.loads(rec.read_text()).get("study_hash") != study_hash(st):
+    if not rec.is_file():
         return None
     row: dict[str, Any] = json.loads(rec.read_text())
+    if row.get("study_hash") != study_hash(st):
+        return None
     if ex.reread is not None and row.get("error") is None and any(q.key not in row for q in ex.quantities):
         row.update(ex.reread(st, out))
         rec.write_text(json.dumps(row, indent=1))
@@ -605,7 +610,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--resume", action="store_true", help="reuse ensemble runs already recorded for the same study")
     p.add_argument("--budget-s", type=float, default=None, help="per ensemble: start no replicate that would run past this")
     p.add_argument("--factors", default=",".join(f"{f:g}" for f in ENSEMBLE_FACTORS),
-                   help="ensembles: step factors, largest first (default 1,0.5); each is compared with the next")
+                   help="ensembles: step factors, largest first (default 1,0.5); each is compared with the next, "
+                        "and the largest with every other")
     p.add_argument("--max-load", type=float, default=MAX_LOAD,
                    help=f"ensembles: start a run only below this load average (default {MAX_LOAD}; the quantities do not depend on it)")
     p.add_argument("--bed-seed", type=int, default=None,
