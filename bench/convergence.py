@@ -32,7 +32,9 @@ collision times at the experiment's peak overlap).
     poured from bed.seed + k (the same grain cloud at both steps; specimen-to-specimen scatter
     stays in the per-run scatter but is common to the pair): peak friction angle, peak q, q at 5 %
     and void ratio after consolidation at each sigma3.
-  ``--bed-seed S`` repeats an ensemble on another bed (own run directories and results key).
+  ``--bed-seed S`` repeats an ensemble on another bed (own run directories and results key);
+  ``--pool testbed,testbed_bed22`` pools the recorded comparisons of those beds (inverse-variance
+  weights, with a between-bed variance when they disagree: ``pooled_comparison``).
 
   Per quantity: ensemble mean +- standard error (std/sqrt(N)) at each step, the difference
   dt - dt/2 with its SE (Welch), its 95 % interval (Student t, Welch-Satterthwaite degrees of
@@ -44,9 +46,11 @@ collision times at the experiment's peak overlap).
   the larger end of the interval, at 95 %).
 
 Run: ``.venv/bin/python bench/convergence.py [--quick] [--only triaxial|wheel|testbed|cylinder_ensemble|...]
-[--repeats N] [--resume | --recorded-only] [--budget-s S] [--jobs J] [--bed-seed S]``. The triaxial sweep writes results/convergence.json,
+[--repeats N] [--resume | --recorded-only] [--budget-s S] [--jobs J] [--bed-seed S] [--pool KEY,KEY]``.
+The triaxial sweep writes results/convergence.json,
 the ensembles results/convergence_ensemble.json (``--only`` keeps the other experiments'
-recorded results).
+recorded results). ``--resume`` reuses a run recorded in its run directory or, in a checkout
+without ``bench/out``, in the results file (same study hash), so an ensemble grows from a clone.
 """
 from __future__ import annotations
 
@@ -412,10 +416,24 @@ def _replicate(ex: Ensemble, base: Study, auto: float, k: int, f: float) -> tupl
     return st, perturbed, C.OUT / "convergence" / "ensemble" / f"{ex.name}{ex.tag}_{f:g}_rep{k}"
 
 
-def _recorded(ex: Ensemble, st: Study, out: Path) -> dict[str, Any] | None:
-    """The run's recorded quantities if they are for this study (hash), else None."""
+def results_rows(ex: Ensemble, mode: str) -> dict[tuple[int, float], dict[str, Any]]:
+    """The runs the results file records for this ensemble, by (replicate, factor): a checkout
+    without ``bench/out`` (a fresh clone) resumes from them instead of rerunning."""
+    path = C.RESULTS / f"convergence_ensemble{'_quick' if mode == 'quick' else ''}.json"
+    rec = json.loads(path.read_text()).get(ex.name + ex.tag, {}) if path.is_file() else {}
+    return {(int(r["replicate"]), float(r["factor"])): r for r in rec.get("runs", [])
+            if r.get("study_hash") and r.get("error") is None}
+
+
+def _recorded(ex: Ensemble, st: Study, out: Path,
+              fallback: dict[str, Any] | None = None) -> dict[str, Any] | None:
+    """The run's recorded quantities if they are for this study (hash), else None: from its run
+    directory, or else from ``fallback`` (its row in the results file) when that holds every quantity."""
     rec = out / "quantities.json"
     if not rec.is_file():
+        if (fallback is not None and fallback.get("study_hash") == study_hash(st)
+                and all(fallback.get(q.key) is not None for q in ex.quantities)):
+            return {**fallback, "resumed": True, "from_results_file": True}
         return None
     row: dict[str, Any] = json.loads(rec.read_text())
     if row.get("study_hash") != study_hash(st):
@@ -427,10 +445,12 @@ def _recorded(ex: Ensemble, st: Study, out: Path) -> dict[str, Any] | None:
     return row
 
 
-def _run_one(ex: Ensemble, base: Study, auto: float, bed_dir: Path | None, k: int, f: float, resume: bool) -> dict[str, Any]:
-    """Replicate ``k`` at ``f`` x the automatic step, or its record when ``resume`` finds it for this study."""
+def _run_one(ex: Ensemble, base: Study, auto: float, bed_dir: Path | None, k: int, f: float, resume: bool,
+             fallback: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Replicate ``k`` at ``f`` x the automatic step, or its record when ``resume`` finds it for
+    this study (in its run directory, or ``fallback``: its row in the results file)."""
     st, perturbed, out = _replicate(ex, base, auto, k, f)
-    if resume and (row := _recorded(ex, st, out)) is not None:
+    if resume and (row := _recorded(ex, st, out, fallback)) is not None:
         return row
     t0 = time.monotonic()
     row = {"experiment": ex.name + ex.tag, "factor": f, "dt_s": f * auto, "replicate": k,
@@ -457,14 +477,16 @@ def ensemble_rows(ex: Ensemble, mode: str, n: int, resume: bool, budget_s: float
     give the same numbers as in series (the engine is deterministic for a given rank count). With
     ``recorded_only`` nothing runs: the recorded runs of this study, up to ``n`` per factor."""
     base = ex.base(mode)
-    bed_dir = C.ensure_bed(base, ranks=1, engine=C.make_engine(1, rusage=False)) if ex.needs_bed else None
+    bed_dir = (C.ensure_bed(base, ranks=1, engine=C.make_engine(1, rusage=False))
+               if ex.needs_bed and not recorded_only else None)
     auto = base.dt_s(ex.experiment or ex.name)
     tasks = [(k, f) for k in range(n) for f in factors]
+    in_results = results_rows(ex, mode) if (resume or recorded_only) else {}
     if recorded_only:
         found = []
         for k, f in tasks:
             st, _, out = _replicate(ex, base, auto, k, f)
-            if (row := _recorded(ex, st, out)) is not None:
+            if (row := _recorded(ex, st, out, in_results.get((k, f)))) is not None:
                 found.append(row)
         return found
     rows: dict[tuple[int, float], dict[str, Any]] = {}
@@ -489,7 +511,7 @@ def ensemble_rows(ex: Ensemble, mode: str, n: int, resume: bool, budget_s: float
                 print(f"  {ex.name}: budget {budget_s:.0f} s reached at replicate {k}", flush=True)
                 break
             wait_for_load(bool(ran) or bool(pending), max_load + len(pending))
-            pending[pool.submit(_run_one, ex, base, auto, bed_dir, k, f, resume)] = (k, f)
+            pending[pool.submit(_run_one, ex, base, auto, bed_dir, k, f, resume, in_results.get((k, f)))] = (k, f)
         for fut in as_completed(list(pending)):
             rows[pending[fut]] = row = fut.result()
             show(row)
@@ -586,6 +608,78 @@ def ensemble_table(ex: Ensemble, comps: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def pooled_comparison(per_bed: list[dict[str, Any]], q: Quantity) -> dict[str, Any]:
+    """One comparison pooled over several beds' ensembles.
+
+    Each bed gives its own difference d_b +- s_b (its verdict's statistic: paired or Welch, already
+    relative for a relative band). The fixed-effect mean weights them by 1 / s_b^2; Cochran's Q
+    tests whether the beds disagree beyond their errors, and the DerSimonian-Laird between-bed
+    variance tau^2 widens the weights to 1 / (s_b^2 + tau^2). The verdict uses the random-effects
+    95 % interval (normal), which is the fixed-effect one when the beds agree (tau^2 = 0): a
+    step effect that differs from bed to bed is not averaged away."""
+    from scipy import stats
+
+    def stat(c: dict[str, Any]) -> tuple[float, float]:
+        src = c["paired"] if c.get("verdict_from") == "paired" else c
+        return float(src["difference"]), float(src["difference_se"])
+
+    ds, ses = zip(*(stat(c) for c in per_bed))
+    w = [1.0 / s**2 for s in ses]
+    fe = sum(wi * di for wi, di in zip(w, ds)) / sum(w)
+    q_stat = sum(wi * (di - fe) ** 2 for wi, di in zip(w, ds))
+    dfq = len(ds) - 1
+    tau2 = max(0.0, (q_stat - dfq) / (sum(w) - sum(wi**2 for wi in w) / sum(w))) if dfq > 0 else 0.0
+    wr = [1.0 / (s**2 + tau2) for s in ses]
+    re = sum(wi * di for wi, di in zip(wr, ds)) / sum(wr)
+    re_se = 1.0 / math.sqrt(sum(wr))
+    z = float(stats.norm.ppf(0.975))
+    lo, hi = re - z * re_se, re + z * re_se
+    return {"quantity": q.key, "label": q.label, "absolute_band": q.absolute, "band": q.band,
+            "factors": per_bed[0].get("factors"), "per_bed": [{"difference": d, "difference_se": s} for d, s in zip(ds, ses)],
+            "fixed_effect": fe, "fixed_effect_se": 1.0 / math.sqrt(sum(w)),
+            "cochran_q": q_stat, "heterogeneity_p": float(stats.chi2.sf(q_stat, dfq)) if dfq > 0 else float("nan"),
+            "tau": math.sqrt(tau2), "difference": re, "difference_se": re_se, "ci95": [lo, hi],
+            "bound95": max(abs(lo), abs(hi)), "verdict": verdict_of(lo, hi, q)}
+
+
+def pool_beds(data: dict[str, Any], keys: list[str]) -> dict[str, Any]:
+    """Every comparison that all of ``keys`` (recorded ensembles of one experiment on different
+    beds: ``testbed``, ``testbed_bed22``) hold, pooled over them (``pooled_comparison``)."""
+    missing = [k for k in keys if k not in data]
+    if missing:
+        raise ValueError(f"--pool: no recorded ensemble {', '.join(missing)} (recorded: "
+                         f"{', '.join(k for k, v in data.items() if isinstance(v, dict) and 'comparisons' in v)})")
+    names = [n for n in ENSEMBLES if all(k == n or k.startswith(n + "_") for k in keys)]
+    if not names:
+        raise ValueError(f"--pool {','.join(keys)}: not all ensembles of one experiment ({', '.join(ENSEMBLES)})")
+    ex = ENSEMBLES[max(names, key=len)]
+    pairs = [p for p in data[keys[0]]["comparisons"] if all(p in data[k]["comparisons"] for k in keys[1:])]
+    out: dict[str, Any] = {"keys": keys, "experiment": ex.name, "comparisons": {}}
+    for pair in pairs:
+        comps = []
+        for q in ex.quantities:
+            per = [next((c for c in data[k]["comparisons"][pair] if c["quantity"] == q.key), None) for k in keys]
+            if any(c is None for c in per):
+                continue
+            comps.append(pooled_comparison(per, q))  # type: ignore[arg-type]
+        out["comparisons"][pair] = comps
+    return out
+
+
+def pooled_table(ex_keys: list[str], comps: list[dict[str, Any]]) -> str:
+    heads = " | ".join(f"{k}: difference +- SE" for k in ex_keys)
+    lines = [f"| quantity | {heads} | pooled +- SE | 95 % interval | beds disagree (p) | verdict |",
+             "|---|" + "---:|" * len(ex_keys) + "---:|---:|---:|---|"]
+    for c in comps:
+        k = 1.0 if c["absolute_band"] else 100.0
+        u = "" if c["absolute_band"] else " %"
+        f = ".3f" if c["absolute_band"] else ".1f"
+        per = " | ".join(f"{k * b['difference']:+{f}} +- {k * b['difference_se']:{f}}{u}" for b in c["per_bed"])
+        lines.append(f"| {c['label']} | {per} | {k * c['difference']:+{f}} +- {k * c['difference_se']:{f}}{u} | "
+                     f"[{k * c['ci95'][0]:+{f}}, {k * c['ci95'][1]:+{f}}]{u} | {c['heterogeneity_p']:.2g} | {c['verdict']} |")
+    return "\n".join(lines)
+
+
 def report_cell(name: str, result: str, rows: list[dict[str, Any]], mode: str, mach: dict[str, Any],
                 factors: list[float]) -> None:
     """Mark a cell's rows against its smallest step, print the table and verdict, save ``result``."""
@@ -620,6 +714,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="ensembles: a study setting to probe (JSON value; repeatable), with its own runs and results key")
     p.add_argument("--recorded-only", action="store_true",
                    help="ensembles: run nothing; report the runs recorded for the same study (up to --repeats per factor)")
+    p.add_argument("--pool", default=None, metavar="KEY,KEY[,...]",
+                   help="ensembles: run nothing; pool the recorded comparisons of one experiment on several beds "
+                        "(results keys, e.g. testbed,testbed_bed22) and write the key <experiment>_pooled")
     p.add_argument("--jobs", type=int, default=1,
                    help="ensembles: runs at a time, one engine rank each (default 1)")
     args = p.parse_args(argv)
@@ -641,10 +738,24 @@ def main(argv: list[str] | None = None) -> int:
         if args.only == name or (args.only is None and name == "cylinder"):  # single runs per step
             print(f"{name}: factors of the automatic step {factors}", flush=True)
             report_cell(name, f"convergence_{name}", triaxial_rows(factors, pressures, rig, name), mode, mach, factors)
+    recorded = C.RESULTS / f"convergence_ensemble{suffix}.json"
+    if args.pool:
+        data = json.loads(recorded.read_text()) if recorded.is_file() else {}
+        keys = [k.strip() for k in args.pool.split(",") if k.strip()]
+        try:
+            pooled = pool_beds(data, keys)
+        except ValueError as e:
+            p.error(str(e))
+        for pair, comps in pooled["comparisons"].items():
+            print(f"\n{pooled['experiment']} pooled over {', '.join(keys)}: {pair} x dt", flush=True)
+            print(pooled_table(keys, comps), flush=True)
+        data = json.loads(recorded.read_text())  # read just before writing (a campaign may have written)
+        data[f"{pooled['experiment']}_pooled"] = pooled
+        C.write_results("convergence_ensemble", data, mode)
+        return 0
     names = [n for n in ENSEMBLES if args.only in (None, n)]
     if not names:
         return 0
-    recorded = C.RESULTS / f"convergence_ensemble{suffix}.json"
     header = {"mode": mode, "machine": mach, "factors": list(ens_factors), "gap_step_um": GAP_STEP_M * 1e6,
               "testbed_window_fraction": TESTBED_WINDOW}
     data: dict[str, Any] = {}
@@ -672,7 +783,8 @@ def main(argv: list[str] | None = None) -> int:
         data.update(header)
         data[name + ex.tag] = {"runs": rows, "comparison": next(iter(by_pair.values()), []), "comparisons": by_pair,
                       "campaign_wall_s": time.monotonic() - t0,
-                      "engine_wall_s": sum(r.get("wall_s", 0.0) for r in rows if not r.get("resumed")),
+                      # the runs' own wall time, whenever they ran (a resumed run keeps its first figure)
+                      "engine_wall_s": sum(r.get("wall_s", 0.0) for r in rows),
                       "machine_at_start": mach, "loadavg_at_end": C.loadavg()}
         C.write_results("convergence_ensemble", data, mode)
     return 0
