@@ -769,10 +769,19 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.monotonic()
         rows = ensemble_rows(ex, mode, n, args.resume, args.budget_s, ens_factors, args.max_load, args.jobs,
                              args.recorded_only)
+        # a campaign at some of the factors (``--factors 0.5`` to grow one step's ensemble) keeps the
+        # record's runs at the others, so the key still holds every step and its comparisons
+        prev = json.loads(recorded.read_text()).get(name + ex.tag, {}) if recorded.is_file() else {}
+        kept = [r for r in prev.get("runs", []) if float(r["factor"]) not in ens_factors]
+        if kept:
+            print(f"  kept from the record: {len(kept)} runs at "
+                  f"{', '.join(f'{f:g}' for f in sorted({float(r['factor']) for r in kept}, reverse=True))} x dt", flush=True)
+        rows = rows + kept
+        steps = sorted({float(r["factor"]) for r in rows}, reverse=True)
         by_pair = {}
         # each step against the next, and the largest against every other (1 - 0.25 as well)
-        pairs = list(zip(ens_factors, ens_factors[1:]))
-        pairs += [(ens_factors[0], f) for f in ens_factors[2:]]
+        pairs = list(zip(steps, steps[1:]))
+        pairs += [(steps[0], f) for f in steps[2:]]
         for f1, f2 in pairs:
             comps = [compare(rows, q, f1, f2, ex.paired) for q in ex.quantities]
             by_pair[f"{f1:g}-{f2:g}"] = comps
