@@ -312,7 +312,10 @@ def testbed_quantities(out: Path, load_N: float) -> dict[str, Any]:
 def run_testbed(st: Study, out: Path, bed_dir: Path | None) -> dict[str, Any]:
     assert bed_dir is not None  # Ensemble.needs_bed
     summ = tb_step.run(st, out, C.make_engine(1, rusage=False), None, bed_dir)
-    load = float(summ.get("load_N") or st.testbed.normal_load_N)
+    load_rec = summ.get("load_N") or st.testbed.normal_load_N
+    if load_rec is None:
+        raise ValueError(f"testbed run in {out}: its summary records no load_N and the study sets no normal_load_N")
+    load = float(load_rec)
     return {**testbed_quantities(out, load), "steady": summ.get("steady"),
             "own_window_dp_coefficient": summ.get("drawbar_pull_coefficient"), "engine_wall_s": summ.get("wall_s")}
 
@@ -730,29 +733,28 @@ def main(argv: list[str] | None = None) -> int:
     mach = C.machine()
     print(f"convergence ({mode}) on {C.machine_line(mach)}", flush=True)
     suffix = "_quick" if mode == "quick" else ""
-    if args.only in (None, "triaxial"):
-        print(f"triaxial: factors of the automatic step {factors}", flush=True)
-        pressures = [10000.0, 40000.0] if mode == "quick" else [10000.0, 20000.0, 40000.0]
-        report_cell("triaxial", "convergence", triaxial_rows(factors, pressures), mode, mach, factors)
-    for name, (rig, pressures) in CELL_PROBES.items():
-        if args.only == name or (args.only is None and name == "cylinder"):  # single runs per step
-            print(f"{name}: factors of the automatic step {factors}", flush=True)
-            report_cell(name, f"convergence_{name}", triaxial_rows(factors, pressures, rig, name), mode, mach, factors)
     recorded = C.RESULTS / f"convergence_ensemble{suffix}.json"
     if args.pool:
-        data = json.loads(recorded.read_text()) if recorded.is_file() else {}
         keys = [k.strip() for k in args.pool.split(",") if k.strip()]
         try:
-            pooled = pool_beds(data, keys)
+            pooled = pool_beds(json.loads(recorded.read_text()) if recorded.is_file() else {}, keys)
         except ValueError as e:
             p.error(str(e))
         for pair, comps in pooled["comparisons"].items():
             print(f"\n{pooled['experiment']} pooled over {', '.join(keys)}: {pair} x dt", flush=True)
             print(pooled_table(keys, comps), flush=True)
-        data = json.loads(recorded.read_text())  # read just before writing (a campaign may have written)
-        data[f"{pooled['experiment']}_pooled"] = pooled
-        C.write_results("convergence_ensemble", data, mode)
+        rec = json.loads(recorded.read_text())  # read just before writing (a campaign may have written)
+        rec[f"{pooled['experiment']}_pooled"] = pooled
+        C.write_results("convergence_ensemble", rec, mode)
         return 0
+    if args.only in (None, "triaxial") and not args.recorded_only:
+        print(f"triaxial: factors of the automatic step {factors}", flush=True)
+        pressures = [10000.0, 40000.0] if mode == "quick" else [10000.0, 20000.0, 40000.0]
+        report_cell("triaxial", "convergence", triaxial_rows(factors, pressures), mode, mach, factors)
+    for name, (rig, cell_pressures) in CELL_PROBES.items():
+        if not args.recorded_only and (args.only == name or (args.only is None and name == "cylinder")):  # single runs
+            print(f"{name}: factors of the automatic step {factors}", flush=True)
+            report_cell(name, f"convergence_{name}", triaxial_rows(factors, cell_pressures, rig, name), mode, mach, factors)
     names = [n for n in ENSEMBLES if args.only in (None, n)]
     if not names:
         return 0
