@@ -419,10 +419,15 @@ def _replicate(ex: Ensemble, base: Study, auto: float, k: int, f: float) -> tupl
     return st, perturbed, C.OUT / "convergence" / "ensemble" / f"{ex.name}{ex.tag}_{f:g}_rep{k}"
 
 
+def results_path(mode: str) -> Path:
+    """The ensembles' results file (``C.write_results("convergence_ensemble", ..., mode)`` writes it)."""
+    return C.RESULTS / f"convergence_ensemble{'_quick' if mode == 'quick' else ''}.json"
+
+
 def results_rows(ex: Ensemble, mode: str) -> dict[tuple[int, float], dict[str, Any]]:
     """The runs the results file records for this ensemble, by (replicate, factor): a checkout
     without ``bench/out`` (a fresh clone) resumes from them instead of rerunning."""
-    path = C.RESULTS / f"convergence_ensemble{'_quick' if mode == 'quick' else ''}.json"
+    path = results_path(mode)
     rec = json.loads(path.read_text()).get(ex.name + ex.tag, {}) if path.is_file() else {}
     return {(int(r["replicate"]), float(r["factor"])): r for r in rec.get("runs", [])
             if r.get("study_hash") and r.get("error") is None}
@@ -659,13 +664,9 @@ def pool_beds(data: dict[str, Any], keys: list[str]) -> dict[str, Any]:
     pairs = [p for p in data[keys[0]]["comparisons"] if all(p in data[k]["comparisons"] for k in keys[1:])]
     out: dict[str, Any] = {"keys": keys, "experiment": ex.name, "comparisons": {}}
     for pair in pairs:
-        comps = []
-        for q in ex.quantities:
-            per = [next((c for c in data[k]["comparisons"][pair] if c["quantity"] == q.key), None) for k in keys]
-            if any(c is None for c in per):
-                continue
-            comps.append(pooled_comparison(per, q))  # type: ignore[arg-type]
-        out["comparisons"][pair] = comps
+        by_key = [{c["quantity"]: c for c in data[k]["comparisons"][pair]} for k in keys]
+        out["comparisons"][pair] = [pooled_comparison([b[q.key] for b in by_key], q)
+                                    for q in ex.quantities if all(q.key in b for b in by_key)]
     return out
 
 
@@ -732,8 +733,7 @@ def main(argv: list[str] | None = None) -> int:
     factors = FACTORS[mode]
     mach = C.machine()
     print(f"convergence ({mode}) on {C.machine_line(mach)}", flush=True)
-    suffix = "_quick" if mode == "quick" else ""
-    recorded = C.RESULTS / f"convergence_ensemble{suffix}.json"
+    recorded = results_path(mode)
     if args.pool:
         keys = [k.strip() for k in args.pool.split(",") if k.strip()]
         try:
