@@ -36,7 +36,7 @@ collision times at the experiment's peak overlap).
   ``--pool testbed,testbed_bed22`` pools the recorded comparisons of those beds (inverse-variance
   weights, with a between-bed variance when they disagree: ``pooled_comparison``).
 
-  Per quantity: ensemble mean +- standard error (std/sqrt(N)) at each step, the difference
+  Per quantity: ensemble mean +- standard error at each step, the difference
   dt - dt/2 with its SE (Welch), its 95 % interval (Student t, Welch-Satterthwaite degrees of
   freedom) and a verdict. Torque and sinkage use a relative band (2 % of the dt/2 mean; the
   mean's own uncertainty in that ratio is second order and neglected); DP/W uses an absolute
@@ -44,6 +44,13 @@ collision times at the experiment's peak overlap).
   meaningless. "within" only if the whole 95 % interval lies inside the band; "moves" if it lies
   wholly outside; otherwise "not resolved" with the bound the ensemble gives (|difference| <
   the larger end of the interval, at 95 %).
+  The standard error allows for correlation between neighbouring replicates (``serial_mean_se``:
+  replicates k and k + 1 start 10 um apart and need not decorrelate within a run; the wheel's
+  dig torque has a lag-1 correlation of +0.28 at both steps): the larger of std/sqrt(N) and the
+  Newey-West SE (lag floor(4 (N/100)^(2/9)), Bartlett weights). On AR(1) series of 150 with
+  lag-1 correlation 0.3 / 0.5 its 95 % intervals cover the mean 90 % / 93 % of the time, where
+  std/sqrt(N) covers it about 85 % / 75 %; the record keeps the std/sqrt(N) interval too
+  (``serial``).
 
 Run: ``.venv/bin/python bench/convergence.py [--quick] [--only triaxial|wheel|testbed|cylinder_ensemble|...]
 [--repeats N] [--resume | --recorded-only] [--budget-s S] [--jobs J] [--bed-seed S] [--pool KEY,KEY]``.
@@ -538,6 +545,43 @@ def mean_se(xs: list[float]) -> tuple[float, float]:
     return m, se
 
 
+def newey_west_lag(n: int) -> int:
+    """The usual automatic lag of the Newey-West estimator, floor(4 (n / 100)^(2/9)): 3 at n = 40,
+    4 at n = 100-184."""
+    return int(4 * (n / 100) ** (2 / 9)) if n > 0 else 0
+
+
+def serial_mean_se(xs: list[float]) -> dict[str, float]:
+    """Mean of a series ordered by replicate, with a standard error that allows for correlation
+    between neighbouring replicates.
+
+    Replicate k of the wheel and the testbed starts the wheel k x 10 um higher than replicate 0,
+    so neighbours start 0.25 % of a grain radius apart: their trajectories need not decorrelate
+    within a run (and a slow trend with the start gap shows up the same way). Positive
+    correlation between neighbours makes std / sqrt(N) too small. The Newey-West estimate of the
+    long-run variance (autocovariances up to lag L, Bartlett weights 1 - j / (L + 1)) does not.
+    ``se`` is the larger of the two: a negative estimate of the correlation, which
+    at these N is noise, never narrows an interval. ``r1`` is the lag-1 autocorrelation,
+    ``inflation`` = se_newey_west / se_iid."""
+    n = len(xs)
+    m, se_iid = mean_se(xs)
+    if n < 3:
+        return {"mean": m, "se": se_iid, "se_iid": se_iid, "se_newey_west": float("nan"), "r1": float("nan"),
+                "lag": 0, "inflation": float("nan")}
+    d = [x - m for x in xs]
+
+    def gamma(j: int) -> float:
+        return sum(d[t] * d[t + j] for t in range(n - j)) / n
+
+    g0 = gamma(0)
+    lag = min(newey_west_lag(n), n - 2)
+    long_run = g0 + 2 * sum((1 - j / (lag + 1)) * gamma(j) for j in range(1, lag + 1))
+    se_nw = math.sqrt(max(long_run, 0.0) * n / (n - 1) / n)
+    r1 = gamma(1) / g0 if g0 > 0 else float("nan")
+    return {"mean": m, "se": max(se_iid, se_nw), "se_iid": se_iid, "se_newey_west": se_nw, "r1": r1, "lag": lag,
+            "inflation": se_nw / se_iid if se_iid > 0 else float("nan")}
+
+
 def verdict_of(lo: float, hi: float, q: Quantity) -> str:
     """The 95 % interval [lo, hi] of a difference against the quantity's band."""
     bound = max(abs(lo), abs(hi))
@@ -557,9 +601,12 @@ def compare(rows: list[dict[str, Any]], q: Quantity, f1: float = ENSEMBLE_FACTOR
     """Ensemble means at f1 x dt and f2 x dt (f2 = f1 / 2 by default), their difference with SE,
     95 % interval, verdict: from the unpaired (Welch) interval, or with ``paired_design`` (replicate
     k shares its specimen at both steps) from the paired one."""
-    vals = {f: [r[q.key] for r in rows if r["factor"] == f and not r.get("error") and r.get(q.key) is not None]
+    # ordered by replicate: neighbours may be correlated (``serial_mean_se``)
+    vals = {f: [r[q.key] for r in sorted(rows, key=lambda r: int(r["replicate"]))
+                if r["factor"] == f and not r.get("error") and r.get(q.key) is not None]
             for f in (f1, f2)}
-    (m1, se1), (m2, se2) = mean_se(vals[f1]), mean_se(vals[f2])
+    s1, s2 = serial_mean_se(vals[f1]), serial_mean_se(vals[f2])
+    (m1, se1), (m2, se2) = (s1["mean"], s1["se"]), (s2["mean"], s2["se"])
     n1, n2 = len(vals[f1]), len(vals[f2])
     d, se_d = m1 - m2, math.hypot(se1, se2)
     df = se_d**4 / (se1**4 / (n1 - 1) + se2**4 / (n2 - 1)) if n1 > 1 and n2 > 1 and se_d > 0 else float("nan")
@@ -569,33 +616,52 @@ def compare(rows: list[dict[str, Any]], q: Quantity, f1: float = ENSEMBLE_FACTOR
     lo, hi = diff - t * se_diff, diff + t * se_diff
     # paired correlation of replicate k at both steps (same start gap): near 0 means the step change
     # itself decorrelates the runs, so the unpaired (Welch) comparison is the right one
-    pairs = [(a[q.key], b[q.key]) for a in rows for b in rows
-             if a["factor"] == f1 and b["factor"] == f2 and a["replicate"] == b["replicate"]
-             and not a.get("error") and not b.get("error") and a.get(q.key) is not None and b.get(q.key) is not None]
+    by_rep = {f: {int(r["replicate"]): r[q.key] for r in rows if r["factor"] == f and not r.get("error")
+                  and r.get(q.key) is not None} for f in (f1, f2)}
+    pairs = [(by_rep[f1][k], by_rep[f2][k]) for k in sorted(by_rep[f1].keys() & by_rep[f2].keys())]
     corr = float(pd.DataFrame(pairs).corr().iloc[0, 1]) if len(pairs) > 2 else float("nan")
     # the paired statistic: replicate k at both steps share a bed and a start gap (or a specimen)
     dpair = [a - b for a, b in pairs]
-    pm, pse = mean_se(dpair) if dpair else (float("nan"), float("nan"))
+    sp = serial_mean_se(dpair)
+    pm, pse = sp["mean"], sp["se"]
     ptt = t975(len(dpair) - 1) if len(dpair) > 1 else float("nan")
     plo, phi = (pm - ptt * pse) / norm, (pm + ptt * pse) / norm
     paired = {"n": len(dpair), "difference": pm / norm, "difference_se": pse / norm, "ci95": [plo, phi],
-              "verdict": verdict_of(plo, phi, q)}
+              "serial_r1": sp["r1"], "serial_inflation": sp["inflation"], "verdict": verdict_of(plo, phi, q)}
+    # the same interval with std / sqrt(N), as before the serial correction: for the record
+    se_iid_d = math.hypot(s1["se_iid"], s2["se_iid"]) / norm
+    df_iid = ((se_iid_d * norm) ** 4 / (s1["se_iid"] ** 4 / (n1 - 1) + s2["se_iid"] ** 4 / (n2 - 1))
+              if n1 > 1 and n2 > 1 and se_iid_d > 0 else float("nan"))
+    ci_iid = [diff - t975(df_iid) * se_iid_d, diff + t975(df_iid) * se_iid_d]
     unpaired_verdict = verdict_of(lo, hi, q)
     return {"quantity": q.key, "label": q.label, "absolute_band": q.absolute, "band": q.band,
             "factors": [f1, f2], "paired": paired,
             "n_dt": n1, "mean_dt": m1, "se_dt": se1, "n_half": n2, "mean_half": m2, "se_half": se2,
             "difference": diff, "difference_se": se_diff, "welch_df": df, "ci95": [lo, hi],
             "bound95": max(abs(lo), abs(hi)),
+            "serial": {"r1_dt": s1["r1"], "r1_half": s2["r1"], "lag": [s1["lag"], s2["lag"]],
+                       "inflation_dt": s1["inflation"], "inflation_half": s2["inflation"],
+                       "difference_se_iid": se_iid_d, "ci95_iid": ci_iid, "verdict_iid": verdict_of(ci_iid[0], ci_iid[1], q)},
             "replicate_std_rel_dt": (statistics.stdev(vals[f1]) / abs(m1)) if n1 > 1 and not q.absolute else None,
             "paired_correlation": corr, "unpaired_verdict": unpaired_verdict, "verdict_from": "paired" if paired_design else "unpaired",
             "verdict": paired["verdict"] if paired_design else unpaired_verdict}
 
 
+def serial_cell(c: dict[str, Any]) -> str:
+    """The serial correction of one comparison, for the table: each step's lag-1 correlation of
+    neighbouring replicates and how much wider the Newey-West SE is than std / sqrt(N)."""
+    sr = c.get("serial")
+    if not sr:
+        return "-"
+    return (f"{sr['r1_dt']:+.2f}, x{sr['inflation_dt']:.2f}; {sr['r1_half']:+.2f}, x{sr['inflation_half']:.2f}"
+            + ("" if sr["verdict_iid"] == c["unpaired_verdict"] else f" (iid: {sr['verdict_iid']})"))
+
+
 def ensemble_table(ex: Ensemble, comps: list[dict[str, Any]]) -> str:
     a, b = comps[0].get("factors", ENSEMBLE_FACTORS)
     lines = [f"| quantity | {a:g} dt: mean +- SE (n) | {b:g} dt: mean +- SE (n) | difference +- SE | 95 % interval | verdict "
-             "| paired difference +- SE (95 %) |",
-             "|---|---:|---:|---:|---:|---|---:|"]
+             "| paired difference +- SE (95 %) | neighbours' r1, SE x (dt; dt/2) |",
+             "|---|---:|---:|---:|---:|---|---:|---:|"]
     for q, c in zip(ex.quantities, comps):
         def v(x: float, q: Quantity = q) -> str:
             return f"{x * q.scale:{q.fmt}}"
@@ -612,7 +678,8 @@ def ensemble_table(ex: Ensemble, comps: list[dict[str, Any]]) -> str:
               f"{k * pr['ci95'][1]:+.3g}]){'' if q.absolute else ' %'}") if pr.get("n", 0) > 1 else "-"
         how = " (paired)" if c.get("verdict_from") == "paired" else ""
         lines.append(f"| {q.label} | {v(c['mean_dt'])} +- {v(c['se_dt'])} ({c['n_dt']}) | "
-                     f"{v(c['mean_half'])} +- {v(c['se_half'])} ({c['n_half']}) | {dd} | {ci} | {c['verdict']}{how} | {pp} |")
+                     f"{v(c['mean_half'])} +- {v(c['se_half'])} ({c['n_half']}) | {dd} | {ci} | {c['verdict']}{how} | {pp} | "
+                     f"{serial_cell(c)} |")
     return "\n".join(lines)
 
 
