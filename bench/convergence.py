@@ -182,8 +182,8 @@ def mark(rows: list[dict[str, Any]], keys: list[str], group: str | None) -> None
 #: the steps of an ensemble comparison, as factors of the automatic step
 ENSEMBLE_FACTORS = (1.0, 0.5)
 #: replicates per step (``--repeats`` overrides)
-REPLICATES = {"quick": {"wheel": 2, "testbed": 2, "cylinder_ensemble": 2},
-              "default": {"wheel": 4, "testbed": 6, "cylinder_ensemble": 6}}
+REPLICATES = {"quick": {"fill": 2, "wheel": 2, "testbed": 2, "cylinder_ensemble": 2},
+              "default": {"fill": 20, "wheel": 4, "testbed": 6, "cylinder_ensemble": 6}}
 #: replicate k starts the wheel k x GAP_STEP_M higher (runs 10 um apart are known to decorrelate)
 GAP_STEP_M = 1e-5
 #: the testbed's averaging window: the last TESTBED_WINDOW of the drive (by time: equal travel)
@@ -238,18 +238,24 @@ def with_field(st: Study, section: str, fld: str, value: Any) -> Study:
 
 def with_settings(ex: Ensemble, settings: list[str]) -> Ensemble:
     """The ensemble with ``section.field=value`` settings (value: JSON) on its study: a probe of a
-    deck setting (``testbed.output_every_s=0.005``), with its own runs and results key."""
+    deck setting (``testbed.output_every_s=0.005``), with its own runs and results key. A field of
+    the study itself has no section (``gravity=3.07``); it is re-validated, a section's field is not."""
     parsed: list[tuple[str, str, Any]] = []
     for item in settings:
         key, sep, value = item.partition("=")
-        section, dot, fld = key.partition(".")
-        if not sep or not dot:
-            raise ValueError(f"--set {item!r}: expected section.field=value")
+        section, dot, fld = key.rpartition(".")
+        if not sep or not fld:
+            raise ValueError(f"--set {item!r}: expected section.field=value or field=value")
         parsed.append((section, fld, json.loads(value)))
 
     def base(mode: str) -> Study:
         st = ex.base(mode)
         for section, fld, value in parsed:
+            if not section:
+                if fld not in type(st).model_fields:
+                    raise ValueError(f"--set {fld}: a study has no field {fld!r}")
+                st = type(st).model_validate({**st.model_dump(), fld: value})
+                continue
             if fld not in type(getattr(st, section)).model_fields:
                 raise ValueError(f"--set {section}.{fld}: {section} has no field {fld!r}")
             st = with_field(st, section, fld, value)
@@ -381,7 +387,37 @@ def _cylinder_quantities() -> tuple[Quantity, ...]:
     return tuple(qs)
 
 
+def fill_study(mode: str) -> Study:
+    """The quickstart's bed alone (2.5k grains of 4-5 mm, 0.05 m deep, no density target: the
+    poured density is free to show a step effect)."""
+    d = C.read_study_dict(C.STUDIES / "quickstart.toml")
+    d["engine"] = {"ranks": 1}
+    d["steps"] = ["fill"]
+    return C.study(d)
+
+
+def run_fill_replicate(st: Study, out: Path, bed_dir: Path | None) -> dict[str, Any]:
+    """One pour and settle: bulk density, surface height, mean and 99th-percentile contact overlap
+    of the settled bed, and the grains lost (none may be)."""
+    from regomech.experiments.fill import run_fill
+
+    b = run_fill(st, out, C.make_engine(1, rusage=False))
+    ov = b.get("overlap") or {}
+    if b.get("lost_grains"):
+        raise EngineError(f"fill in {out}: {b['lost_grains']} grains lost")
+    return {"bulk_density_kgm3": float(b["bulk_density_kgm3"]), "surface_height_m": float(b["surface_height_m"]),
+            "mean_overlap_ratio": ov.get("mean_overlap_ratio"), "p99_overlap_ratio": ov.get("p99_overlap_ratio"),
+            "n_grains": b.get("n_grains"), "lost_grains": b.get("lost_grains"), "settled": b.get("settled"),
+            "engine_wall_s": b.get("wall_s")}
+
+
 ENSEMBLES: dict[str, Ensemble] = {
+    "fill": Ensemble("fill", fill_study, run_fill_replicate, (
+        Quantity("bulk_density_kgm3", "bulk density (kg/m3)", BAND, False, ".1f"),
+        Quantity("surface_height_m", "surface height (mm)", BAND, False, ".2f", 1e3),
+        Quantity("mean_overlap_ratio", "mean contact overlap (% of r)", BAND, False, ".3f", 100.0),
+        Quantity("p99_overlap_ratio", "99th-percentile overlap (% of r)", BAND, False, ".3f", 100.0)),
+        perturb=seed_perturbation, needs_bed=False, experiment="fill", paired=True),
     "wheel": Ensemble("wheel", wheel_study, run_wheel, (
         Quantity("dig_torque_Nm", "mean dig torque (N m)", BAND, False, ".4f"),
         Quantity("final_sinkage_m", "final sinkage (mm)", BAND, False, ".2f", 1e3),
@@ -770,7 +806,7 @@ def report_cell(name: str, result: str, rows: list[dict[str, Any]], mode: str, m
 
 def main(argv: list[str] | None = None) -> int:
     p = C.mode_from_argv(argv, __doc__.splitlines()[0])
-    p.add_argument("--only", choices=("triaxial", *CELL_PROBES, "wheel", "testbed", "cylinder_ensemble"),
+    p.add_argument("--only", choices=("triaxial", *CELL_PROBES, *ENSEMBLES),
                    help="run one experiment; keep the others' recorded results")
     p.add_argument("--resume", action="store_true", help="reuse ensemble runs already recorded for the same study")
     p.add_argument("--budget-s", type=float, default=None, help="per ensemble: start no replicate that would run past this")

@@ -1,0 +1,171 @@
+"""Which measured convergence check covers each shipped study's automatic step (no engine run).
+
+Issue #11 asks that no default step give an answer that moves more than 2 % when halved, "for
+any shipped study". The full-scale studies (the MER wheel in 100 um-scale stand-ins, the
+single-wheel testbed) cost hours a run here, so their steps are not run as ensembles; the
+ensembles of bench/convergence.py run test-scale stand-ins of each experiment instead. This
+script makes that argument checkable: for every study under ``studies/`` and every experiment
+it runs, it prints the automatic step's decision (regomech.study.timestep.decide_timestep):
+which bound governs, dt / t_R (Rayleigh time) and dt / t_H (Hertz collision time at the
+experiment's peak overlap), and the peak overlap; then the stand-in measured for that kind of
+experiment, with the same ratios.
+
+An explicit integrator's error in a contact is set by the step relative to the contact's time
+scales, so a shipped experiment is **covered** when the stand-in ran at a step at least as coarse
+against both: dt / t_R and dt / t_H of the stand-in not below the shipped study's (within 1 %).
+"Not covered" rows are the ones the issue's "done when" still needs another argument or run for.
+The stand-in is the same experiment kind only: the wheel dig for the dig and the time-scaling
+arm, the test-scale testbed for the testbed, the triaxial ensembles for every cell and the
+wheel's bed for every fill (the fill's step is the bed's, and the ensembles run on the filled
+bed at the fill's own step; the fill itself is not halved: its product, the settled bed, is
+what the wheel and testbed ensembles start from).
+
+Run: ``.venv/bin/python bench/step_coverage.py`` (writes results/step_coverage.json).
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from dataclasses import dataclass
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as C  # noqa: E402
+
+import convergence as cv  # noqa: E402
+
+from regomech.study.sweep import load_sweep  # noqa: E402
+from regomech.study.models import Study  # noqa: E402
+from regomech.study.timestep import decide_timestep, study_experiments  # noqa: E402
+
+#: experiment kind of each experiment a study runs (the time-scaling arm is the dig's deck)
+KIND = {"fill": "fill", "wheel": "wheel", "time_scaling": "wheel", "testbed": "testbed", "triaxial": "triaxial"}
+#: how close a shipped ratio may come above the stand-in's and still count as covered
+TOLERANCE = 1.01
+
+
+@dataclass(frozen=True)
+class StandIn:
+    """One measured convergence check: the ensemble (bench/convergence.py ENSEMBLES name) with
+    its ``--set`` settings, or the soft rig's single runs (``ensemble`` None), and the results key
+    that holds its comparisons."""
+
+    kind: str
+    label: str
+    ensemble: str | None
+    settings: tuple[str, ...]
+    key: str
+
+    def study(self) -> Study:
+        if self.ensemble is None:
+            return C.study(cv.RIG)
+        ex = cv.ENSEMBLES[self.ensemble]
+        return (cv.with_settings(ex, list(self.settings)) if self.settings else ex).base("default")
+
+    def experiment(self) -> str:
+        return "fill" if self.kind == "fill" else ("triaxial" if self.kind == "triaxial" else self.kind)
+
+
+STAND_INS = (
+    StandIn("fill", "quickstart bed (fill ensemble)", "fill", (), "fill"),
+    StandIn("fill", "quickstart bed at 38 m/s2: 0.15 t_R = 0.05 t_H (fill ensemble)", "fill", ("gravity=38",),
+            "fill_set-gravity38"),
+    StandIn("wheel", "quickstart dig (wheel ensemble)", "wheel", (), "wheel"),
+    StandIn("wheel", "quickstart dig at 3.07 m/s2: 0.15 t_R = 0.05 t_H (wheel ensemble)", "wheel",
+            ("gravity=3.07",), "wheel_set-gravity3.07"),
+    StandIn("testbed", "test-scale testbed, beds 21 + 22 pooled", "testbed", (), "testbed_pooled"),
+    StandIn("triaxial", "soft rig 10-40 kPa (single runs)", None, (), "triaxial"),
+    StandIn("triaxial", "shipped cylinder (paired ensemble)", "cylinder_ensemble", (), "cylinder_ensemble"),
+)
+
+
+def evidence(si: StandIn, ensembles: dict[str, Any], cells: dict[str, Any]) -> str:
+    """What the stand-in's record says about halving its automatic step (1 x against 0.5 x)."""
+    if si.ensemble is None:
+        rows = {(r["sigma3_Pa"], r["factor"]): r for r in cells.get(si.key, []) if not r.get("error")}
+        moves = [abs(rows[(s3, 1.0)][q] / rows[(s3, 0.5)][q] - 1) for s3, f in rows if f == 1.0 and (s3, 0.5) in rows
+                 for q in ("q5_Pa", "qpeak_Pa", "void_ratio_consolidated")]
+        return f"single runs: halving moves a quantity by at most {100 * max(moves):.1f} %" if moves else "not recorded"
+    rec = ensembles.get(si.key)
+    if not rec:
+        return "not recorded yet"
+    comps = rec["comparisons"].get("1-0.5", [])
+    within = [c for c in comps if c["verdict"].startswith("within")]
+    n = min((c.get("n_dt", 0) for c in comps), default=0)
+    rest = [f"{c['label']}: {c['verdict']}" for c in comps if not c["verdict"].startswith("within")]
+    head = f"{len(within)} of {len(comps)} quantities within" + (f" (N = {n})" if n else "")
+    return head + ("; " + "; ".join(rest) if rest else "")
+
+
+def stand_in_ratios() -> list[tuple[StandIn, dict[str, Any]]]:
+    return [(si, ratios(si.study(), si.experiment())) for si in STAND_INS]
+
+
+def contact_model(st: Study) -> str:
+    """What the step's adequacy depends on besides the two times: grain shapes, rolling model,
+    cohesion (a stand-in covers only studies with the same)."""
+    shapes = sorted({g.shape.kind for g in st.layer_grains()})
+    rolling = sorted({c.rolling_model for c in st.layer_contacts()})
+    cohesive = any(c.cohesion_energy_density_Jm3 > 0 for c in st.layer_contacts())
+    return f"{'/'.join(shapes)}, rolling {'/'.join(rolling)}{', SJKR cohesion' if cohesive else ''}"
+
+
+def ratios(st: Study, experiment: str) -> dict[str, Any]:
+    d = decide_timestep(st, experiment)
+    return {"dt_s": d.dt_s, "governs": d.governs, "dt_over_rayleigh": d.dt_s / d.rayleigh_time_s,
+            "dt_over_collision": d.dt_s / d.collision_time_s, "peak_overlap_ratio": d.peak_overlap_ratio,
+            "stress_peak_Pa": d.stress_peak_Pa, "contact_model": contact_model(st)}
+
+
+def coverage(measured: list[tuple[StandIn, dict[str, Any]]]) -> list[dict[str, Any]]:
+    out = []
+    for path in sorted(C.STUDIES.glob("*.toml")):
+        plan = load_sweep(path)  # a sweep's every case (gravity and friction change the stresses)
+        seen: set[tuple[str, float, float]] = set()
+        for case in plan.cases:
+            for exp in study_experiments(case.study):
+                r = ratios(case.study, exp)
+                # cases that differ only in what the step does not see (friction) are listed once
+                seen_key = (exp, round(r["dt_over_rayleigh"], 4), round(r["dt_over_collision"], 4))
+                if seen_key in seen:
+                    continue
+                seen.add(seen_key)
+                cover = [si.label for si, m in measured if si.kind == KIND.get(exp)
+                         and m["contact_model"] == r["contact_model"]
+                         and m["dt_over_rayleigh"] * TOLERANCE >= r["dt_over_rayleigh"]
+                         and m["dt_over_collision"] * TOLERANCE >= r["dt_over_collision"]]
+                label = path.name + (f" ({', '.join(f'{k}={v}' for k, v in case.params.items())})" if case.params else "")
+                out.append({"study": label, "experiment": exp, **r, "covered_by": cover})
+    return out
+
+
+def main() -> int:
+    ens_path, cell_path = C.RESULTS / "convergence_ensemble.json", C.RESULTS / "convergence.json"
+    ensembles = json.loads(ens_path.read_text()) if ens_path.is_file() else {}
+    cells = json.loads(cell_path.read_text()) if cell_path.is_file() else {}
+    measured = stand_in_ratios()
+    rows = coverage(measured)
+    print("Measured stand-ins (halving the automatic step, bench/convergence.py):")
+    print("| stand-in | experiment | grains and contact | dt (s) | governs | dt / t_R | dt / t_H | peak overlap | record |")
+    print("|---|---|---|---:|---|---:|---:|---:|---|")
+    stands = []
+    for si, m in measured:
+        ev = evidence(si, ensembles, cells)
+        stands.append({"label": si.label, "kind": si.kind, "results_key": si.key, "settings": list(si.settings), **m,
+                       "evidence": ev})
+        print(f"| {si.label} | {si.experiment()} | {m['contact_model']} | {m['dt_s']:.3g} | {m['governs']} | {m['dt_over_rayleigh']:.3f} | "
+              f"{m['dt_over_collision']:.4f} | {100 * m['peak_overlap_ratio']:.1f} % | {ev} |")
+    print("\nShipped studies (covered: a stand-in of the same kind ran at a step at least as coarse against both times):")
+    print("| study | experiment | grains and contact | dt (s) | governs | dt / t_R | dt / t_H | peak overlap | covered by |")
+    print("|---|---|---|---:|---|---:|---:|---:|---|")
+    for r in rows:
+        print(f"| {r['study']} | {r['experiment']} | {r['contact_model']} | {r['dt_s']:.3g} | {r['governs']} | "
+              f"{r['dt_over_rayleigh']:.3f} | {r['dt_over_collision']:.4f} | {100 * r['peak_overlap_ratio']:.1f} % | "
+              f"{'; '.join(r['covered_by']) or '**not covered**'} |")
+    C.write_results("step_coverage", {"tolerance": TOLERANCE, "stand_ins": stands, "rows": rows}, "default")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
