@@ -80,22 +80,25 @@ STAND_INS = (
 )
 
 
-def evidence(si: StandIn, ensembles: dict[str, Any], cells: dict[str, Any]) -> str:
-    """What the stand-in's record says about halving its automatic step (1 x against 0.5 x)."""
+def evidence(si: StandIn, ensembles: dict[str, Any], cells: dict[str, Any]) -> tuple[str, bool]:
+    """What the stand-in's record says about halving its automatic step (1 x against 0.5 x), and
+    whether every quantity it records is within the band (single runs: moved by less than it)."""
     if si.ensemble is None:
         rows = {(r["sigma3_Pa"], r["factor"]): r for r in cells.get(si.key, []) if not r.get("error")}
         moves = [abs(rows[(s3, 1.0)][q] / rows[(s3, 0.5)][q] - 1) for s3, f in rows if f == 1.0 and (s3, 0.5) in rows
                  for q in ("q5_Pa", "qpeak_Pa", "void_ratio_consolidated")]
-        return f"single runs: halving moves a quantity by at most {100 * max(moves):.1f} %" if moves else "not recorded"
+        if not moves:
+            return "not recorded", False
+        return f"single runs: halving moves a quantity by at most {100 * max(moves):.1f} %", max(moves) <= cv.BAND
     rec = ensembles.get(si.key)
     if not rec:
-        return "not recorded yet"
+        return "not recorded yet", False
     comps = rec["comparisons"].get("1-0.5", [])
     within = [c for c in comps if c["verdict"].startswith("within")]
     n = min((c.get("n_dt", 0) for c in comps), default=0)
     rest = [f"{c['label']}: {c['verdict']}" for c in comps if not c["verdict"].startswith("within")]
     head = f"{len(within)} of {len(comps)} quantities within" + (f" (N = {n})" if n else "")
-    return head + ("; " + "; ".join(rest) if rest else "")
+    return head + ("; " + "; ".join(rest) if rest else ""), bool(comps) and len(within) == len(comps)
 
 
 def stand_in_ratios() -> list[tuple[StandIn, dict[str, Any]]]:
@@ -118,7 +121,7 @@ def ratios(st: Study, experiment: str) -> dict[str, Any]:
             "stress_peak_Pa": d.stress_peak_Pa, "contact_model": contact_model(st)}
 
 
-def coverage(measured: list[tuple[StandIn, dict[str, Any]]]) -> list[dict[str, Any]]:
+def coverage(measured: list[tuple[StandIn, dict[str, Any]]], converged: dict[str, bool]) -> list[dict[str, Any]]:
     out = []
     for path in sorted(C.STUDIES.glob("*.toml")):
         plan = load_sweep(path)  # a sweep's every case (gravity and friction change the stresses)
@@ -136,7 +139,8 @@ def coverage(measured: list[tuple[StandIn, dict[str, Any]]]) -> list[dict[str, A
                          and m["dt_over_rayleigh"] * TOLERANCE >= r["dt_over_rayleigh"]
                          and m["dt_over_collision"] * TOLERANCE >= r["dt_over_collision"]]
                 label = path.name + (f" ({', '.join(f'{k}={v}' for k, v in case.params.items())})" if case.params else "")
-                out.append({"study": label, "experiment": exp, **r, "covered_by": cover})
+                out.append({"study": label, "experiment": exp, **r, "covered_by": cover,
+                            "covered_by_converged": [c for c in cover if converged.get(c)]})
     return out
 
 
@@ -145,24 +149,30 @@ def main() -> int:
     ensembles = json.loads(ens_path.read_text()) if ens_path.is_file() else {}
     cells = json.loads(cell_path.read_text()) if cell_path.is_file() else {}
     measured = stand_in_ratios()
-    rows = coverage(measured)
+    found = {si.label: evidence(si, ensembles, cells) for si, _ in measured}
+    rows = coverage(measured, {label: ok for label, (_, ok) in found.items()})
     print("Measured stand-ins (halving the automatic step, bench/convergence.py):")
     print("| stand-in | experiment | grains and contact | dt (s) | governs | dt / t_R | dt / t_H | peak overlap | record |")
     print("|---|---|---|---:|---|---:|---:|---:|---|")
     stands = []
     for si, m in measured:
-        ev = evidence(si, ensembles, cells)
+        ev, ok = found[si.label]
         stands.append({"label": si.label, "kind": si.kind, "results_key": si.key, "settings": list(si.settings), **m,
-                       "evidence": ev})
+                       "evidence": ev, "all_within": ok})
         print(f"| {si.label} | {si.experiment()} | {m['contact_model']} | {m['dt_s']:.3g} | {m['governs']} | {m['dt_over_rayleigh']:.3f} | "
               f"{m['dt_over_collision']:.4f} | {100 * m['peak_overlap_ratio']:.1f} % | {ev} |")
-    print("\nShipped studies (covered: a stand-in of the same kind ran at a step at least as coarse against both times):")
+    print("\nShipped studies (covered: a stand-in of the same kind and contact model ran at a step at least as coarse "
+          "against both times; (open): that stand-in has a quantity not yet within its band):")
     print("| study | experiment | grains and contact | dt (s) | governs | dt / t_R | dt / t_H | peak overlap | covered by |")
     print("|---|---|---|---:|---|---:|---:|---:|---|")
     for r in rows:
         print(f"| {r['study']} | {r['experiment']} | {r['contact_model']} | {r['dt_s']:.3g} | {r['governs']} | "
               f"{r['dt_over_rayleigh']:.3f} | {r['dt_over_collision']:.4f} | {100 * r['peak_overlap_ratio']:.1f} % | "
-              f"{'; '.join(r['covered_by']) or '**not covered**'} |")
+              f"{'; '.join(c + ('' if c in r['covered_by_converged'] else ' (open)') for c in r['covered_by']) or '**not covered**'} |")
+    done = [r for r in rows if r["covered_by_converged"]]
+    print(f"\n{len(done)} of {len(rows)} shipped (study, experiment) steps are covered by a stand-in whose every "
+          f"quantity is within its band; open: "
+          f"{', '.join(sorted({r['experiment'] for r in rows if not r['covered_by_converged']})) or 'none'}")
     C.write_results("step_coverage", {"tolerance": TOLERANCE, "stand_ins": stands, "rows": rows}, "default")
     return 0
 
