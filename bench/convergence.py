@@ -36,7 +36,9 @@ collision times at the experiment's peak overlap).
   ``--pool testbed,testbed_bed22`` pools the recorded comparisons of those beds (inverse-variance
   weights, with a between-bed variance when they disagree: ``pooled_comparison``).
 
-  Per quantity: ensemble mean +- standard error at each step, the difference
+  Per quantity, over the replicates run at both steps (the means wander with the start gap, so
+  an ensemble grown further at one step is compared over the same gaps only): ensemble mean +-
+  standard error at each step, the difference
   dt - dt/2 with its SE (Welch), its 95 % interval (Student t, Welch-Satterthwaite degrees of
   freedom) and a verdict. Torque and sinkage use a relative band (2 % of the dt/2 mean; the
   mean's own uncertainty in that ratio is second order and neglected); DP/W uses an absolute
@@ -636,11 +638,18 @@ def compare(rows: list[dict[str, Any]], q: Quantity, f1: float = ENSEMBLE_FACTOR
             f2: float = ENSEMBLE_FACTORS[1], paired_design: bool = False) -> dict[str, Any]:
     """Ensemble means at f1 x dt and f2 x dt (f2 = f1 / 2 by default), their difference with SE,
     95 % interval, verdict: from the unpaired (Welch) interval, or with ``paired_design`` (replicate
-    k shares its specimen at both steps) from the paired one."""
+    k shares its specimen at both steps) from the paired one.
+
+    Both use only the replicates run at both steps. Replicate k's start gap (or seed) is shared by
+    the two steps, and the ensemble means wander with k (bed 22's half step: whole-drive torque
+    0.1375 N m over replicates 0-99, 0.1358 over 0-140), so a step whose ensemble was grown
+    further would be compared over other start gaps than the step it is compared with. The
+    replicates run at one step only are counted in ``n_*_all``."""
+    by_rep = {f: {int(r["replicate"]): r[q.key] for r in rows if r["factor"] == f and not r.get("error")
+                  and r.get(q.key) is not None} for f in (f1, f2)}
+    common = sorted(by_rep[f1].keys() & by_rep[f2].keys())
     # ordered by replicate: neighbours may be correlated (``serial_mean_se``)
-    vals = {f: [r[q.key] for r in sorted(rows, key=lambda r: int(r["replicate"]))
-                if r["factor"] == f and not r.get("error") and r.get(q.key) is not None]
-            for f in (f1, f2)}
+    vals = {f: [by_rep[f][k] for k in common] for f in (f1, f2)}
     s1, s2 = serial_mean_se(vals[f1]), serial_mean_se(vals[f2])
     (m1, se1), (m2, se2) = (s1["mean"], s1["se"]), (s2["mean"], s2["se"])
     n1, n2 = len(vals[f1]), len(vals[f2])
@@ -652,9 +661,7 @@ def compare(rows: list[dict[str, Any]], q: Quantity, f1: float = ENSEMBLE_FACTOR
     lo, hi = diff - t * se_diff, diff + t * se_diff
     # paired correlation of replicate k at both steps (same start gap): near 0 means the step change
     # itself decorrelates the runs, so the unpaired (Welch) comparison is the right one
-    by_rep = {f: {int(r["replicate"]): r[q.key] for r in rows if r["factor"] == f and not r.get("error")
-                  and r.get(q.key) is not None} for f in (f1, f2)}
-    pairs = [(by_rep[f1][k], by_rep[f2][k]) for k in sorted(by_rep[f1].keys() & by_rep[f2].keys())]
+    pairs = [(by_rep[f1][k], by_rep[f2][k]) for k in common]
     corr = float(pd.DataFrame(pairs).corr().iloc[0, 1]) if len(pairs) > 2 else float("nan")
     # the paired statistic: replicate k at both steps share a bed and a start gap (or a specimen)
     dpair = [a - b for a, b in pairs]
@@ -673,6 +680,7 @@ def compare(rows: list[dict[str, Any]], q: Quantity, f1: float = ENSEMBLE_FACTOR
     return {"quantity": q.key, "label": q.label, "absolute_band": q.absolute, "band": q.band,
             "factors": [f1, f2], "paired": paired,
             "n_dt": n1, "mean_dt": m1, "se_dt": se1, "n_half": n2, "mean_half": m2, "se_half": se2,
+            "n_dt_all": len(by_rep[f1]), "n_half_all": len(by_rep[f2]), "replicates": "run at both steps",
             "difference": diff, "difference_se": se_diff, "welch_df": df, "ci95": [lo, hi],
             "bound95": max(abs(lo), abs(hi)),
             "serial": {"r1_dt": s1["r1"], "r1_half": s2["r1"], "lag": [s1["lag"], s2["lag"]],
