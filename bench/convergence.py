@@ -28,6 +28,8 @@ collision times at the experiment's peak overlap).
 
   - testbed, also over the whole drive (``drive_*``: twice the samples, about two thirds of the
     per-run scatter, and a step effect on the approach to steady state counts too);
+  - fill: the quickstart bed alone, replicate k poured from bed.seed + k (paired by seed): bulk
+    density, surface height, mean and 99th-percentile overlap of the settled bed;
   - cylinder_ensemble: the shipped dense cylinder (``triaxial_cylinder.toml``), replicate k
     poured from bed.seed + k (the same grain cloud at both steps; specimen-to-specimen scatter
     stays in the per-run scatter but is common to the pair): peak friction angle, peak q, q at 5 %
@@ -54,8 +56,9 @@ collision times at the experiment's peak overlap).
   std/sqrt(N) covers it about 85 % / 75 %; the record keeps the std/sqrt(N) interval too
   (``serial``).
 
-Run: ``.venv/bin/python bench/convergence.py [--quick] [--only triaxial|wheel|testbed|cylinder_ensemble|...]
-[--repeats N] [--resume | --recorded-only] [--budget-s S] [--jobs J] [--bed-seed S] [--pool KEY,KEY]``.
+Run: ``.venv/bin/python bench/convergence.py [--quick] [--only triaxial|fill|wheel|testbed|cylinder_ensemble|...]
+[--repeats N] [--resume | --recorded-only] [--budget-s S] [--jobs J] [--bed-seed S] [--set field=value]
+[--pool KEY,KEY]``.
 The triaxial sweep writes results/convergence.json,
 the ensembles results/convergence_ensemble.json (``--only`` keeps the other experiments'
 recorded results). ``--resume`` reuses a run recorded in its run directory or, in a checkout
