@@ -700,7 +700,10 @@ def serial_cell(c: dict[str, Any]) -> str:
     sr = c.get("serial")
     if not sr:
         return "-"
-    return (f"{sr['r1_dt']:+.2f}, x{sr['inflation_dt']:.2f}; {sr['r1_half']:+.2f}, x{sr['inflation_half']:.2f}"
+    def one(r1: float, infl: float) -> str:  # a constant series (a grid-sampled height) has neither
+        return f"{r1:+.2f}, x{infl:.2f}" if math.isfinite(r1) and math.isfinite(infl) else "constant"
+
+    return (f"{one(sr['r1_dt'], sr['inflation_dt'])}; {one(sr['r1_half'], sr['inflation_half'])}"
             + ("" if sr["verdict_iid"] == c["unpaired_verdict"] else f" (iid: {sr['verdict_iid']})"))
 
 
