@@ -637,6 +637,16 @@ def verdict_of(lo: float, hi: float, q: Quantity) -> str:
     return f"not resolved: difference within +-{show(bound)}{unit} (95 %)"
 
 
+def welch(diff: float, se1: float, n1: int, se2: float, n2: int, norm: float) -> tuple[float, float, list[float]]:
+    """The SE of a difference of two means (SEs se1, se2 of n1, n2 runs), scaled by ``norm``, its
+    Welch-Satterthwaite degrees of freedom and the 95 % Student-t interval around ``diff``."""
+    se_d = math.hypot(se1, se2)
+    df = se_d**4 / (se1**4 / (n1 - 1) + se2**4 / (n2 - 1)) if n1 > 1 and n2 > 1 and se_d > 0 else float("nan")
+    t = t975(df)
+    se_diff = se_d / norm
+    return se_diff, df, [diff - t * se_diff, diff + t * se_diff]
+
+
 def compare(rows: list[dict[str, Any]], q: Quantity, f1: float = ENSEMBLE_FACTORS[0],
             f2: float = ENSEMBLE_FACTORS[1], paired_design: bool = False) -> dict[str, Any]:
     """Ensemble means at f1 x dt and f2 x dt (f2 = f1 / 2 by default), their difference with SE,
@@ -656,14 +666,11 @@ def compare(rows: list[dict[str, Any]], q: Quantity, f1: float = ENSEMBLE_FACTOR
     s1, s2 = serial_mean_se(vals[f1]), serial_mean_se(vals[f2])
     (m1, se1), (m2, se2) = (s1["mean"], s1["se"]), (s2["mean"], s2["se"])
     n1, n2 = len(vals[f1]), len(vals[f2])
-    d, se_d = m1 - m2, math.hypot(se1, se2)
-    df = se_d**4 / (se1**4 / (n1 - 1) + se2**4 / (n2 - 1)) if n1 > 1 and n2 > 1 and se_d > 0 else float("nan")
-    t = t975(df)
     norm = 1.0 if q.absolute else abs(m2)
-    diff, se_diff = d / norm, se_d / norm
-    lo, hi = diff - t * se_diff, diff + t * se_diff
+    diff = (m1 - m2) / norm
+    se_diff, df, (lo, hi) = welch(diff, se1, n1, se2, n2, norm)
     # paired correlation of replicate k at both steps (same start gap): near 0 means the step change
-    # itself decorrelates the runs, so the unpaired (Welch) comparison is the right one
+    # itself decorrelates the runs, and the paired interval is then no narrower than the unpaired one
     pairs = [(by_rep[f1][k], by_rep[f2][k]) for k in common]
     corr = float(pd.DataFrame(pairs).corr().iloc[0, 1]) if len(pairs) > 2 else float("nan")
     # the paired statistic: replicate k at both steps share a bed and a start gap (or a specimen)
@@ -675,10 +682,7 @@ def compare(rows: list[dict[str, Any]], q: Quantity, f1: float = ENSEMBLE_FACTOR
     paired = {"n": len(dpair), "difference": pm / norm, "difference_se": pse / norm, "ci95": [plo, phi],
               "serial_r1": sp["r1"], "serial_inflation": sp["inflation"], "verdict": verdict_of(plo, phi, q)}
     # the same interval with std / sqrt(N), as before the serial correction: for the record
-    se_iid_d = math.hypot(s1["se_iid"], s2["se_iid"]) / norm
-    df_iid = ((se_iid_d * norm) ** 4 / (s1["se_iid"] ** 4 / (n1 - 1) + s2["se_iid"] ** 4 / (n2 - 1))
-              if n1 > 1 and n2 > 1 and se_iid_d > 0 else float("nan"))
-    ci_iid = [diff - t975(df_iid) * se_iid_d, diff + t975(df_iid) * se_iid_d]
+    se_iid_d, _, ci_iid = welch(diff, s1["se_iid"], n1, s2["se_iid"], n2, norm)
     unpaired_verdict = verdict_of(lo, hi, q)
     return {"quantity": q.key, "label": q.label, "absolute_band": q.absolute, "band": q.band,
             "factors": [f1, f2], "paired": paired,

@@ -14,11 +14,10 @@ An explicit integrator's error in a contact is set by the step relative to the c
 scales, so a shipped experiment is **covered** when the stand-in ran at a step at least as coarse
 against both: dt / t_R and dt / t_H of the stand-in not below the shipped study's (within 1 %).
 "Not covered" rows are the ones the issue's "done when" still needs another argument or run for.
-The stand-in is the same experiment kind only: the wheel dig for the dig and the time-scaling
-arm, the test-scale testbed for the testbed, the triaxial ensembles for every cell and the
-wheel's bed for every fill (the fill's step is the bed's, and the ensembles run on the filled
-bed at the fill's own step; the fill itself is not halved: its product, the settled bed, is
-what the wheel and testbed ensembles start from).
+The stand-in is the same experiment kind and contact model only: the fill ensembles for every
+fill, the wheel dig for the dig and the time-scaling arm, the test-scale testbed for the testbed,
+and the triaxial rig and cylinder for every cell. Two stand-ins sit on the formula's corner
+(0.15 t_R = 0.05 t_H, reached by gravity), the coarsest automatic step of their kind.
 
 Run: ``.venv/bin/python bench/step_coverage.py`` (writes results/step_coverage.json).
 """
@@ -26,8 +25,8 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -49,7 +48,7 @@ TOLERANCE = 1.01
 class StandIn:
     """One measured convergence check: the ensemble (bench/convergence.py ENSEMBLES name) with
     its ``--set`` settings, or the soft rig's single runs (``ensemble`` None), and the results key
-    that holds its comparisons."""
+    that holds its comparisons. ``kind`` is also the experiment whose step it halves."""
 
     kind: str
     label: str
@@ -62,9 +61,6 @@ class StandIn:
             return C.study(cv.RIG)
         ex = cv.ENSEMBLES[self.ensemble]
         return (cv.with_settings(ex, list(self.settings)) if self.settings else ex).base("default")
-
-    def experiment(self) -> str:
-        return "fill" if self.kind == "fill" else ("triaxial" if self.kind == "triaxial" else self.kind)
 
 
 STAND_INS = (
@@ -102,7 +98,7 @@ def evidence(si: StandIn, ensembles: dict[str, Any], cells: dict[str, Any]) -> t
 
 
 def stand_in_ratios() -> list[tuple[StandIn, dict[str, Any]]]:
-    return [(si, ratios(si.study(), si.experiment())) for si in STAND_INS]
+    return [(si, ratios(si.study(), si.kind)) for si in STAND_INS]
 
 
 def contact_model(st: Study) -> str:
@@ -159,7 +155,7 @@ def main() -> int:
         ev, ok = found[si.label]
         stands.append({"label": si.label, "kind": si.kind, "results_key": si.key, "settings": list(si.settings), **m,
                        "evidence": ev, "all_within": ok})
-        print(f"| {si.label} | {si.experiment()} | {m['contact_model']} | {m['dt_s']:.3g} | {m['governs']} | {m['dt_over_rayleigh']:.3f} | "
+        print(f"| {si.label} | {si.kind} | {m['contact_model']} | {m['dt_s']:.3g} | {m['governs']} | {m['dt_over_rayleigh']:.3f} | "
               f"{m['dt_over_collision']:.4f} | {100 * m['peak_overlap_ratio']:.1f} % | {ev} |")
     print("\nShipped studies (covered: a stand-in of the same kind and contact model ran at a step at least as coarse "
           "against both times; (open): that stand-in has a quantity not yet within its band):")
