@@ -531,16 +531,19 @@ def ensemble_rows(ex: Ensemble, mode: str, n: int, resume: bool, budget_s: float
     ``budget_s`` no further run is started once the time spent plus the mean time of a finished
     run would exceed it. Each run is one engine rank on the same bed restart, so runs in parallel
     give the same numbers as in series (the engine is deterministic for a given rank count). With
-    ``recorded_only`` nothing runs: the recorded runs of this study, up to ``n`` per factor."""
+    ``recorded_only`` nothing runs: every recorded run of this study at ``factors``. With ``resume``
+    or ``recorded_only`` a recorded run beyond replicate ``n`` is kept, so a smaller ``n`` never
+    drops runs from the results file."""
     base = ex.base(mode)
     bed_dir = (C.ensure_bed(base, ranks=1, engine=C.make_engine(1, rusage=False))
                if ex.needs_bed and not recorded_only else None)
     auto = base.dt_s(ex.experiment or ex.name)
     tasks = [(k, f) for k in range(n) for f in factors]
     in_results = results_rows(ex, mode) if (resume or recorded_only) else {}
+    beyond = [(k, f) for k in sorted({k for k, _ in in_results if k >= n}) for f in factors]
     if recorded_only:
         found = []
-        for k, f in tasks:
+        for k, f in tasks + beyond:
             st, _, out = _replicate(ex, base, auto, k, f)
             if (row := _recorded(ex, st, out, in_results.get((k, f)))) is not None:
                 found.append(row)
@@ -571,7 +574,11 @@ def ensemble_rows(ex: Ensemble, mode: str, n: int, resume: bool, budget_s: float
         for fut in as_completed(list(pending)):
             rows[pending[fut]] = row = fut.result()
             show(row)
-    return [rows[t] for t in tasks if t in rows]
+    for k, f in beyond:  # recorded earlier by a larger campaign: kept if still for this study
+        st, _, out = _replicate(ex, base, auto, k, f)
+        if (row := _recorded(ex, st, out, in_results.get((k, f)))) is not None:
+            rows[(k, f)] = row
+    return [rows[t] for t in tasks + beyond if t in rows]
 
 
 def t975(df: float) -> float:
@@ -838,7 +845,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="ensembles: a study setting to probe (JSON value; repeatable), with its own runs and results key")
     p.add_argument("--recorded-only", action="store_true",
-                   help="ensembles: run nothing; report the runs recorded for the same study (up to --repeats per factor)")
+                   help="ensembles: run nothing; report every run recorded for the same study")
     p.add_argument("--pool", default=None, metavar="KEY,KEY[,...]",
                    help="ensembles: run nothing; pool the recorded comparisons of one experiment on several beds "
                         "(results keys, e.g. testbed,testbed_bed22) and write the key <experiment>_pooled")
