@@ -4,7 +4,8 @@ Issue #11 asks that no default step give an answer that moves more than 2 % when
 any shipped study". The full-scale studies (the MER wheel in 100 um-scale stand-ins, the
 single-wheel testbed) cost hours a run here, so their steps are not run as ensembles; the
 ensembles of bench/convergence.py run test-scale stand-ins of each experiment instead. This
-script makes that argument checkable: for every study under ``studies/`` and every experiment
+script makes that argument checkable: for every study under ``studies/`` (and the loop's base
+studies, ``studies/measured/base_*.toml``) and every experiment
 it runs, it prints the automatic step's decision (regomech.study.timestep.decide_timestep):
 which bound governs, dt / t_R (Rayleigh time) and dt / t_H (Hertz collision time at the
 experiment's peak overlap), and the peak overlap; then the stand-in measured for that kind of
@@ -16,8 +17,10 @@ against both: dt / t_R and dt / t_H of the stand-in not below the shipped study'
 "Not covered" rows are the ones the issue's "done when" still needs another argument or run for.
 The stand-in is the same experiment kind and contact model only: the fill ensembles for every
 fill, the wheel dig for the dig and the time-scaling arm, the test-scale testbed for the testbed,
-and the triaxial rig and cylinder for every cell. Two stand-ins sit on the formula's corner
-(0.15 t_R = 0.05 t_H, reached by gravity), the coarsest automatic step of their kind.
+and the triaxial rig and cylinder for every cell. Stand-ins sit on the formula's corners
+(0.15 t_R = 0.05 t_H for the dig, 0.25 t_R = 0.05 t_H for the fill, reached by gravity), the
+coarsest step the package accepts for their kind (regomech.study.timestep.CONVERGED_FRACTIONS);
+the last table says which stand-in covers each experiment's accepted limit.
 
 Run: ``.venv/bin/python bench/step_coverage.py`` (writes results/step_coverage.json).
 """
@@ -36,7 +39,7 @@ import convergence as cv  # noqa: E402
 
 from regomech.study.sweep import load_sweep  # noqa: E402
 from regomech.study.models import Study  # noqa: E402
-from regomech.study.timestep import decide_timestep, study_experiments  # noqa: E402
+from regomech.study.timestep import CONVERGED_FRACTIONS, decide_timestep, study_experiments  # noqa: E402
 
 #: experiment kind of each experiment a study runs (the time-scaling arm is the dig's deck)
 KIND = {"fill": "fill", "wheel": "wheel", "time_scaling": "wheel", "testbed": "testbed", "triaxial": "triaxial"}
@@ -67,6 +70,11 @@ STAND_INS = (
     StandIn("fill", "quickstart bed (fill ensemble)", "fill", (), "fill"),
     StandIn("fill", "quickstart bed at 38 m/s2: 0.15 t_R = 0.05 t_H (fill ensemble)", "fill", ("gravity=38",),
             "fill_set-gravity38"),
+    StandIn("fill", "quickstart bed at 1.78 m/s2, rayleigh_fraction 0.25: 0.25 t_R = 0.05 t_H (fill ensemble)", "fill",
+            ("timestep.rayleigh_fraction=0.25", "gravity=1.78"), "fill_set-rayleigh_fraction0.25-gravity1.78"),
+    StandIn("fill", "the same, rolling resistance off (fill ensemble)", "fill",
+            ("timestep.rayleigh_fraction=0.25", "contact.rolling_friction=0", 'contact.rolling_model="off"', "gravity=1.78"),
+            "fill_set-rayleigh_fraction0.25-rolling_friction0-rolling_modeloff-gravity1.78"),
     StandIn("wheel", "quickstart dig (wheel ensemble)", "wheel", (), "wheel"),
     StandIn("wheel", "quickstart dig at 3.07 m/s2: 0.15 t_R = 0.05 t_H (wheel ensemble)", "wheel",
             ("gravity=3.07",), "wheel_set-gravity3.07"),
@@ -117,9 +125,23 @@ def ratios(st: Study, experiment: str) -> dict[str, Any]:
             "stress_peak_Pa": d.stress_peak_Pa, "contact_model": contact_model(st)}
 
 
+def shipped_studies() -> list[Path]:
+    """Every study a user runs as shipped: studies/*.toml and the loop's base studies
+    (studies/measured/base_*.toml; the rest of studies/measured are datasets and loop specs)."""
+    return sorted(C.STUDIES.glob("*.toml")) + sorted((C.STUDIES / "measured").glob("base_*.toml"))
+
+
+def covering(measured: list[tuple[StandIn, dict[str, Any]]], kind: str, model: str | None, r_ratio: float,
+             h_ratio: float) -> list[str]:
+    """The stand-ins of ``kind`` (and contact ``model``, unless None) that ran at a step at least
+    as coarse as (r_ratio t_R, h_ratio t_H) against both times."""
+    return [si.label for si, m in measured if si.kind == kind and (model is None or m["contact_model"] == model)
+            and m["dt_over_rayleigh"] * TOLERANCE >= r_ratio and m["dt_over_collision"] * TOLERANCE >= h_ratio]
+
+
 def coverage(measured: list[tuple[StandIn, dict[str, Any]]], converged: dict[str, bool]) -> list[dict[str, Any]]:
     out = []
-    for path in sorted(C.STUDIES.glob("*.toml")):
+    for path in shipped_studies():
         plan = load_sweep(path)  # a sweep's every case (gravity and friction change the stresses)
         seen: set[tuple[str, float, float]] = set()
         for case in plan.cases:
@@ -130,11 +152,9 @@ def coverage(measured: list[tuple[StandIn, dict[str, Any]]], converged: dict[str
                 if seen_key in seen:
                     continue
                 seen.add(seen_key)
-                cover = [si.label for si, m in measured if si.kind == KIND.get(exp)
-                         and m["contact_model"] == r["contact_model"]
-                         and m["dt_over_rayleigh"] * TOLERANCE >= r["dt_over_rayleigh"]
-                         and m["dt_over_collision"] * TOLERANCE >= r["dt_over_collision"]]
-                label = path.name + (f" ({', '.join(f'{k}={v}' for k, v in case.params.items())})" if case.params else "")
+                cover = covering(measured, KIND[exp], r["contact_model"], r["dt_over_rayleigh"], r["dt_over_collision"])
+                params = ", ".join(f"{k}={v}" for k, v in case.params.items())
+                label = str(path.relative_to(C.STUDIES)) + (f" ({params})" if params else "")
                 out.append({"study": label, "experiment": exp, **r, "covered_by": cover,
                             "covered_by_converged": [c for c in cover if converged.get(c)]})
     return out
@@ -169,7 +189,21 @@ def main() -> int:
     print(f"\n{len(done)} of {len(rows)} shipped (study, experiment) steps are covered by a stand-in whose every "
           f"quantity is within its band; open: "
           f"{', '.join(sorted({r['experiment'] for r in rows if not r['covered_by_converged']})) or 'none'}")
-    C.write_results("step_coverage", {"tolerance": TOLERANCE, "stand_ins": stands, "rows": rows}, "default")
+    # the refusal limits: the coarsest step the package accepts without timestep.allow_unconverged
+    print("\nAccepted limits (regomech.study.timestep.CONVERGED_FRACTIONS: a coarser step is refused unless the study "
+          "opts in), against the stand-ins at least as coarse:")
+    print("| experiment | accepted up to | stand-ins at least as coarse (any contact model) |")
+    print("|---|---|---|")
+    limits = []
+    for exp, (conv_r, conv_h) in CONVERGED_FRACTIONS.items():
+        cover = covering(measured, KIND[exp], None, conv_r, conv_h)
+        ok = [c for c in cover if found[c][1]]
+        limits.append({"experiment": exp, "rayleigh_fraction": conv_r, "collision_fraction": conv_h,
+                       "covered_by": cover, "covered_by_converged": ok})
+        print(f"| {exp} | min({conv_r:g} t_R, {conv_h:g} t_H) | "
+              f"{'; '.join(c + ('' if c in ok else ' (open)') for c in cover) or '**none** (measured only where t_H governs)'} |")
+    C.write_results("step_coverage", {"tolerance": TOLERANCE, "stand_ins": stands, "rows": rows,
+                                      "accepted_limits": limits}, "default")
     return 0
 
 

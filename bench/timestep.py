@@ -66,7 +66,8 @@ def study_dict(frac: float, seed: int | None = None, wheel: dict[str, Any] | Non
                mode: str = "default") -> dict[str, Any]:
     d = C.read_study_dict(C.STUDIES / "quickstart.toml")
     d["name"] = f"timestep_{frac:g}".replace(".", "p") + (f"_s{seed}" if seed else "")
-    d["timestep"] = {"mode": "auto", "rayleigh_fraction": frac, "collision_fraction": 0.07}
+    # probes above the converged limits on purpose (that is what this bench measures): opted in
+    d["timestep"] = {"mode": "auto", "rayleigh_fraction": frac, "collision_fraction": 0.07, "allow_unconverged": True}
     d["engine"] = {"ranks": 1}
     if seed:
         d["bed"] = {**d["bed"], "seed": seed}

@@ -113,7 +113,41 @@ def test_explicit_step_above_the_collision_cap_is_refused() -> None:
     t_r = rig().rayleigh_time_s()
     with pytest.raises(ConfigError, match="Hertz collision time"):
         rig(timestep={"mode": "explicit", "dt_s": 0.2 * t_r})
-    assert rig(timestep={"mode": "explicit", "dt_s": 0.99 * cap}).dt_s("triaxial") == pytest.approx(0.99 * cap)
+    # below the stability cap but above the converged limit: only with the explicit opt-in
+    with pytest.raises(ConfigError, match=r"timestep\.dt_s = .* above the stable limit"):
+        rig(timestep={"mode": "explicit", "dt_s": 1.05 * cap, "allow_unconverged": True})
+    opted = rig(timestep={"mode": "explicit", "dt_s": 0.99 * cap, "allow_unconverged": True})
+    assert opted.dt_s("triaxial") == pytest.approx(0.99 * cap)
+
+
+def test_step_above_the_converged_limit_is_refused_unless_opted_in() -> None:
+    """The refusal limit is the coarsest step shown to converge (CONVERGED_FRACTIONS), per
+    experiment: a raised rayleigh_fraction that a light fill may take is refused for the wheel."""
+    light = rig(gravity="moon", steps=["fill"], timestep={"rayleigh_fraction": 0.25})
+    fill = timestep.decide_timestep(light, "fill")
+    assert fill.governs == "rayleigh" and fill.dt_s == pytest.approx(0.25 * fill.rayleigh_time_s)
+    assert not fill.beyond_converged  # the fill was shown converged at 0.25 t_R = 0.05 t_H
+    d = copy.deepcopy(RIG)
+    d.update(gravity="moon", timestep={"rayleigh_fraction": 0.25})
+    d["triaxial"]["confining_pressures_Pa"] = [50.0, 100.0]
+    with pytest.raises(ConfigError) as err:
+        study_from_dict(copy.deepcopy(d))
+    msg = str(err.value)
+    assert "timestep.rayleigh_fraction = 0.25 gives the triaxial a step" in msg
+    assert "rayleigh_fraction <= 0.15 and collision_fraction <= 0.05" in msg and "allow_unconverged" in msg
+    # auto steps at the defaults never exceed it, for any shipped study (tests/test_config loads them all)
+    assert not timestep.decide_timestep(rig(), "triaxial").beyond_converged
+    # the opt-in accepts it, says so, records it; off, it leaves the study's hash as it was
+    d["timestep"]["allow_unconverged"] = True
+    tri = timestep.decide_timestep(study_from_dict(copy.deepcopy(d)), "triaxial")
+    assert tri.beyond_converged and tri.converged_limit_s == pytest.approx(
+        min(0.15 * tri.rayleigh_time_s, 0.05 * tri.collision_time_s))
+    with pytest.warns(timestep.UnconvergedStepWarning, match="triaxial.*accepted"):
+        timestep.warn_overlaps(study_from_dict(copy.deepcopy(d)))
+    assert timestep.decide_timestep(study_from_dict(copy.deepcopy(d)), "triaxial").record()["beyond_converged"]
+    assert "allow_unconverged" not in rig().model_dump()["timestep"]
+    assert rig(timestep={"allow_unconverged": False}).param_hash() == rig().param_hash()
+    assert rig(timestep={"allow_unconverged": True}).param_hash() != rig().param_hash()
 
 
 def test_warnings_above_one_percent() -> None:

@@ -240,7 +240,7 @@ def test_bad_servo_speed_refused_before_anything_runs(tmp_path: Path) -> None:
     dt = 0.24 * make_study().rayleigh_time_s()
     study = make_study(
         triaxial={"servo": {"kp": 1.0, "ki": 200.0, "vel_max_ms": 10.0}, "confining_pressures_Pa": [50.0, 100.0]},
-        timestep={"mode": "explicit", "dt_s": dt},
+        timestep={"mode": "explicit", "dt_s": dt, "allow_unconverged": True},  # above the converged 0.15
         bed={"fill_height_m": 0.04},
     )
     with pytest.raises(ConfigError, match=r"triaxial\.servo\.vel_max_ms"):

@@ -12,7 +12,9 @@ from typing import Any, Literal
 
 from pydantic import (
     Field,
+    SerializerFunctionWrapHandler,
     field_validator,
+    model_serializer,
     model_validator,
 )
 
@@ -85,7 +87,9 @@ class EngineConfig(FrozenModel):
 class Timestep(FrozenModel):
     """Automatic or explicit. Automatic: per experiment, the smaller of a fraction of the smallest
     grain's Rayleigh time and a fraction of the Hertz collision time at the experiment's largest
-    expected overlap (regomech.study.timestep). An explicit step must not exceed either cap."""
+    expected overlap (regomech.study.timestep). A step above the experiment's converged limit
+    (the coarsest step shown to converge, regomech.study.timestep.CONVERGED_FRACTIONS) is refused
+    unless ``allow_unconverged``; none may exceed the stability caps (0.25 t_R, 0.07 t_H)."""
 
     mode: Literal["auto", "explicit"] = "auto"
     rayleigh_fraction: Num = Field(DEFAULT_RAYLEIGH_FRACTION, gt=0.0, le=MAX_RAYLEIGH_FRACTION)
@@ -95,6 +99,21 @@ class Timestep(FrozenModel):
         "up to 0.07 at 40 kPa on E = 5 MPa grains; bench/timestep.py)",
     )
     dt_s: Num | None = Field(None, gt=0.0, lt=1.0)
+    allow_unconverged: bool = Field(
+        False,
+        description="accept a step above the experiment's converged limit (regomech.study.timestep."
+        "CONVERGED_FRACTIONS: the coarsest step whose halving was shown to move results by < 2 %), up "
+        "to the stability caps; off, such a step is refused",
+    )
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        # the opt-in changes what validation accepts, never the step: left out while off, so a
+        # study's hash, case ID and fill key are what they were before the field existed
+        data: dict[str, Any] = handler(self)
+        if not self.allow_unconverged:
+            data.pop("allow_unconverged", None)
+        return data
 
     @model_validator(mode="after")
     def _explicit(self) -> "Timestep":

@@ -59,7 +59,7 @@ from regomech.experiments import registry as experiments
 from regomech.util import write_json_atomic
 
 if TYPE_CHECKING:  # the study models import this module; it only reads a Study
-    from regomech.study.models import Study
+    from regomech.study.models import Study, Timestep
 
 # A step above this fraction of the smallest grain's Rayleigh time is refused: bench/timestep.py
 # measured that at 0.3 a bed never settles (+1.4 % density, +35 % static wheel sinkage) and at
@@ -78,8 +78,27 @@ EXPECTED_CRITICAL_FRICTION_DEG = 30.0
 BULK_SOLID_FRACTION = 0.6
 
 DEFAULT_COLLISION_FRACTION = 0.05
-#: Largest collision fraction accepted (explicit steps included): converged at 0.07, not at 0.097.
+#: Largest collision fraction the engine is let run at (explicit steps included): the soft rig's
+#: q at 5 % was within 2 % at 0.07 at 20-40 kPa and 19 % low at 0.097.
 MAX_COLLISION_FRACTION = 0.07
+
+#: The coarsest step, per experiment, at which halving it was *shown* to move no quantity by more
+#: than 2 % (bench/convergence.py's ensembles; README "Convergence per experiment"), as fractions
+#: (of the Rayleigh time, of the Hertz collision time at the peak overlap). A step above it (an
+#: explicit one, or a raised rayleigh_fraction / collision_fraction) is refused unless the study
+#: sets ``timestep.allow_unconverged``; the stability caps above bound even that.
+#: - fill: the quickstart bed at 1.78 m/s2 with rayleigh_fraction 0.25, where 0.25 t_R = 0.05 t_H
+#:   (40 seeds, with and without rolling resistance);
+#: - wheel and time scaling: the quickstart dig at 3.07 m/s2, where 0.15 t_R = 0.05 t_H;
+#: - testbed and triaxial: measured at 0.05 t_H (0.13 and 0.09 t_R: the collision time governs
+#:   under load); their Rayleigh fraction is the wheel's, the same contact law at lower load.
+CONVERGED_FRACTIONS: dict[str, tuple[float, float]] = {
+    "fill": (0.25, 0.05),
+    "wheel": (0.15, 0.05),
+    "time_scaling": (0.15, 0.05),
+    "testbed": (0.15, 0.05),
+    "triaxial": (0.15, 0.05),
+}
 
 Experiment = Literal["fill", "wheel", "time_scaling", "testbed", "triaxial"]
 
@@ -171,6 +190,9 @@ class TimestepDecision:
     collision_time_s: float
     collision_fraction: float
     stable_limit_s: float
+    converged_limit_s: float
+    converged_fractions: tuple[float, float]
+    beyond_converged: bool
     mean_overlap_ratio: float
     peak_overlap_ratio: float
     stress_reference_Pa: float
@@ -203,6 +225,8 @@ def decide_timestep(study: Study, experiment: str) -> TimestepDecision:
         t_r = min(t_r, rayleigh_time_s(r, g.density_kgm3, e, nu))
         t_h = min(t_h, hertz_collision_time_s(r, g.density_kgm3, e, nu, peak_ratio * r))
     limit = min(MAX_RAYLEIGH_FRACTION * t_r, MAX_COLLISION_FRACTION * t_h)
+    conv_r, conv_h = CONVERGED_FRACTIONS[experiment]
+    converged = min(conv_r * t_r, conv_h * t_h)
     if ts.mode == "explicit":
         assert ts.dt_s is not None
         dt, governs = ts.dt_s, "explicit"
@@ -213,6 +237,8 @@ def decide_timestep(study: Study, experiment: str) -> TimestepDecision:
         experiment=experiment, dt_s=dt, governs=governs,  # type: ignore[arg-type]
         rayleigh_time_s=t_r, rayleigh_fraction=ts.rayleigh_fraction,
         collision_time_s=t_h, collision_fraction=ts.collision_fraction, stable_limit_s=limit,
+        converged_limit_s=converged, converged_fractions=(conv_r, conv_h),
+        beyond_converged=dt > converged * (1 + 1e-9),
         mean_overlap_ratio=overlap_ratio(scale.reference_Pa, e, nu, coh), peak_overlap_ratio=peak_ratio,
         stress_reference_Pa=scale.reference_Pa, stress_peak_Pa=scale.peak_Pa, stress_basis=scale.basis,
         youngs_modulus_Pa=e, smallest_radius_m=r_small,
@@ -227,8 +253,9 @@ def study_experiments(study: Study) -> list[str]:
 def check_numerics(study: Study) -> list[str]:
     """Problems of the study's time step and overlap, as messages naming the fields (empty: fine).
 
-    Refuses an explicit step above either stable cap, and a mean overlap estimate above
-    ``overlap.max_ratio`` (naming the Young's modulus that would keep it and its step).
+    Refuses an explicit step above either stable cap; a step above the experiment's converged
+    limit (CONVERGED_FRACTIONS) unless ``timestep.allow_unconverged``; and a mean overlap estimate
+    above ``overlap.max_ratio`` (naming the Young's modulus that would keep it and its step).
     """
     problems: list[str] = []
     limit_ratio = study.overlap.max_ratio
@@ -237,10 +264,12 @@ def check_numerics(study: Study) -> list[str]:
         if d.governs == "explicit" and d.dt_s > d.stable_limit_s:
             problems.append(
                 f"timestep.dt_s = {d.dt_s:.4g} s is above the stable limit {d.stable_limit_s:.4g} s of the "
-                f"{name} (the smaller of 0.25 x the Rayleigh time {d.rayleigh_time_s:.4g} s and "
+                f"{name} (the smaller of {MAX_RAYLEIGH_FRACTION} x the Rayleigh time {d.rayleigh_time_s:.4g} s and "
                 f"{MAX_COLLISION_FRACTION} x the Hertz collision time {d.collision_time_s:.4g} s at "
                 f"{d.stress_basis}); allowed range (0, {d.stable_limit_s:.4g}] s"
             )
+        elif d.beyond_converged and not study.timestep.allow_unconverged:
+            problems.append(unconverged_message(d, study.timestep))
         if d.mean_overlap_ratio > limit_ratio:
             coh = max(c.cohesion_energy_density_Jm3 for c in study.layer_contacts())
             e_need = youngs_for_overlap_Pa(d.stress_reference_Pa, limit_ratio, study.contact.poisson_ratio, coh)
@@ -256,16 +285,51 @@ def check_numerics(study: Study) -> list[str]:
     return problems
 
 
+def unconverged_reason(d: TimestepDecision, ts: Timestep) -> str:
+    """Which field puts the experiment's step above its converged limit, and by how much."""
+    conv_r, conv_h = d.converged_fractions
+    field = (f"timestep.dt_s = {d.dt_s:.4g} s" if d.governs == "explicit" else
+             f"timestep.rayleigh_fraction = {ts.rayleigh_fraction:g}" if ts.rayleigh_fraction > conv_r else
+             f"timestep.collision_fraction = {ts.collision_fraction:g}")
+    return (
+        f"{field} gives the {d.experiment} a step of {d.dt_s:.4g} s ({d.dt_s / d.rayleigh_time_s:.3g} x its "
+        f"Rayleigh time, {d.dt_s / d.collision_time_s:.3g} x its Hertz collision time), above "
+        f"{d.converged_limit_s:.4g} s (the smaller of {conv_r:g} t_R and {conv_h:g} t_H): the coarsest "
+        f"{d.experiment} step whose halving was shown to move its results by less than 2 % (README, "
+        f"\"Convergence per experiment\")"
+    )
+
+
+def unconverged_message(d: TimestepDecision, ts: Timestep) -> str:
+    """The refusal of a step above the experiment's converged limit, naming the allowed range."""
+    conv_r, conv_h = d.converged_fractions
+    return (
+        f"{unconverged_reason(d, ts)}; allowed: rayleigh_fraction <= {conv_r:g} and collision_fraction <= "
+        f"{conv_h:g}, or dt_s <= {d.converged_limit_s:.4g} s; or accept an unconverged step explicitly "
+        f"with timestep.allow_unconverged = true"
+    )
+
+
+class UnconvergedStepWarning(UserWarning):
+    """A step above the experiment's converged limit, accepted because the study opted in."""
+
+
 class OverlapWarning(UserWarning):
     """A mean contact overlap above ``overlap.warn_ratio``: allowed, but said."""
 
 
 def warn_overlaps(study: Study) -> None:
-    """Issue an OverlapWarning per experiment above ``overlap.warn_ratio`` (the CLI shows them)."""
+    """Issue an OverlapWarning per experiment above ``overlap.warn_ratio``, and an
+    UnconvergedStepWarning per opted-in step above its converged limit (the CLI shows both)."""
     import warnings
 
     for text in overlap_warnings(study):
         warnings.warn(text, OverlapWarning, stacklevel=3)
+    for name in study_experiments(study):
+        d = decide_timestep(study, name)
+        if d.beyond_converged and study.timestep.allow_unconverged:
+            warnings.warn(f"{unconverged_reason(d, study.timestep)}; accepted (timestep.allow_unconverged)",
+                          UnconvergedStepWarning, stacklevel=3)
 
 
 def overlap_warnings(study: Study) -> list[str]:
