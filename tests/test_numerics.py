@@ -135,6 +135,8 @@ def test_step_above_the_converged_limit_is_refused_unless_opted_in() -> None:
     msg = str(err.value)
     assert "timestep.rayleigh_fraction = 0.25 gives the triaxial a step" in msg
     assert "rayleigh_fraction <= 0.15 and collision_fraction <= 0.05" in msg and "allow_unconverged" in msg
+    # an experiment registered without figures of its own is held to the default fractions
+    assert timestep.converged_fractions("an_unmeasured_experiment") == (0.15, 0.05)
     # auto steps at the defaults never exceed it, for any shipped study (tests/test_config loads them all)
     assert not timestep.decide_timestep(rig(), "triaxial").beyond_converged
     # the opt-in accepts it, says so, records it; off, it leaves the study's hash as it was

@@ -61,10 +61,10 @@ from regomech.util import write_json_atomic
 if TYPE_CHECKING:  # the study models import this module; it only reads a Study
     from regomech.study.models import Study, Timestep
 
-# A step above this fraction of the smallest grain's Rayleigh time is refused: bench/timestep.py
-# measured that at 0.3 a bed never settles (+1.4 % density, +35 % static wheel sinkage) and at
-# 0.25 the dig torque is still +12 %, while 0.05-0.20 agree within the scatter. The default
-# automatic fraction 0.15 sits in the converged range.
+# Nothing runs above this fraction of the smallest grain's Rayleigh time, not even with
+# timestep.allow_unconverged: bench/timestep.py measured that at 0.3 a bed never settles (+1.4 %
+# density, +35 % static wheel sinkage); at 0.25 (0.10 t_H then) the dig torque was +12 %. What is
+# accepted without the opt-in is CONVERGED_FRACTIONS below.
 MAX_RAYLEIGH_FRACTION = 0.25
 DEFAULT_RAYLEIGH_FRACTION = 0.15
 
@@ -101,6 +101,12 @@ CONVERGED_FRACTIONS: dict[str, tuple[float, float]] = {
 }
 
 Experiment = Literal["fill", "wheel", "time_scaling", "testbed", "triaxial"]
+
+
+def converged_fractions(experiment: str) -> tuple[float, float]:
+    """The experiment's converged limit (CONVERGED_FRACTIONS). An experiment registered without
+    convergence figures of its own is accepted up to the default fractions, never coarser."""
+    return CONVERGED_FRACTIONS.get(experiment, (DEFAULT_RAYLEIGH_FRACTION, DEFAULT_COLLISION_FRACTION))
 
 
 @dataclass(frozen=True)
@@ -225,7 +231,7 @@ def decide_timestep(study: Study, experiment: str) -> TimestepDecision:
         t_r = min(t_r, rayleigh_time_s(r, g.density_kgm3, e, nu))
         t_h = min(t_h, hertz_collision_time_s(r, g.density_kgm3, e, nu, peak_ratio * r))
     limit = min(MAX_RAYLEIGH_FRACTION * t_r, MAX_COLLISION_FRACTION * t_h)
-    conv_r, conv_h = CONVERGED_FRACTIONS[experiment]
+    conv_r, conv_h = converged_fractions(experiment)
     converged = min(conv_r * t_r, conv_h * t_h)
     if ts.mode == "explicit":
         assert ts.dt_s is not None
