@@ -33,7 +33,9 @@ collision times at the experiment's peak overlap).
   - cylinder_ensemble: the shipped dense cylinder (``triaxial_cylinder.toml``), replicate k
     poured from bed.seed + k (the same grain cloud at both steps; specimen-to-specimen scatter
     stays in the per-run scatter but is common to the pair): peak friction angle, peak q, q at 5 %
-    and void ratio after consolidation at each sigma3.
+    and void ratio after consolidation at each sigma3;
+  - rig_ensemble: the same for issue #11's soft-grain rig (``rig_soft_triaxial.toml``, 10-40 kPa),
+    whose single runs scatter by about 2 % in q at 5 % at 10 kPa.
   ``--bed-seed S`` repeats an ensemble on another bed (own run directories and results key);
   ``--pool testbed,testbed_bed22`` pools the recorded comparisons of those beds (inverse-variance
   weights, with a between-bed variance when they disagree: ``pooled_comparison``).
@@ -187,8 +189,8 @@ def mark(rows: list[dict[str, Any]], keys: list[str], group: str | None) -> None
 #: the steps of an ensemble comparison, as factors of the automatic step
 ENSEMBLE_FACTORS = (1.0, 0.5)
 #: replicates per step (``--repeats`` overrides)
-REPLICATES = {"quick": {"fill": 2, "wheel": 2, "testbed": 2, "cylinder_ensemble": 2},
-              "default": {"fill": 20, "wheel": 4, "testbed": 6, "cylinder_ensemble": 6}}
+REPLICATES = {"quick": {"fill": 2, "wheel": 2, "testbed": 2, "cylinder_ensemble": 2, "rig_ensemble": 2},
+              "default": {"fill": 20, "wheel": 4, "testbed": 6, "cylinder_ensemble": 6, "rig_ensemble": 6}}
 #: replicate k starts the wheel k x GAP_STEP_M higher (runs 10 um apart are known to decorrelate)
 GAP_STEP_M = 1e-5
 #: the testbed's averaging window: the last TESTBED_WINDOW of the drive (by time: equal travel)
@@ -382,9 +384,20 @@ def run_cylinder(st: Study, out: Path, bed_dir: Path | None) -> dict[str, Any]:
     return row
 
 
-def _cylinder_quantities() -> tuple[Quantity, ...]:
+def rig_study(mode: str) -> Study:
+    """The soft-grain rig of issue #11 (studies/rig_soft_triaxial.toml) at 10, 20 and 40 kPa."""
+    d = copy.deepcopy(RIG)
+    d["engine"] = {"ranks": 1}
+    return C.study(d)
+
+
+#: the rig ensemble's pressures (the rig's own)
+RIG_PRESSURES_PA = tuple(float(p) for p in RIG["triaxial"]["confining_pressures_Pa"])
+
+
+def _cylinder_quantities(pressures: tuple[float, ...] = CYLINDER_PRESSURES_PA) -> tuple[Quantity, ...]:
     qs = [Quantity("friction_angle_peak_deg", "peak friction angle (deg)", BAND, False, ".2f")]
-    for s3 in CYLINDER_PRESSURES_PA:
+    for s3 in pressures:
         k = _kpa(s3)
         qs += [Quantity(f"qpeak_{k}_Pa", f"peak q at {k[:-3]} kPa (Pa)", BAND, False, ".0f"),
                Quantity(f"q5_{k}_Pa", f"q at 5 % at {k[:-3]} kPa (Pa)", BAND, False, ".0f"),
@@ -436,6 +449,9 @@ ENSEMBLES: dict[str, Ensemble] = {
         Quantity("drive_dp_coefficient", "whole-drive DP/W", 0.02, True, ".3f")), reread=reread_testbed),
     "cylinder_ensemble": Ensemble("cylinder_ensemble", cylinder_study, run_cylinder, _cylinder_quantities(),
                                   perturb=seed_perturbation, needs_bed=False, experiment="triaxial", paired=True),
+    # the single runs scatter by about 2 % in q at 5 % at 10 kPa (4 steps, no order): as an ensemble
+    "rig_ensemble": Ensemble("rig_ensemble", rig_study, run_cylinder, _cylinder_quantities(RIG_PRESSURES_PA),
+                             perturb=seed_perturbation, needs_bed=False, experiment="triaxial", paired=True),
 }
 
 

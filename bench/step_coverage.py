@@ -50,18 +50,16 @@ TOLERANCE = 1.01
 @dataclass(frozen=True)
 class StandIn:
     """One measured convergence check: the ensemble (bench/convergence.py ENSEMBLES name) with
-    its ``--set`` settings, or the soft rig's single runs (``ensemble`` None), and the results key
-    that holds its comparisons. ``kind`` is also the experiment whose step it halves."""
+    its ``--set`` settings, and the results key that holds its comparisons. ``kind`` is also the
+    experiment whose step it halves."""
 
     kind: str
     label: str
-    ensemble: str | None
+    ensemble: str
     settings: tuple[str, ...]
     key: str
 
     def study(self) -> Study:
-        if self.ensemble is None:
-            return C.study(cv.RIG)
         ex = cv.ENSEMBLES[self.ensemble]
         return (cv.with_settings(ex, list(self.settings)) if self.settings else ex).base("default")
 
@@ -79,21 +77,14 @@ STAND_INS = (
     StandIn("wheel", "quickstart dig at 3.07 m/s2: 0.15 t_R = 0.05 t_H (wheel ensemble)", "wheel",
             ("gravity=3.07",), "wheel_set-gravity3.07"),
     StandIn("testbed", "test-scale testbed, beds 21 + 22 pooled", "testbed", (), "testbed_pooled"),
-    StandIn("triaxial", "soft rig 10-40 kPa (single runs)", None, (), "triaxial"),
+    StandIn("triaxial", "soft rig 10-40 kPa (paired ensemble)", "rig_ensemble", (), "rig_ensemble"),
     StandIn("triaxial", "shipped cylinder (paired ensemble)", "cylinder_ensemble", (), "cylinder_ensemble"),
 )
 
 
-def evidence(si: StandIn, ensembles: dict[str, Any], cells: dict[str, Any]) -> tuple[str, bool]:
+def evidence(si: StandIn, ensembles: dict[str, Any]) -> tuple[str, bool]:
     """What the stand-in's record says about halving its automatic step (1 x against 0.5 x), and
-    whether every quantity it records is within the band (single runs: moved by less than it)."""
-    if si.ensemble is None:
-        rows = {(r["sigma3_Pa"], r["factor"]): r for r in cells.get(si.key, []) if not r.get("error")}
-        moves = [abs(rows[(s3, 1.0)][q] / rows[(s3, 0.5)][q] - 1) for s3, f in rows if f == 1.0 and (s3, 0.5) in rows
-                 for q in ("q5_Pa", "qpeak_Pa", "void_ratio_consolidated")]
-        if not moves:
-            return "not recorded", False
-        return f"single runs: halving moves a quantity by at most {100 * max(moves):.1f} %", max(moves) <= cv.BAND
+    whether every quantity it records is within the band."""
     rec = ensembles.get(si.key)
     if not rec:
         return "not recorded yet", False
@@ -161,11 +152,10 @@ def coverage(measured: list[tuple[StandIn, dict[str, Any]]], converged: dict[str
 
 
 def main() -> int:
-    ens_path, cell_path = C.RESULTS / "convergence_ensemble.json", C.RESULTS / "convergence.json"
+    ens_path = C.RESULTS / "convergence_ensemble.json"
     ensembles = json.loads(ens_path.read_text()) if ens_path.is_file() else {}
-    cells = json.loads(cell_path.read_text()) if cell_path.is_file() else {}
     measured = stand_in_ratios()
-    found = {si.label: evidence(si, ensembles, cells) for si, _ in measured}
+    found = {si.label: evidence(si, ensembles) for si, _ in measured}
     rows = coverage(measured, {label: ok for label, (_, ok) in found.items()})
     print("Measured stand-ins (halving the automatic step, bench/convergence.py):")
     print("| stand-in | experiment | grains and contact | dt (s) | governs | dt / t_R | dt / t_H | peak overlap | record |")
