@@ -35,7 +35,11 @@ collision times at the experiment's peak overlap).
     stays in the per-run scatter but is common to the pair): peak friction angle, peak q, q at 5 %
     and void ratio after consolidation at each sigma3;
   - rig_ensemble: the same for issue #11's soft-grain rig (``rig_soft_triaxial.toml``, 10-40 kPa),
-    whose single runs scatter by about 2 % in q at 5 % at 10 kPa.
+    whose single runs scatter by about 2 % in q at 5 % at 10 kPa;
+  - base_wheel, base_testbed, base_triaxial: the measured-data loop's base studies
+    (``studies/measured/base_*.toml``) as they ship, on one rank: plain Hertz-Mindlin spheres
+    without rolling resistance, a contact model no other stand-in has. The wheel dig and the
+    testbed by start gap (quantities as above), the 590-grain cell at 2 and 6 kPa paired by seed.
   ``--bed-seed S`` repeats an ensemble on another bed (own run directories and results key);
   ``--pool testbed,testbed_bed22`` pools the recorded comparisons of those beds (inverse-variance
   weights, with a between-bed variance when they disagree: ``pooled_comparison``).
@@ -189,8 +193,10 @@ def mark(rows: list[dict[str, Any]], keys: list[str], group: str | None) -> None
 #: the steps of an ensemble comparison, as factors of the automatic step
 ENSEMBLE_FACTORS = (1.0, 0.5)
 #: replicates per step (``--repeats`` overrides)
-REPLICATES = {"quick": {"fill": 2, "wheel": 2, "testbed": 2, "cylinder_ensemble": 2, "rig_ensemble": 2},
-              "default": {"fill": 20, "wheel": 4, "testbed": 6, "cylinder_ensemble": 6, "rig_ensemble": 6}}
+REPLICATES = {"quick": {"fill": 2, "wheel": 2, "testbed": 2, "cylinder_ensemble": 2, "rig_ensemble": 2,
+                        "base_wheel": 2, "base_testbed": 2, "base_triaxial": 2},
+              "default": {"fill": 20, "wheel": 4, "testbed": 6, "cylinder_ensemble": 6, "rig_ensemble": 6,
+                          "base_wheel": 4, "base_testbed": 6, "base_triaxial": 6}}
 #: replicate k starts the wheel k x GAP_STEP_M higher (runs 10 um apart are known to decorrelate)
 GAP_STEP_M = 1e-5
 #: the testbed's averaging window: the last TESTBED_WINDOW of the drive (by time: equal travel)
@@ -429,6 +435,25 @@ def run_fill_replicate(st: Study, out: Path, bed_dir: Path | None) -> dict[str, 
             "engine_wall_s": b.get("wall_s")}
 
 
+#: the measured-data loop's base studies (``studies/measured/base_*.toml``), run as they ship on one
+#: rank: plain Hertz-Mindlin spheres, no rolling resistance, the contact model no other stand-in has
+MEASURED = C.STUDIES / "measured"
+
+
+def measured_study(name: str) -> Callable[[str], Study]:
+    """``studies/measured/<name>.toml`` as it ships (its ``extends`` resolved), on one rank."""
+    def base(mode: str) -> Study:
+        d = C.read_study_dict(MEASURED / f"{name}.toml")
+        d["engine"] = {**d.get("engine", {}), "ranks": 1}
+        return C.study(d)
+    return base
+
+
+def _measured_cell_quantities() -> tuple[Quantity, ...]:
+    d = C.read_study_dict(MEASURED / "base_triaxial.toml")
+    return _cylinder_quantities(tuple(float(p) for p in d["triaxial"]["confining_pressures_Pa"]))
+
+
 ENSEMBLES: dict[str, Ensemble] = {
     "fill": Ensemble("fill", fill_study, run_fill_replicate, (
         Quantity("bulk_density_kgm3", "bulk density (kg/m3)", BAND, False, ".1f"),
@@ -452,6 +477,24 @@ ENSEMBLES: dict[str, Ensemble] = {
     # the single runs scatter by about 2 % in q at 5 % at 10 kPa (4 steps, no order): as an ensemble
     "rig_ensemble": Ensemble("rig_ensemble", rig_study, run_cylinder, _cylinder_quantities(RIG_PRESSURES_PA),
                              perturb=seed_perturbation, needs_bed=False, experiment="triaxial", paired=True),
+    # the loop's base studies as they ship (rolling resistance off): the wheel dig and testbed by
+    # start gap like the others, the cell paired by specimen seed
+    "base_wheel": Ensemble("base_wheel", measured_study("base_wheel"), run_wheel, (
+        Quantity("dig_torque_Nm", "mean dig torque (N m)", BAND, False, ".4f"),
+        Quantity("final_sinkage_m", "final sinkage (mm)", BAND, False, ".2f", 1e3),
+        Quantity("last_half_torque_Nm", "last-half torque (N m; the run's steady window)", BAND, False, ".4f")),
+        experiment="wheel"),
+    "base_testbed": Ensemble("base_testbed", measured_study("base_testbed"), run_testbed, (
+        Quantity("torque_Nm", "steady torque (N m)", BAND, False, ".4f"),
+        Quantity("sinkage_m", "sinkage (mm)", BAND, False, ".2f", 1e3),
+        Quantity("dp_coefficient", "DP/W", 0.02, True, ".3f"),
+        Quantity("drive_torque_Nm", "whole-drive torque (N m)", BAND, False, ".4f"),
+        Quantity("drive_sinkage_m", "whole-drive sinkage (mm)", BAND, False, ".2f", 1e3),
+        Quantity("drive_dp_coefficient", "whole-drive DP/W", 0.02, True, ".3f")), reread=reread_testbed,
+        experiment="testbed"),
+    "base_triaxial": Ensemble("base_triaxial", measured_study("base_triaxial"), run_cylinder,
+                              _measured_cell_quantities(), perturb=seed_perturbation, needs_bed=False,
+                              experiment="triaxial", paired=True),
 }
 
 
@@ -479,7 +522,7 @@ def wait_for_load(ours_just_ran: bool, max_load: float = MAX_LOAD) -> None:
 
 def _replicate(ex: Ensemble, base: Study, auto: float, k: int, f: float) -> tuple[Study, dict[str, Any], Path]:
     """Replicate ``k``'s study at ``f`` x the automatic step, what was perturbed, and its run directory."""
-    st, perturbed = (ex.perturb or gap_perturbation(ex.name))(at_step(base, f * auto), k)
+    st, perturbed = (ex.perturb or gap_perturbation(ex.experiment or ex.name))(at_step(base, f * auto), k)
     return st, perturbed, C.OUT / "convergence" / "ensemble" / f"{ex.name}{ex.tag}_{f:g}_rep{k}"
 
 

@@ -79,6 +79,11 @@ STAND_INS = (
     StandIn("testbed", "test-scale testbed, beds 21 + 22 pooled", "testbed", (), "testbed_pooled"),
     StandIn("triaxial", "soft rig 10-40 kPa (paired ensemble)", "rig_ensemble", (), "rig_ensemble"),
     StandIn("triaxial", "shipped cylinder (paired ensemble)", "cylinder_ensemble", (), "cylinder_ensemble"),
+    # the loop's base studies as they ship: their own steps, halved
+    StandIn("wheel", "the loop's base wheel dig (base_wheel ensemble)", "base_wheel", (), "base_wheel"),
+    StandIn("testbed", "the loop's base testbed (base_testbed ensemble)", "base_testbed", (), "base_testbed"),
+    StandIn("triaxial", "the loop's base cell, 2-6 kPa (base_triaxial paired ensemble)", "base_triaxial", (),
+            "base_triaxial"),
 )
 
 
