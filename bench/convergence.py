@@ -242,6 +242,11 @@ class Ensemble:
     #: appended to ``name`` in run directories and the results key (another bed: ``_bed<seed>``)
     tag: str = ""
 
+    @property
+    def step_experiment(self) -> str:
+        """The experiment whose step is halved, also the section holding ``start_gap_m``."""
+        return self.experiment or self.name
+
 
 def with_field(st: Study, section: str, fld: str, value: Any) -> Study:
     """The study with ``section.fld`` replaced (not re-validated: probes may leave the caps)."""
@@ -454,6 +459,21 @@ def _measured_cell_quantities() -> tuple[Quantity, ...]:
     return _cylinder_quantities(tuple(float(p) for p in d["triaxial"]["confining_pressures_Pa"]))
 
 
+#: the wheel dig's quantities of interest (the quickstart dig and the loop's base dig)
+WHEEL_QUANTITIES = (
+    Quantity("dig_torque_Nm", "mean dig torque (N m)", BAND, False, ".4f"),
+    Quantity("final_sinkage_m", "final sinkage (mm)", BAND, False, ".2f", 1e3),
+    Quantity("last_half_torque_Nm", "last-half torque (N m; the run's steady window)", BAND, False, ".4f"))
+#: the testbed's: torque, sinkage and DP/W over the window and over the whole drive
+TESTBED_QUANTITIES = (
+    Quantity("torque_Nm", "steady torque (N m)", BAND, False, ".4f"),
+    Quantity("sinkage_m", "sinkage (mm)", BAND, False, ".2f", 1e3),
+    Quantity("dp_coefficient", "DP/W", 0.02, True, ".3f"),
+    Quantity("drive_torque_Nm", "whole-drive torque (N m)", BAND, False, ".4f"),
+    Quantity("drive_sinkage_m", "whole-drive sinkage (mm)", BAND, False, ".2f", 1e3),
+    Quantity("drive_dp_coefficient", "whole-drive DP/W", 0.02, True, ".3f"))
+
+
 ENSEMBLES: dict[str, Ensemble] = {
     "fill": Ensemble("fill", fill_study, run_fill_replicate, (
         Quantity("bulk_density_kgm3", "bulk density (kg/m3)", BAND, False, ".1f"),
@@ -461,17 +481,8 @@ ENSEMBLES: dict[str, Ensemble] = {
         Quantity("mean_overlap_ratio", "mean contact overlap (% of r)", BAND, False, ".3f", 100.0),
         Quantity("p99_overlap_ratio", "99th-percentile overlap (% of r)", BAND, False, ".3f", 100.0)),
         perturb=seed_perturbation, needs_bed=False, experiment="fill", paired=True),
-    "wheel": Ensemble("wheel", wheel_study, run_wheel, (
-        Quantity("dig_torque_Nm", "mean dig torque (N m)", BAND, False, ".4f"),
-        Quantity("final_sinkage_m", "final sinkage (mm)", BAND, False, ".2f", 1e3),
-        Quantity("last_half_torque_Nm", "last-half torque (N m; the run's steady window)", BAND, False, ".4f"))),
-    "testbed": Ensemble("testbed", testbed_study, run_testbed, (
-        Quantity("torque_Nm", "steady torque (N m)", BAND, False, ".4f"),
-        Quantity("sinkage_m", "sinkage (mm)", BAND, False, ".2f", 1e3),
-        Quantity("dp_coefficient", "DP/W", 0.02, True, ".3f"),
-        Quantity("drive_torque_Nm", "whole-drive torque (N m)", BAND, False, ".4f"),
-        Quantity("drive_sinkage_m", "whole-drive sinkage (mm)", BAND, False, ".2f", 1e3),
-        Quantity("drive_dp_coefficient", "whole-drive DP/W", 0.02, True, ".3f")), reread=reread_testbed),
+    "wheel": Ensemble("wheel", wheel_study, run_wheel, WHEEL_QUANTITIES),
+    "testbed": Ensemble("testbed", testbed_study, run_testbed, TESTBED_QUANTITIES, reread=reread_testbed),
     "cylinder_ensemble": Ensemble("cylinder_ensemble", cylinder_study, run_cylinder, _cylinder_quantities(),
                                   perturb=seed_perturbation, needs_bed=False, experiment="triaxial", paired=True),
     # the single runs scatter by about 2 % in q at 5 % at 10 kPa (4 steps, no order): as an ensemble
@@ -479,18 +490,9 @@ ENSEMBLES: dict[str, Ensemble] = {
                              perturb=seed_perturbation, needs_bed=False, experiment="triaxial", paired=True),
     # the loop's base studies as they ship (rolling resistance off): the wheel dig and testbed by
     # start gap like the others, the cell paired by specimen seed
-    "base_wheel": Ensemble("base_wheel", measured_study("base_wheel"), run_wheel, (
-        Quantity("dig_torque_Nm", "mean dig torque (N m)", BAND, False, ".4f"),
-        Quantity("final_sinkage_m", "final sinkage (mm)", BAND, False, ".2f", 1e3),
-        Quantity("last_half_torque_Nm", "last-half torque (N m; the run's steady window)", BAND, False, ".4f")),
+    "base_wheel": Ensemble("base_wheel", measured_study("base_wheel"), run_wheel, WHEEL_QUANTITIES,
         experiment="wheel"),
-    "base_testbed": Ensemble("base_testbed", measured_study("base_testbed"), run_testbed, (
-        Quantity("torque_Nm", "steady torque (N m)", BAND, False, ".4f"),
-        Quantity("sinkage_m", "sinkage (mm)", BAND, False, ".2f", 1e3),
-        Quantity("dp_coefficient", "DP/W", 0.02, True, ".3f"),
-        Quantity("drive_torque_Nm", "whole-drive torque (N m)", BAND, False, ".4f"),
-        Quantity("drive_sinkage_m", "whole-drive sinkage (mm)", BAND, False, ".2f", 1e3),
-        Quantity("drive_dp_coefficient", "whole-drive DP/W", 0.02, True, ".3f")), reread=reread_testbed,
+    "base_testbed": Ensemble("base_testbed", measured_study("base_testbed"), run_testbed, TESTBED_QUANTITIES, reread=reread_testbed,
         experiment="testbed"),
     "base_triaxial": Ensemble("base_triaxial", measured_study("base_triaxial"), run_cylinder,
                               _measured_cell_quantities(), perturb=seed_perturbation, needs_bed=False,
@@ -522,7 +524,7 @@ def wait_for_load(ours_just_ran: bool, max_load: float = MAX_LOAD) -> None:
 
 def _replicate(ex: Ensemble, base: Study, auto: float, k: int, f: float) -> tuple[Study, dict[str, Any], Path]:
     """Replicate ``k``'s study at ``f`` x the automatic step, what was perturbed, and its run directory."""
-    st, perturbed = (ex.perturb or gap_perturbation(ex.experiment or ex.name))(at_step(base, f * auto), k)
+    st, perturbed = (ex.perturb or gap_perturbation(ex.step_experiment))(at_step(base, f * auto), k)
     return st, perturbed, C.OUT / "convergence" / "ensemble" / f"{ex.name}{ex.tag}_{f:g}_rep{k}"
 
 
@@ -596,7 +598,7 @@ def ensemble_rows(ex: Ensemble, mode: str, n: int, resume: bool, budget_s: float
     base = ex.base(mode)
     bed_dir = (C.ensure_bed(base, ranks=1, engine=C.make_engine(1, rusage=False))
                if ex.needs_bed and not recorded_only else None)
-    auto = base.dt_s(ex.experiment or ex.name)
+    auto = base.dt_s(ex.step_experiment)
     tasks = [(k, f) for k in range(n) for f in factors]
     in_results = results_rows(ex, mode) if (resume or recorded_only) else {}
     beyond = [(k, f) for k in sorted({k for k, _ in in_results if k >= n}) for f in factors]
