@@ -33,6 +33,25 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.engine)
         if "cluster" in names and item.get_closest_marker("slurm") is None:
             item.add_marker(pytest.mark.slurm)
+    _longest_files_first(items)
+
+
+def _longest_files_first(items: list[pytest.Item]) -> None:
+    """Order the test files by expected cost, most ``slow`` tests first, then most ``engine``
+    tests, keeping each file's own order. ``--dist loadfile`` hands whole files to the workers in
+    this order (``.ci/setup test`` passes ``--no-loadscope-reorder``, which would otherwise order
+    them by test count and start the loop's few, long tests last): starting the longest files
+    first keeps one worker from idling while the other finishes them."""
+    files: dict[str, list[pytest.Item]] = {}
+    for item in items:
+        files.setdefault(item.nodeid.split("::", 1)[0], []).append(item)
+
+    def cost(path: str) -> tuple[int, int]:
+        its = files[path]
+        return (-sum(it.get_closest_marker("slow") is not None for it in its),
+                -sum(it.get_closest_marker("engine") is not None for it in its))
+
+    items[:] = [it for path in sorted(files, key=cost) for it in files[path]]
 
 
 @pytest.fixture(scope="session")
