@@ -896,6 +896,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="run one experiment; keep the others' recorded results")
     p.add_argument("--resume", action="store_true", help="reuse ensemble runs already recorded for the same study")
     p.add_argument("--budget-s", type=float, default=None, help="per ensemble: start no replicate that would run past this")
+    p.add_argument("--checkpoint-s", type=float, default=None,
+                   help="ensembles: write the results key at least this often (a long campaign in chunks, each "
+                        "resuming the last), so a lost bench/out keeps what ran")
     p.add_argument("--factors", default=",".join(f"{f:g}" for f in ENSEMBLE_FACTORS),
                    help="ensembles: step factors, largest first (default 1,0.5); each is compared with the next, "
                         "and the largest with every other")
@@ -915,6 +918,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.jobs < 1:
         p.error(f"--jobs {args.jobs}: at least 1")
+    if args.checkpoint_s is not None and args.checkpoint_s <= 0:
+        p.error(f"--checkpoint-s {args.checkpoint_s:g}: positive seconds")
     ens_factors = tuple(float(x) for x in args.factors.split(","))
     if list(ens_factors) != sorted(ens_factors, reverse=True) or min(ens_factors) <= 0:
         p.error(f"--factors {args.factors}: positive factors, largest first")
@@ -958,36 +963,59 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n{name}{ex.tag}: ensembles of {n} at {' and '.join(f'{f:g}' for f in ens_factors)} x the automatic step",
               flush=True)
         t0 = time.monotonic()
-        rows = ensemble_rows(ex, mode, n, args.resume, args.budget_s, ens_factors, args.max_load, args.jobs,
-                             args.recorded_only)
-        # a campaign at some of the factors (``--factors 0.5`` to grow one step's ensemble) keeps the
-        # record's runs at the others, so the key still holds every step and its comparisons
-        prev = json.loads(recorded.read_text()).get(name + ex.tag, {}) if recorded.is_file() else {}
-        kept = [r for r in prev.get("runs", []) if float(r["factor"]) not in ens_factors]
-        if kept:
-            print(f"  kept from the record: {len(kept)} runs at "
-                  f"{', '.join(f'{f:g}' for f in sorted({float(r['factor']) for r in kept}, reverse=True))} x dt", flush=True)
-        rows = rows + kept
-        steps = sorted({float(r["factor"]) for r in rows}, reverse=True)
-        by_pair = {}
-        # each step against the next, and the largest against every other (1 - 0.25 as well)
-        pairs = list(zip(steps, steps[1:]))
-        pairs += [(steps[0], f) for f in steps[2:]]
-        for f1, f2 in pairs:
-            comps = [compare(rows, q, f1, f2, ex.paired) for q in ex.quantities]
-            by_pair[f"{f1:g}-{f2:g}"] = comps
-            print(ensemble_table(ex, comps), flush=True)
-        # read just before writing: another --only campaign may have written its own key meanwhile
-        if args.only and recorded.is_file():
-            data = {**json.loads(recorded.read_text()), **{k: v for k, v in data.items() if k not in header}}
-        data.update(header)
-        data[name + ex.tag] = {"runs": rows, "comparison": next(iter(by_pair.values()), []), "comparisons": by_pair,
-                      "campaign_wall_s": time.monotonic() - t0,
-                      # the runs' own wall time, whenever they ran (a resumed run keeps its first figure)
-                      "engine_wall_s": sum(r.get("wall_s", 0.0) for r in rows),
-                      "machine_at_start": mach, "loadavg_at_end": C.loadavg()}
-        C.write_results("convergence_ensemble", data, mode)
+        deadline = None if args.budget_s is None else t0 + args.budget_s
+        resume = args.resume
+        while True:  # one chunk, or chunks of --checkpoint-s, each writing the key and resuming the last
+            left = None if deadline is None else deadline - time.monotonic()
+            chunk = left if args.checkpoint_s is None else min(args.checkpoint_s, left if left is not None else math.inf)
+            rows = ensemble_rows(ex, mode, n, resume, chunk, ens_factors, args.max_load, args.jobs,
+                                 args.recorded_only)
+            data = _write_key(recorded, name, ex, rows, ens_factors, header, data, bool(args.only), mode, mach, t0)
+            done = {(int(r["replicate"]), float(r["factor"])) for r in rows if "error" not in r}
+            complete = all((k, f) in done for k in range(n) for f in ens_factors)
+            ran_now = sum(not r.get("resumed") for r in rows)
+            if (args.checkpoint_s is None or args.recorded_only or complete or not ran_now
+                    or (deadline is not None and time.monotonic() >= deadline)):
+                break
+            print(f"  {name}{ex.tag}: checkpoint after {time.monotonic() - t0:.0f} s ({len(done)} runs recorded)",
+                  flush=True)
+            resume = True
     return 0
+
+
+def _write_key(recorded: Path, name: str, ex: Ensemble, rows: list[dict[str, Any]], ens_factors: tuple[float, ...],
+               header: dict[str, Any], data: dict[str, Any], only: bool, mode: str, mach: dict[str, Any],
+               t0: float) -> dict[str, Any]:
+    """Print the ensemble's comparisons and write its results key (with the record's runs at other
+    factors kept); return the results written."""
+    # a campaign at some of the factors (``--factors 0.5`` to grow one step's ensemble) keeps the
+    # record's runs at the others, so the key still holds every step and its comparisons
+    prev = json.loads(recorded.read_text()).get(name + ex.tag, {}) if recorded.is_file() else {}
+    kept = [r for r in prev.get("runs", []) if float(r["factor"]) not in ens_factors]
+    if kept:
+        print(f"  kept from the record: {len(kept)} runs at "
+              f"{', '.join(f'{f:g}' for f in sorted({float(r['factor']) for r in kept}, reverse=True))} x dt", flush=True)
+    rows = rows + kept
+    steps = sorted({float(r["factor"]) for r in rows}, reverse=True)
+    by_pair = {}
+    # each step against the next, and the largest against every other (1 - 0.25 as well)
+    pairs = list(zip(steps, steps[1:]))
+    pairs += [(steps[0], f) for f in steps[2:]]
+    for f1, f2 in pairs:
+        comps = [compare(rows, q, f1, f2, ex.paired) for q in ex.quantities]
+        by_pair[f"{f1:g}-{f2:g}"] = comps
+        print(ensemble_table(ex, comps), flush=True)
+    # read just before writing: another --only campaign may have written its own key meanwhile
+    if only and recorded.is_file():
+        data = {**json.loads(recorded.read_text()), **{k: v for k, v in data.items() if k not in header}}
+    data.update(header)
+    data[name + ex.tag] = {"runs": rows, "comparison": next(iter(by_pair.values()), []), "comparisons": by_pair,
+                           "campaign_wall_s": time.monotonic() - t0,
+                           # the runs' own wall time, whenever they ran (a resumed run keeps its first figure)
+                           "engine_wall_s": sum(r.get("wall_s", 0.0) for r in rows),
+                           "machine_at_start": mach, "loadavg_at_end": C.loadavg()}
+    C.write_results("convergence_ensemble", data, mode)
+    return data
 
 
 if __name__ == "__main__":
