@@ -256,6 +256,12 @@ def study_experiments(study: Study) -> list[str]:
     return list(dict.fromkeys(["fill", *study.steps]))
 
 
+def study_decisions(study: Study) -> dict[str, TimestepDecision]:
+    """The step decision of each of the study's experiments, in ``study_experiments`` order: what
+    the checks and warnings below read, decided once per check."""
+    return {name: decide_timestep(study, name) for name in study_experiments(study)}
+
+
 def check_numerics(study: Study) -> list[str]:
     """Problems of the study's time step and overlap, as messages naming the fields (empty: fine).
 
@@ -265,8 +271,7 @@ def check_numerics(study: Study) -> list[str]:
     """
     problems: list[str] = []
     limit_ratio = study.overlap.max_ratio
-    for name in study_experiments(study):
-        d = decide_timestep(study, name)
+    for name, d in study_decisions(study).items():
         if d.governs == "explicit" and d.dt_s > d.stable_limit_s:
             problems.append(
                 f"timestep.dt_s = {d.dt_s:.4g} s is above the stable limit {d.stable_limit_s:.4g} s of the "
@@ -329,20 +334,20 @@ def warn_overlaps(study: Study) -> None:
     UnconvergedStepWarning per opted-in step above its converged limit (the CLI shows both)."""
     import warnings
 
-    for text in overlap_warnings(study):
+    decisions = study_decisions(study)
+    for text in overlap_warnings(study, decisions):
         warnings.warn(text, OverlapWarning, stacklevel=3)
-    for name in study_experiments(study):
-        d = decide_timestep(study, name)
+    for d in decisions.values():
         if d.beyond_converged and study.timestep.allow_unconverged:
             warnings.warn(f"{unconverged_reason(d, study.timestep)}; accepted (timestep.allow_unconverged)",
                           UnconvergedStepWarning, stacklevel=3)
 
 
-def overlap_warnings(study: Study) -> list[str]:
-    """Experiments whose estimated mean overlap is above ``overlap.warn_ratio`` (allowed, said)."""
+def overlap_warnings(study: Study, decisions: dict[str, TimestepDecision] | None = None) -> list[str]:
+    """Experiments whose estimated mean overlap is above ``overlap.warn_ratio`` (allowed, said);
+    ``decisions`` (``study_decisions``) when the caller has them already."""
     out = []
-    for name in study_experiments(study):
-        d = decide_timestep(study, name)
+    for name, d in (study_decisions(study) if decisions is None else decisions).items():
         if d.mean_overlap_ratio > study.overlap.warn_ratio:
             out.append(
                 f"{name}: estimated mean contact overlap {d.mean_overlap_ratio:.1%} of the grain radius "
