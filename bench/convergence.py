@@ -971,7 +971,7 @@ def main(argv: list[str] | None = None) -> int:
             rows = ensemble_rows(ex, mode, n, resume, chunk, ens_factors, args.max_load, args.jobs,
                                  args.recorded_only)
             data = _write_key(recorded, name, ex, rows, ens_factors, header, data, bool(args.only), mode, mach, t0)
-            done = {(int(r["replicate"]), float(r["factor"])) for r in rows if "error" not in r}
+            done = {(int(r["replicate"]), float(r["factor"])) for r in rows if not r.get("error")}
             complete = all((k, f) in done for k in range(n) for f in ens_factors)
             ran_now = sum(not r.get("resumed") for r in rows)
             if (args.checkpoint_s is None or args.recorded_only or complete or not ran_now
