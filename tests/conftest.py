@@ -37,8 +37,9 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 
 def _longest_files_first(items: list[pytest.Item]) -> None:
-    """Order the test files by expected cost, most ``slow`` tests first, then most ``engine``
-    tests, keeping each file's own order. ``--dist loadfile`` hands whole files to the workers in
+    """Order the test files by expected cost, keeping each file's own order: first the files with
+    a test whose own time limit (``pytest.mark.timeout``) is the longest -- set because it runs
+    long -- then those with the most ``slow`` tests, then the most ``engine`` tests. ``--dist loadfile`` hands whole files to the workers in
     this order (``.ci/setup test`` passes ``--no-loadscope-reorder``, which would otherwise order
     them by test count and start the loop's few, long tests last): starting the longest files
     first keeps one worker from idling while the other finishes them."""
@@ -46,9 +47,14 @@ def _longest_files_first(items: list[pytest.Item]) -> None:
     for item in items:
         files.setdefault(item.nodeid.split("::", 1)[0], []).append(item)
 
-    def cost(path: str) -> tuple[int, int]:
+    def own_limit(item: pytest.Item) -> float:
+        mark = item.get_closest_marker("timeout")
+        return float(mark.args[0]) if mark is not None and mark.args else 0.0
+
+    def cost(path: str) -> tuple[float, int, int]:
         its = files[path]
-        return (-sum(it.get_closest_marker("slow") is not None for it in its),
+        return (-max(own_limit(it) for it in its),
+                -sum(it.get_closest_marker("slow") is not None for it in its),
                 -sum(it.get_closest_marker("engine") is not None for it in its))
 
     items[:] = [it for path in sorted(files, key=cost) for it in files[path]]

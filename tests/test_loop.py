@@ -6,7 +6,8 @@ realisation of the soil than the loop's model (another bed seed, the declared si
 split in two: make_datasets.py), so the loop never meets its own realisation. All loops of this module share one DEM cache, so the runs
 they have in common (the reference, the star design, the replicate, the candidates' design runs)
 run once. The candidate list is restricted per test to keep the module to a few minutes; the
-CLI default considers the whole catalogue.
+CLI default considers the whole catalogue. The crusted bed's loop, the longest, is in
+test_loop_crust.py, so that another worker runs it beside these.
 
 The no-engine part checks the effect catalogue and the comparison arithmetic.
 """
@@ -27,11 +28,9 @@ from regomech.study.load import read_study_dict, study_from_dict
 from regomech.calibration.compare import Comparison
 from regomech.calibration.evaluator import Evaluator
 from regomech.calibration.criteria import MIN_ERROR_DROP
-from regomech.calibration.loop import run_loop
 from regomech.calibration.measured import load_measured
+from loop_cases import MEASURED, added, confounded_or_added, run_case, truth
 
-REPO = Path(__file__).resolve().parent.parent
-MEASURED = REPO / "studies" / "measured"
 WHEEL_CANDIDATES = ["rig_friction_torque", "rolling_resistance", "bed_compaction"]
 TRIAX_CANDIDATES = ["rolling_resistance", "bed_compaction", "cohesion"]
 
@@ -40,10 +39,6 @@ RIG_TORQUE_REL_TOL = 0.25
 POUR_FRICTION_ABS_TOL = 0.15
 ROLLING_FRICTION_ABS_TOL = 0.12
 COHESION_REL_TOL = 0.35
-
-
-def truth(name: str) -> dict[str, Any]:
-    return json.loads((MEASURED / f"{name}.truth.json").read_text())
 
 
 # ---------------------------------------------------------------- no engine: catalogue
@@ -120,48 +115,32 @@ def evaluator(tmp_path_factory: pytest.TempPathFactory, engine: Any) -> Evaluato
     return Evaluator(tmp_path_factory.mktemp("loopcache"), jobs=2)
 
 
-def _loop(name: str, study: str, out: Path, ev: Evaluator, candidates: list[str], other: str | None = None,
-          other_study: str | None = None, predict: bool = False) -> dict[str, Any]:
-    m = load_measured(MEASURED / f"{name}.toml")
-    o = load_measured(MEASURED / f"{other}.toml") if other else None
-    ob = read_study_dict(MEASURED / other_study) if other_study else None
-    before = ev.executed
-    s = run_loop(m, read_study_dict(MEASURED / study), out, evaluator=ev, candidates=candidates, other=o,
-                 other_base=ob, predict=predict or o is not None, study_source=study)
-    s["_runs_this_loop"] = ev.executed - before
-    return s
-
-
 @pytest.fixture(scope="module")
 def rig(evaluator: Evaluator, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    return _loop("wheel_rig_torque", "base_wheel.toml", tmp_path_factory.mktemp("rig"), evaluator, WHEEL_CANDIDATES)
+    return run_case("wheel_rig_torque", "base_wheel.toml", tmp_path_factory.mktemp("rig"), evaluator, WHEEL_CANDIDATES)
 
 
 @pytest.fixture(scope="module")
 def compaction(evaluator: Evaluator, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    return _loop("wheel_compaction", "base_wheel.toml", tmp_path_factory.mktemp("compaction"), evaluator, WHEEL_CANDIDATES)
+    return run_case("wheel_compaction", "base_wheel.toml", tmp_path_factory.mktemp("compaction"), evaluator, WHEEL_CANDIDATES)
 
 
 @pytest.fixture(scope="module")
 def triax_cohesion(evaluator: Evaluator, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    return _loop("triax_cohesion", "base_triaxial.toml", tmp_path_factory.mktemp("tcoh"), evaluator, TRIAX_CANDIDATES)
+    return run_case("triax_cohesion", "base_triaxial.toml", tmp_path_factory.mktemp("tcoh"), evaluator, TRIAX_CANDIDATES)
 
 
 @pytest.fixture(scope="module")
 def plain(evaluator: Evaluator, tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
     out = tmp_path_factory.mktemp("plain")
-    return _loop("wheel_plain", "base_wheel.toml", out, evaluator, WHEEL_CANDIDATES, other="triax_plain"), out
+    return run_case("wheel_plain", "base_wheel.toml", out, evaluator, WHEEL_CANDIDATES, other="triax_plain"), out
 
 
 @pytest.fixture(scope="module")
 def triax(evaluator: Evaluator, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     # the wheel needs the wheel bin's DEM domain, not the triaxial base's tiny bed: --other-study
-    return _loop("triax_rolling", "base_triaxial.toml", tmp_path_factory.mktemp("triax"), evaluator, TRIAX_CANDIDATES,
+    return run_case("triax_rolling", "base_triaxial.toml", tmp_path_factory.mktemp("triax"), evaluator, TRIAX_CANDIDATES,
                  other="wheel_rolling", other_study="base_wheel.toml")
-
-
-def _added(s: dict[str, Any]) -> list[str]:
-    return [e["name"] for e in s["effects_added"]]
 
 
 def _value(s: dict[str, Any], effect: str, param: str) -> float:
@@ -173,7 +152,7 @@ def _value(s: dict[str, Any], effect: str, param: str) -> float:
 @pytest.mark.slow
 def test_rig_friction_torque_is_attributed_to_the_rig(rig: dict[str, Any]) -> None:
     t = truth("wheel_rig_torque")["effects"]["rig_friction_torque"]["T_rig_Nm"]
-    assert _added(rig)[0] == "rig_friction_torque"
+    assert added(rig)[0] == "rig_friction_torque"
     assert all(e["kind"] == "apparatus" for e in rig["effects_added"]), "a soil effect took the rig's torque"
     assert rig["effects_added"][0]["kind"] == "apparatus"
     assert _value(rig, "rig_friction_torque", "T_rig_Nm") == pytest.approx(t, rel=RIG_TORQUE_REL_TOL)
@@ -188,24 +167,6 @@ def test_rig_friction_torque_is_attributed_to_the_rig(rig: dict[str, Any]) -> No
     assert sig is not None and 0 < sig < 0.5 * t
 
 
-def _round1(s: dict[str, Any]) -> dict[str, Any]:
-    return s["rounds"][0]
-
-
-def _confounded_or_added(s: dict[str, Any], effect: str, rivals: tuple[str, ...]) -> bool:
-    """The loop's answer for an injected ``effect`` that ``rivals`` may mimic: True when round 1
-    says confounded (it names ``effect`` and a rival, adds neither of them); False when it added
-    ``effect`` itself, with no rival within the margin. Naming a rival alone fails."""
-    conf = _round1(s).get("confounded")
-    if conf:
-        assert effect in conf["effects"] and set(conf["effects"]) & set(rivals), conf
-        assert "confounded" in conf["message"] and not set(_added(s)) & {effect, *rivals}
-        return True
-    added = _added(s)
-    assert added and added[0] == effect, f"named {added} for an injected {effect}"
-    return False
-
-
 @pytest.mark.engine
 @pytest.mark.slow
 def test_compaction_is_attributed_to_the_soil_or_said_confounded(compaction: dict[str, Any]) -> None:
@@ -217,9 +178,9 @@ def test_compaction_is_attributed_to_the_soil_or_said_confounded(compaction: dic
     friction does): it adds nothing and says bed compaction is confounded with the friction, whose
     interval holds only without it, the compaction's fit moving the friction toward the truth, and
     the bed's measured density as what would separate them (wheel_compaction_density, below)."""
-    assert "rig_friction_torque" not in _added(compaction)
+    assert "rig_friction_torque" not in added(compaction)
     with_free = compaction["confounded_with_free"]
-    if not _added(compaction) and with_free:
+    if not added(compaction) and with_free:
         (c,) = [c for c in with_free if c["effect"] == "bed_compaction"]
         m = c["free"]["contact.friction"]
         mu = truth("wheel_compaction")["free"]["contact.friction"]
@@ -227,7 +188,7 @@ def test_compaction_is_attributed_to_the_soil_or_said_confounded(compaction: dic
         assert compaction["uncertainties"]["contact.friction"]["confounded_with"][0]["effect"] == "bed_compaction"
         assert "bulk density" in c["message"] and abs(c["delta_chi2"]) < c["margin"]
         return
-    if _confounded_or_added(compaction, "bed_compaction", ("rolling_resistance", "cohesion")):
+    if confounded_or_added(compaction, "bed_compaction", ("rolling_resistance", "cohesion")):
         return
     assert compaction["channels_after"]["sinkage_m"] <= 0.3 * compaction["channels_before"]["sinkage_m"]
     assert compaction["final_error"] <= 0.6 * compaction["baseline_error"]
@@ -240,7 +201,7 @@ def test_compaction_is_attributed_to_the_soil_or_said_confounded(compaction: dic
 
 @pytest.fixture(scope="module")
 def compaction_density(evaluator: Evaluator, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    return _loop("wheel_compaction_density", "base_wheel.toml", tmp_path_factory.mktemp("compaction_density"), evaluator,
+    return run_case("wheel_compaction_density", "base_wheel.toml", tmp_path_factory.mktemp("compaction_density"), evaluator,
                  WHEEL_CANDIDATES)
 
 
@@ -251,7 +212,7 @@ def test_compaction_is_named_when_the_beds_density_is_measured(compaction_densit
     the loop names bed compaction with the pour friction that made the data, the friction's interval
     covers the truth, and the model's bed ends at the measured density within its sigma."""
     s = compaction_density
-    assert _added(s) and _added(s)[0] == "bed_compaction" and "rig_friction_torque" not in _added(s)
+    assert added(s) and added(s)[0] == "bed_compaction" and "rig_friction_torque" not in added(s)
     t = truth("wheel_compaction")
     assert _value(s, "bed_compaction", "pour_friction") == pytest.approx(
         t["effects"]["bed_compaction"]["pour_friction"], abs=POUR_FRICTION_ABS_TOL)
@@ -262,37 +223,6 @@ def test_compaction_is_named_when_the_beds_density_is_measured(compaction_densit
     assert s["final"]["bed"]["bulk_density_kgm3"] >= 1.03 * s["baseline"]["bed"]["bulk_density_kgm3"]
     assert s["channels_after"]["sinkage_m"] <= 0.5 * s["channels_before"]["sinkage_m"]
     assert s["final_error"] <= 0.6 * s["baseline_error"]
-
-
-@pytest.fixture(scope="module")
-def crust(evaluator: Evaluator, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    return _loop("wheel_crust", "base_wheel.toml", tmp_path_factory.mktemp("crust"), evaluator,
-                 ["crust", "cohesion", "rig_friction_torque"])
-
-
-@pytest.mark.engine
-@pytest.mark.slow
-@pytest.mark.timeout(1800)  # its fixture runs the loop with the contention's replicates: 10 min alone on 2 cores
-def test_crust_is_named_or_said_confounded(crust: dict[str, Any]) -> None:
-    """A cohesive crust (top 2 cm) changes torque and sinkage; a rig torque is a constant offset of the
-    torque alone. The loop names the crust, or says confounded naming the crust and adds neither.
-    A crusted bed's torque scatters between bed seeds 5-12 x more than the plain bed's
-    (bench/crust_noise.py): the three pass under the plain bed's scatter, so round 1 scores each under
-    its own (regomech.calibration.contention), and what is added comes with intervals that hold the truth."""
-    assert "rig_friction_torque" not in _added(crust)
-    rec = _round1(crust).get("contention")
-    assert rec and {"crust", "rig_friction_torque"} <= set(rec["contenders"]) and rec["replicate_runs"] > 0
-    if _confounded_or_added(crust, "crust", ("cohesion", "rig_friction_torque")):
-        return
-    t = truth("wheel_crust")
-    own = {c["name"]: c for c in _round1(crust)["candidates"]}
-    assert own["crust"]["own_scatter"]["realisations"] >= 2
-    for key, value in [("contact.friction", t["free"]["contact.friction"]),
-                       *((f"crust:{k}", float(v)) for k, v in t["effects"]["crust"].items())]:
-        u = crust["uncertainties"][key]
-        lo, hi = u["interval"] if u.get("interval") else u["range"]
-        assert lo <= value <= hi, (key, u)
-    assert crust["final_error"] <= 0.5 * crust["baseline_error"]
 
 
 @pytest.mark.engine
@@ -315,8 +245,8 @@ def test_triaxial_effect_is_found(
     injected = truth(dataset)["effects"][effect][parameter]
     rivals = tuple(c for c in TRIAX_CANDIDATES if c != effect)
     if effect == "rolling_resistance":  # named outright since issue #11: no confounding accepted
-        assert _added(summary)[0] == effect
-    elif _confounded_or_added(summary, effect, rivals):
+        assert added(summary)[0] == effect
+    elif confounded_or_added(summary, effect, rivals):
         return
     assert _value(summary, effect, parameter) == pytest.approx(injected, **tolerance)
     assert summary["final_error"] <= 0.5 * summary["baseline_error"]
@@ -378,10 +308,10 @@ def test_report_files(plain: tuple[dict[str, Any], Path]) -> None:
 @pytest.mark.engine
 @pytest.mark.slow
 def test_repeated_loop_is_served_from_the_cache(rig: dict[str, Any], evaluator: Evaluator, tmp_path: Path) -> None:
-    again = _loop("wheel_rig_torque", "base_wheel.toml", tmp_path, evaluator, WHEEL_CANDIDATES)
+    again = run_case("wheel_rig_torque", "base_wheel.toml", tmp_path, evaluator, WHEEL_CANDIDATES)
     assert again["_runs_this_loop"] == 0
     assert again["final_error"] == pytest.approx(rig["final_error"])
-    assert _added(again) == _added(rig)
+    assert added(again) == added(rig)
 
 
 @pytest.mark.engine
@@ -394,7 +324,7 @@ def test_cli_loop(rig: dict[str, Any], evaluator: Evaluator, tmp_path: Path, cap
                "--no-predict", "-q"])
     assert rc == 0
     s = json.loads((tmp_path / "loop" / "summary.json").read_text())
-    assert s["dem_runs"] == 0 and [e["name"] for e in s["effects_added"]] == _added(rig)
+    assert s["dem_runs"] == 0 and [e["name"] for e in s["effects_added"]] == added(rig)
 
 
 def test_cli_refuses_a_bad_measurement(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
