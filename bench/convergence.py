@@ -966,8 +966,9 @@ def main(argv: list[str] | None = None) -> int:
         deadline = None if args.budget_s is None else t0 + args.budget_s
         resume = args.resume
         while True:  # one chunk, or chunks of --checkpoint-s, each writing the key and resuming the last
-            left = None if deadline is None else deadline - time.monotonic()
-            chunk = left if args.checkpoint_s is None else min(args.checkpoint_s, left if left is not None else math.inf)
+            limits = [x for x in (args.checkpoint_s, None if deadline is None else deadline - time.monotonic())
+                      if x is not None]
+            chunk = min(limits) if limits else None
             rows = ensemble_rows(ex, mode, n, resume, chunk, ens_factors, args.max_load, args.jobs,
                                  args.recorded_only)
             data = _write_key(recorded, name, ex, rows, ens_factors, header, data, bool(args.only), mode, mach, t0)

@@ -39,10 +39,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 def _longest_files_first(items: list[pytest.Item]) -> None:
     """Order the test files by expected cost, keeping each file's own order: first the files with
     a test whose own time limit (``pytest.mark.timeout``) is the longest -- set because it runs
-    long -- then those with the most ``slow`` tests, then the most ``engine`` tests. ``--dist loadfile`` hands whole files to the workers in
-    this order (``.ci/setup test`` passes ``--no-loadscope-reorder``, which would otherwise order
-    them by test count and start the loop's few, long tests last): starting the longest files
-    first keeps one worker from idling while the other finishes them."""
+    long -- then those with the most ``slow`` tests, then the most ``engine`` tests.
+    ``--dist loadfile`` hands whole files to the workers in this order when
+    ``--no-loadscope-reorder`` is given (``.ci/setup test`` gives it; by default xdist orders them by
+    test count, which started the loops' few, long tests last). Starting the longest files first
+    keeps one worker from idling while the other finishes them."""
     files: dict[str, list[pytest.Item]] = {}
     for item in items:
         files.setdefault(item.nodeid.split("::", 1)[0], []).append(item)
