@@ -101,8 +101,18 @@ def evidence(si: StandIn, ensembles: dict[str, Any]) -> tuple[str, bool]:
     return head + ("; " + "; ".join(rest) if rest else ""), bool(comps) and len(within) == len(comps)
 
 
-def stand_in_ratios() -> list[tuple[StandIn, dict[str, Any]]]:
-    return [(si, ratios(si.study(), si.kind)) for si in STAND_INS]
+def recorded_step(rec: dict[str, Any] | None) -> float | None:
+    """The step the stand-in's 1 x runs were recorded at (None: no runs under its key, as for a
+    pooled key): the evidence is for that step, whatever the package's automatic step is now."""
+    steps = {r["dt_s"] for r in (rec or {}).get("runs", []) if r.get("factor") == 1.0 and r.get("error") is None}
+    if len(steps) > 1:
+        raise ValueError(f"runs recorded at {len(steps)} different 1 x steps: {sorted(steps)}")
+    return steps.pop() if steps else None
+
+
+def stand_in_ratios(ensembles: dict[str, Any]) -> list[tuple[StandIn, dict[str, Any]]]:
+    """Each stand-in's step as recorded (else as the package decides it now), against its times."""
+    return [(si, ratios(si.study(), si.kind, recorded_step(ensembles.get(si.key)))) for si in STAND_INS]
 
 
 def contact_model(st: Study) -> str:
@@ -114,10 +124,14 @@ def contact_model(st: Study) -> str:
     return f"{'/'.join(shapes)}, rolling {'/'.join(rolling)}{', SJKR cohesion' if cohesive else ''}"
 
 
-def ratios(st: Study, experiment: str) -> dict[str, Any]:
+def ratios(st: Study, experiment: str, dt_s: float | None = None) -> dict[str, Any]:
+    """The step (the automatic one, or ``dt_s`` when given: a stand-in's recorded step) against
+    the experiment's Rayleigh and Hertz collision times."""
     d = decide_timestep(st, experiment)
-    return {"dt_s": d.dt_s, "governs": d.governs, "dt_over_rayleigh": d.dt_s / d.rayleigh_time_s,
-            "dt_over_collision": d.dt_s / d.collision_time_s, "peak_overlap_ratio": d.peak_overlap_ratio,
+    dt = d.dt_s if dt_s is None else dt_s
+    governs = d.governs if abs(dt - d.dt_s) <= 1e-9 * d.dt_s else f"recorded (automatic now {d.dt_s:.3g} s, {d.governs})"
+    return {"dt_s": dt, "governs": governs, "dt_over_rayleigh": dt / d.rayleigh_time_s,
+            "dt_over_collision": dt / d.collision_time_s, "peak_overlap_ratio": d.peak_overlap_ratio,
             "stress_peak_Pa": d.stress_peak_Pa, "contact_model": contact_model(st)}
 
 
@@ -159,7 +173,7 @@ def coverage(measured: list[tuple[StandIn, dict[str, Any]]], converged: dict[str
 def main() -> int:
     ens_path = C.RESULTS / "convergence_ensemble.json"
     ensembles = json.loads(ens_path.read_text()) if ens_path.is_file() else {}
-    measured = stand_in_ratios()
+    measured = stand_in_ratios(ensembles)
     found = {si.label: evidence(si, ensembles) for si, _ in measured}
     rows = coverage(measured, {label: ok for label, (_, ok) in found.items()})
     print("Measured stand-ins (halving the automatic step, bench/convergence.py):")
@@ -185,8 +199,8 @@ def main() -> int:
           f"quantity is within its band; open: "
           f"{', '.join(sorted({r['experiment'] for r in rows if not r['covered_by_converged']})) or 'none'}")
     # the refusal limits: the coarsest step the package accepts without timestep.allow_unconverged
-    print("\nAccepted limits (regomech.study.timestep.CONVERGED_FRACTIONS: a coarser step is refused unless the study "
-          "opts in), against the stand-ins at least as coarse:")
+    print("\nAccepted limits (regomech.study.timestep.CONVERGED_FRACTIONS: automatic steps are held at them, a coarser "
+          "explicit step is refused, unless the study opts in), against the stand-ins at least as coarse:")
     print("| experiment | accepted up to | stand-ins at least as coarse (any contact model) |")
     print("|---|---|---|")
     limits = []

@@ -120,33 +120,58 @@ def test_explicit_step_above_the_collision_cap_is_refused() -> None:
     assert opted.dt_s("triaxial") == pytest.approx(0.99 * cap)
 
 
-def test_step_above_the_converged_limit_is_refused_unless_opted_in() -> None:
-    """The refusal limit is the coarsest step shown to converge (CONVERGED_FRACTIONS), per
-    experiment: a raised rayleigh_fraction that a light fill may take is refused for the wheel."""
+def test_automatic_step_is_held_at_the_converged_limit_explicit_one_refused() -> None:
+    """The converged limit is the coarsest step shown to converge (CONVERGED_FRACTIONS), per
+    experiment: a raised rayleigh_fraction that a light fill may take is held for the cell, and
+    an explicit step above it is refused, unless the study opts in."""
     light = rig(gravity="moon", steps=["fill"], timestep={"rayleigh_fraction": 0.25})
     fill = timestep.decide_timestep(light, "fill")
     assert fill.governs == "rayleigh" and fill.dt_s == pytest.approx(0.25 * fill.rayleigh_time_s)
-    assert not fill.beyond_converged  # the fill was shown converged at 0.25 t_R = 0.05 t_H
+    assert not fill.beyond_converged and not fill.held_at_converged  # converged at 0.25 t_R = 0.05 t_H
     d = copy.deepcopy(RIG)
     d.update(gravity="moon", timestep={"rayleigh_fraction": 0.25})
     d["triaxial"]["confining_pressures_Pa"] = [50.0, 100.0]
+    raised = study_from_dict(copy.deepcopy(d))
+    conv_r, conv_h = timestep.converged_fractions("triaxial")
+    tri = timestep.decide_timestep(raised, "triaxial")
+    assert tri.governs == "rayleigh" and tri.dt_s == pytest.approx(conv_r * tri.rayleigh_time_s)
+    assert tri.held_at_converged and not tri.beyond_converged
+    assert tri.rayleigh_fraction == conv_r and tri.requested_fractions == (0.25, 0.05)
+    assert tri.record()["held_at_converged"] and tri.record()["requested_fractions"] == (0.25, 0.05)
+    # a raised fraction that is held is said, naming the experiment and the opt-in
+    with pytest.warns(timestep.HeldStepWarning, match=r"triaxial: timestep\.rayleigh_fraction = 0\.25 .* held"):
+        timestep.warn_overlaps(raised)
+    # the defaults are held silently: the quickstart's dig on Mars runs at the wheel's 0.1236 t_R
+    qs = read_study_dict(STUDIES / "quickstart.toml")
+    qs["gravity"] = "mars"
+    mars = study_from_dict(qs)
+    dig = timestep.decide_timestep(mars, "wheel")
+    assert dig.held_at_converged and dig.dt_s == pytest.approx(timestep.converged_fractions("wheel")[0] * dig.rayleigh_time_s)
+    assert dig.dt_s < timestep.DEFAULT_RAYLEIGH_FRACTION * dig.rayleigh_time_s
+    assert timestep.held_step_warnings(mars) == []
+    # an explicit step above the limit is refused, naming the allowed range
+    d["timestep"] = {"mode": "explicit", "dt_s": 0.2 * tri.rayleigh_time_s}
     with pytest.raises(ConfigError) as err:
         study_from_dict(copy.deepcopy(d))
     msg = str(err.value)
-    assert "timestep.rayleigh_fraction = 0.25 gives the triaxial a step" in msg
-    assert "rayleigh_fraction <= 0.15 and collision_fraction <= 0.05" in msg and "allow_unconverged" in msg
+    assert "timestep.dt_s = " in msg and "gives the triaxial a step" in msg
+    assert f"rayleigh_fraction <= {conv_r:g} and collision_fraction <= {conv_h:g}" in msg and "allow_unconverged" in msg
     # an experiment registered without figures of its own is held to the default fractions
     assert timestep.converged_fractions("an_unmeasured_experiment") == (0.15, 0.05)
     # auto steps at the defaults never exceed it, for any shipped study (tests/test_config loads them all)
     assert not timestep.decide_timestep(rig(), "triaxial").beyond_converged
-    # the opt-in accepts it, says so, records it; off, it leaves the study's hash as it was
-    d["timestep"]["allow_unconverged"] = True
-    tri = timestep.decide_timestep(study_from_dict(copy.deepcopy(d)), "triaxial")
+    # the opt-in uses the fractions as given, says so, records it; off, it leaves the study's hash as it was
+    d["timestep"] = {"rayleigh_fraction": 0.25, "allow_unconverged": True}
+    opted = study_from_dict(copy.deepcopy(d))
+    tri = timestep.decide_timestep(opted, "triaxial")
+    assert tri.dt_s == pytest.approx(min(0.25 * tri.rayleigh_time_s, conv_h * tri.collision_time_s))
+    assert not tri.held_at_converged
     assert tri.beyond_converged and tri.converged_limit_s == pytest.approx(
-        min(0.15 * tri.rayleigh_time_s, 0.05 * tri.collision_time_s))
+        min(conv_r * tri.rayleigh_time_s, conv_h * tri.collision_time_s))
     with pytest.warns(timestep.UnconvergedStepWarning, match="triaxial.*accepted"):
-        timestep.warn_overlaps(study_from_dict(copy.deepcopy(d)))
-    assert timestep.decide_timestep(study_from_dict(copy.deepcopy(d)), "triaxial").record()["beyond_converged"]
+        timestep.warn_overlaps(opted)
+    assert timestep.held_step_warnings(opted) == []
+    assert tri.record()["beyond_converged"]
     assert "allow_unconverged" not in rig().model_dump()["timestep"]
     assert rig(timestep={"allow_unconverged": False}).param_hash() == rig().param_hash()
     assert rig(timestep={"allow_unconverged": True}).param_hash() != rig().param_hash()

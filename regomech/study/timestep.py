@@ -19,8 +19,10 @@ smallest grains in contact: R* = r/2, m* = m/2, E* = E / (2 (1 - nu^2))):
   t_H = 2.87 sqrt(m* / (E* sqrt(R* delta))).
 
 The automatic step is ``min(rayleigh_fraction t_R, collision_fraction t_H(delta_peak))``, with
-delta_peak the overlap at the experiment's *peak* stress (below). ``timestep.json`` of each
-experiment records both times, which one governs and the expected overlaps.
+delta_peak the overlap at the experiment's *peak* stress (below), and each fraction held at the
+experiment's converged limit (CONVERGED_FRACTIONS: the wheel dig, for one, was shown converged at
+0.1236 t_R, not at the default 0.15). ``timestep.json`` of each experiment records both times,
+which one governs, the requested and the used fractions and the expected overlaps.
 
 Stress scales (``reference``: what the grains carry on average, for the mean-overlap check;
 ``peak``: the largest principal stress expected, for the collision time):
@@ -84,20 +86,27 @@ MAX_COLLISION_FRACTION = 0.07
 
 #: The coarsest step, per experiment, at which halving it was *shown* to move no quantity by more
 #: than 2 % (bench/convergence.py's ensembles; README "Convergence per experiment"), as fractions
-#: (of the Rayleigh time, of the Hertz collision time at the peak overlap). A step above it (an
-#: explicit one, or a raised rayleigh_fraction / collision_fraction) is refused unless the study
-#: sets ``timestep.allow_unconverged``; the stability caps above bound even that.
+#: (of the Rayleigh time, of the Hertz collision time at the peak overlap). The automatic step is
+#: held at it: each experiment uses min(timestep.rayleigh_fraction, its own) and likewise for the
+#: collision fraction, unless the study sets ``timestep.allow_unconverged``. An explicit step above
+#: it is refused without that opt-in; the stability caps above bound even the opt-in.
 #: - fill: the quickstart bed at 1.78 m/s2 with rayleigh_fraction 0.25, where 0.25 t_R = 0.05 t_H
 #:   (40 seeds, with and without rolling resistance);
-#: - wheel and time scaling: the quickstart dig at 3.07 m/s2, where 0.15 t_R = 0.05 t_H;
-#: - testbed and triaxial: measured at 0.05 t_H (0.13 and 0.09 t_R: the collision time governs
-#:   under load); their Rayleigh fraction is the wheel's, the same contact law at lower load.
+#: - wheel and time scaling: the quickstart dig (N = 150 per step) at 0.12356 t_R = 0.05 t_H. At
+#:   0.15 t_R (the same dig at 3.07 m/s2, N = 97) the last-half torque was not resolved within 2 %
+#:   (+1.1 % [-0.6, +2.8]), so the wheel's default 0.15 is held here;
+#: - testbed: the loop's base testbed (N = 263) at 0.13320 t_R and the test-scale testbed (two
+#:   beds pooled) at 0.13240 t_R, both at 0.05 t_H;
+#: - triaxial: no measured cell ran coarser than the loop's base cell at 0.10537 t_R = 0.05 t_H
+#:   (the soft rig at 0.077, the shipped cylinder at 0.086 t_R, all at 0.05 t_H).
+#: The fourth digit is rounded up: bench/step_coverage.py counts a step as covered by a stand-in
+#: that ran within 1 % of it.
 CONVERGED_FRACTIONS: dict[str, tuple[float, float]] = {
     "fill": (0.25, 0.05),
-    "wheel": (0.15, 0.05),
-    "time_scaling": (0.15, 0.05),
-    "testbed": (0.15, 0.05),
-    "triaxial": (0.15, 0.05),
+    "wheel": (0.1236, 0.05),
+    "time_scaling": (0.1236, 0.05),
+    "testbed": (0.1333, 0.05),
+    "triaxial": (0.1054, 0.05),
 }
 
 Experiment = Literal["fill", "wheel", "time_scaling", "testbed", "triaxial"]
@@ -105,7 +114,7 @@ Experiment = Literal["fill", "wheel", "time_scaling", "testbed", "triaxial"]
 
 def converged_fractions(experiment: str) -> tuple[float, float]:
     """The experiment's converged limit (CONVERGED_FRACTIONS). An experiment registered without
-    convergence figures of its own is accepted up to the default fractions, never coarser."""
+    convergence figures of its own is held to the default fractions, never coarser."""
     return CONVERGED_FRACTIONS.get(experiment, (DEFAULT_RAYLEIGH_FRACTION, DEFAULT_COLLISION_FRACTION))
 
 
@@ -195,6 +204,8 @@ class TimestepDecision:
     rayleigh_fraction: float
     collision_time_s: float
     collision_fraction: float
+    requested_fractions: tuple[float, float]
+    held_at_converged: bool
     stable_limit_s: float
     converged_limit_s: float
     converged_fractions: tuple[float, float]
@@ -214,7 +225,11 @@ class TimestepDecision:
 
 def decide_timestep(study: Study, experiment: str) -> TimestepDecision:
     """The time step of ``experiment`` in ``study``: the smaller of the Rayleigh and the Hertz
-    collision bound (or the explicit step, which must not exceed either cap)."""
+    collision bound (or the explicit step, which must not exceed either cap).
+
+    The fractions used are the study's, each held at the experiment's converged limit
+    (CONVERGED_FRACTIONS) unless ``timestep.allow_unconverged``; the record keeps both the
+    requested and the used fractions, and says whether the hold applied."""
 
     ts = study.timestep
     contact = study.contact
@@ -233,16 +248,20 @@ def decide_timestep(study: Study, experiment: str) -> TimestepDecision:
     limit = min(MAX_RAYLEIGH_FRACTION * t_r, MAX_COLLISION_FRACTION * t_h)
     conv_r, conv_h = converged_fractions(experiment)
     converged = min(conv_r * t_r, conv_h * t_h)
+    requested = (ts.rayleigh_fraction, ts.collision_fraction)
+    use_r, use_h = requested if ts.allow_unconverged else (min(requested[0], conv_r), min(requested[1], conv_h))
     if ts.mode == "explicit":
         assert ts.dt_s is not None
         dt, governs = ts.dt_s, "explicit"
     else:
-        by_r, by_h = ts.rayleigh_fraction * t_r, ts.collision_fraction * t_h
+        by_r, by_h = use_r * t_r, use_h * t_h
         dt, governs = (by_r, "rayleigh") if by_r <= by_h else (by_h, "collision")
     return TimestepDecision(
         experiment=experiment, dt_s=dt, governs=governs,  # type: ignore[arg-type]
-        rayleigh_time_s=t_r, rayleigh_fraction=ts.rayleigh_fraction,
-        collision_time_s=t_h, collision_fraction=ts.collision_fraction, stable_limit_s=limit,
+        rayleigh_time_s=t_r, rayleigh_fraction=use_r,
+        collision_time_s=t_h, collision_fraction=use_h,
+        requested_fractions=requested, stable_limit_s=limit,
+        held_at_converged=ts.mode == "auto" and dt < min(requested[0] * t_r, requested[1] * t_h) * (1 - 1e-9),
         converged_limit_s=converged, converged_fractions=(conv_r, conv_h),
         beyond_converged=dt > converged * (1 + 1e-9),
         mean_overlap_ratio=overlap_ratio(scale.reference_Pa, e, nu, coh), peak_overlap_ratio=peak_ratio,
@@ -265,8 +284,9 @@ def study_decisions(study: Study) -> dict[str, TimestepDecision]:
 def check_numerics(study: Study) -> list[str]:
     """Problems of the study's time step and overlap, as messages naming the fields (empty: fine).
 
-    Refuses an explicit step above either stable cap; a step above the experiment's converged
-    limit (CONVERGED_FRACTIONS) unless ``timestep.allow_unconverged``; and a mean overlap estimate
+    Refuses an explicit step above either stable cap; an explicit step above the experiment's
+    converged limit (CONVERGED_FRACTIONS; automatic steps are held at it) unless
+    ``timestep.allow_unconverged``; and a mean overlap estimate
     above ``overlap.max_ratio`` (naming the Young's modulus that would keep it and its step).
     """
     problems: list[str] = []
@@ -329,9 +349,34 @@ class OverlapWarning(UserWarning):
     """A mean contact overlap above ``overlap.warn_ratio``: allowed, but said."""
 
 
+class HeldStepWarning(UserWarning):
+    """A fraction raised above the package default that an experiment does not get: its
+    automatic step is held at the experiment's converged limit."""
+
+
+def held_step_warnings(study: Study, decisions: dict[str, TimestepDecision] | None = None) -> list[str]:
+    """Experiments whose automatic step is held below what a *raised* fraction asked for (a study
+    at the default fractions is held silently: the hold is the default's meaning)."""
+    ts = study.timestep
+    if ts.allow_unconverged or (ts.rayleigh_fraction <= DEFAULT_RAYLEIGH_FRACTION
+                                and ts.collision_fraction <= DEFAULT_COLLISION_FRACTION):
+        return []
+    out = []
+    for name, d in (study_decisions(study) if decisions is None else decisions).items():
+        if d.held_at_converged:
+            conv_r, conv_h = d.converged_fractions
+            out.append(
+                f"{name}: timestep.rayleigh_fraction = {ts.rayleigh_fraction:g} and collision_fraction = "
+                f"{ts.collision_fraction:g} are held at the {name}'s converged limit ({conv_r:g} t_R, {conv_h:g} "
+                f"t_H): its step is {d.dt_s:.4g} s; timestep.allow_unconverged = true uses the fractions as given"
+            )
+    return out
+
+
 def warn_overlaps(study: Study) -> None:
-    """Issue an OverlapWarning per experiment above ``overlap.warn_ratio``, and an
-    UnconvergedStepWarning per opted-in step above its converged limit (the CLI shows both)."""
+    """Issue an OverlapWarning per experiment above ``overlap.warn_ratio``, an
+    UnconvergedStepWarning per opted-in step above its converged limit, and a HeldStepWarning per
+    experiment held below a raised fraction (the CLI shows all three)."""
     import warnings
 
     decisions = study_decisions(study)
@@ -341,6 +386,8 @@ def warn_overlaps(study: Study) -> None:
         if d.beyond_converged and study.timestep.allow_unconverged:
             warnings.warn(f"{unconverged_reason(d, study.timestep)}; accepted (timestep.allow_unconverged)",
                           UnconvergedStepWarning, stacklevel=3)
+    for text in held_step_warnings(study, decisions):
+        warnings.warn(text, HeldStepWarning, stacklevel=3)
 
 
 def overlap_warnings(study: Study, decisions: dict[str, TimestepDecision] | None = None) -> list[str]:
