@@ -201,16 +201,18 @@ def main() -> int:
     # the refusal limits: the coarsest step the package accepts without timestep.allow_unconverged
     print("\nAccepted limits (regomech.study.timestep.CONVERGED_FRACTIONS: automatic steps are held at them, a coarser "
           "explicit step is refused, unless the study opts in), against the stand-ins at least as coarse:")
-    print("| experiment | accepted up to | stand-ins at least as coarse (any contact model) |")
-    print("|---|---|---|")
+    print("| experiment | contacts | accepted up to | stand-ins at least as coarse, same contact class |")
+    print("|---|---|---|---|")
     limits = []
-    for exp, (conv_r, conv_h) in CONVERGED_FRACTIONS.items():
-        cover = covering(measured, KIND[exp], None, conv_r, conv_h)
-        ok = [c for c in cover if found[c][1]]
-        limits.append({"experiment": exp, "rayleigh_fraction": conv_r, "collision_fraction": conv_h,
-                       "covered_by": cover, "covered_by_converged": ok})
-        print(f"| {exp} | min({conv_r:g} t_R, {conv_h:g} t_H) | "
-              f"{'; '.join(c + ('' if c in ok else ' (open)') for c in cover) or '**none** (measured only where t_H governs)'} |")
+    for exp, by_class in CONVERGED_FRACTIONS.items():
+        for cls, (conv_r, conv_h) in by_class.items():
+            same = [(si, m) for si, m in measured if ("rolling off" in m["contact_model"]) == (cls == "no_rolling")]
+            cover = covering(same, KIND[exp], None, conv_r, conv_h)
+            ok = [c for c in cover if found[c][1]]
+            limits.append({"experiment": exp, "contact_class": cls, "rayleigh_fraction": conv_r,
+                           "collision_fraction": conv_h, "covered_by": cover, "covered_by_converged": ok})
+            print(f"| {exp} | {cls.replace('_', ' ')} | min({conv_r:g} t_R, {conv_h:g} t_H) | "
+                  f"{'; '.join(c + ('' if c in ok else ' (open)') for c in cover) or '**none**'} |")
     C.write_results("step_coverage", {"tolerance": TOLERANCE, "stand_ins": stands, "rows": rows,
                                       "accepted_limits": limits}, "default")
     return 0

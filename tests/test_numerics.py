@@ -132,10 +132,11 @@ def test_automatic_step_is_held_at_the_converged_limit_explicit_one_refused() ->
     d.update(gravity="moon", timestep={"rayleigh_fraction": 0.25})
     d["triaxial"]["confining_pressures_Pa"] = [50.0, 100.0]
     raised = study_from_dict(copy.deepcopy(d))
-    conv_r, conv_h = timestep.converged_fractions("triaxial")
+    conv_r, conv_h = timestep.converged_fractions("triaxial", "no_rolling")  # the rig has no rolling resistance
     tri = timestep.decide_timestep(raised, "triaxial")
     assert tri.governs == "rayleigh" and tri.dt_s == pytest.approx(conv_r * tri.rayleigh_time_s)
-    assert tri.held_at_converged and not tri.beyond_converged
+    assert tri.held_at_converged and not tri.beyond_converged and tri.contact_class == "no_rolling"
+    assert tri.converged_fractions == (conv_r, conv_h)
     assert tri.rayleigh_fraction == conv_r and tri.requested_fractions == (0.25, 0.05)
     assert tri.record()["held_at_converged"] and tri.record()["requested_fractions"] == (0.25, 0.05)
     # a raised fraction that is held is said, naming the experiment and the opt-in
@@ -149,6 +150,13 @@ def test_automatic_step_is_held_at_the_converged_limit_explicit_one_refused() ->
     assert dig.held_at_converged and dig.dt_s == pytest.approx(timestep.converged_fractions("wheel")[0] * dig.rayleigh_time_s)
     assert dig.dt_s < timestep.DEFAULT_RAYLEIGH_FRACTION * dig.rayleigh_time_s
     assert timestep.held_step_warnings(mars) == []
+    # the limit is per contact class: the loop's base dig, without rolling resistance, was shown
+    # converged at its own coarser step, and runs there
+    base = load_study(STUDIES / "measured" / "base_wheel.toml")
+    plain = timestep.decide_timestep(base, "wheel")
+    assert plain.contact_class == "no_rolling" and dig.contact_class == "rolling"
+    assert plain.converged_fractions[0] > dig.converged_fractions[0]
+    assert not plain.held_at_converged and plain.governs == "collision"
     # an explicit step above the limit is refused, naming the allowed range
     d["timestep"] = {"mode": "explicit", "dt_s": 0.2 * tri.rayleigh_time_s}
     with pytest.raises(ConfigError) as err:

@@ -20,9 +20,10 @@ smallest grains in contact: R* = r/2, m* = m/2, E* = E / (2 (1 - nu^2))):
 
 The automatic step is ``min(rayleigh_fraction t_R, collision_fraction t_H(delta_peak))``, with
 delta_peak the overlap at the experiment's *peak* stress (below), and each fraction held at the
-experiment's converged limit (CONVERGED_FRACTIONS: the wheel dig, for one, was shown converged at
-0.1236 t_R, not at the default 0.15). ``timestep.json`` of each experiment records both times,
-which one governs, the requested and the used fractions and the expected overlaps.
+experiment's converged limit for its contact class (CONVERGED_FRACTIONS: the wheel dig with
+rolling resistance, for one, was shown converged at 0.1236 t_R, not at the default 0.15).
+``timestep.json`` of each experiment records both times, which one governs, the requested and
+the used fractions and the expected overlaps.
 
 Stress scales (``reference``: what the grains carry on average, for the mean-overlap check;
 ``peak``: the largest principal stress expected, for the collision time):
@@ -84,38 +85,52 @@ DEFAULT_COLLISION_FRACTION = 0.05
 #: q at 5 % was within 2 % at 0.07 at 20-40 kPa and 19 % low at 0.097.
 MAX_COLLISION_FRACTION = 0.07
 
-#: The coarsest step, per experiment, at which halving it was *shown* to move no quantity by more
-#: than 2 % (bench/convergence.py's ensembles; README "Convergence per experiment"), as fractions
-#: (of the Rayleigh time, of the Hertz collision time at the peak overlap). The automatic step is
-#: held at it: each experiment uses min(timestep.rayleigh_fraction, its own) and likewise for the
-#: collision fraction, unless the study sets ``timestep.allow_unconverged``. An explicit step above
-#: it is refused without that opt-in; the stability caps above bound even the opt-in.
+#: The coarsest step, per experiment and contact class (rolling resistance on or off), at which
+#: halving it was *shown* to move no quantity by more than 2 % (bench/convergence.py's ensembles;
+#: README "Convergence per experiment"), as fractions (of the Rayleigh time, of the Hertz
+#: collision time at the peak overlap). The automatic step is held at it: each experiment uses
+#: min(timestep.rayleigh_fraction, its own) and likewise for the collision fraction, unless the
+#: study sets ``timestep.allow_unconverged``. An explicit step above it is refused without that
+#: opt-in; the stability caps above bound even the opt-in. The contact class matters because a
+#: stand-in covers only its own contact model (bench/step_coverage.py).
 #: - fill: the quickstart bed at 1.78 m/s2 with rayleigh_fraction 0.25, where 0.25 t_R = 0.05 t_H
-#:   (40 seeds, with and without rolling resistance);
-#: - wheel and time scaling: the quickstart dig (N = 150 per step) at 0.12356 t_R = 0.05 t_H. At
-#:   0.15 t_R (the same dig at 3.07 m/s2, N = 97) the last-half torque was not resolved within 2 %
-#:   (+1.1 % [-0.6, +2.8]), so the wheel's default 0.15 is held here;
-#: - testbed: the loop's base testbed (N = 263) at 0.13320 t_R and the test-scale testbed (two
-#:   beds pooled) at 0.13240 t_R, both at 0.05 t_H;
-#: - triaxial: no measured cell ran coarser than the loop's base cell at 0.10537 t_R = 0.05 t_H
-#:   (the soft rig at 0.077, the shipped cylinder at 0.086 t_R, all at 0.05 t_H).
+#:   (40 seeds each, with epsd2 rolling resistance and without);
+#: - wheel and time scaling, rolling: the quickstart dig (N = 150 per step) at 0.12356 t_R = 0.05
+#:   t_H. At 0.15 t_R (the same dig at 3.07 m/s2, N = 97) the last-half torque was not resolved
+#:   within 2 % (+1.1 % [-0.6, +2.8]), so the default 0.15 is held here. Without rolling: the
+#:   loop's base dig (N = 181) at 0.13363 t_R = 0.05 t_H;
+#: - testbed: the test-scale testbed (epsd2, two beds pooled) at 0.13240 t_R and the loop's base
+#:   testbed (no rolling, N = 263) at 0.13320 t_R, both at 0.05 t_H;
+#: - triaxial: no cell was measured coarser than the shipped cylinder (epsd2) at 0.08621 t_R and
+#:   the loop's base cell (no rolling) at 0.10537 t_R, both at 0.05 t_H (both with a quantity
+#:   still open at the lowest pressure; the soft rig, converged, at 0.077 t_R).
 #: The fourth digit is rounded up: bench/step_coverage.py counts a step as covered by a stand-in
 #: that ran within 1 % of it.
-CONVERGED_FRACTIONS: dict[str, tuple[float, float]] = {
-    "fill": (0.25, 0.05),
-    "wheel": (0.1236, 0.05),
-    "time_scaling": (0.1236, 0.05),
-    "testbed": (0.1333, 0.05),
-    "triaxial": (0.1054, 0.05),
+CONVERGED_FRACTIONS: dict[str, dict[str, tuple[float, float]]] = {
+    "fill": {"rolling": (0.25, 0.05), "no_rolling": (0.25, 0.05)},
+    "wheel": {"rolling": (0.1236, 0.05), "no_rolling": (0.1337, 0.05)},
+    "time_scaling": {"rolling": (0.1236, 0.05), "no_rolling": (0.1337, 0.05)},
+    "testbed": {"rolling": (0.1333, 0.05), "no_rolling": (0.1333, 0.05)},
+    "triaxial": {"rolling": (0.0863, 0.05), "no_rolling": (0.1054, 0.05)},
 }
 
 Experiment = Literal["fill", "wheel", "time_scaling", "testbed", "triaxial"]
 
 
-def converged_fractions(experiment: str) -> tuple[float, float]:
-    """The experiment's converged limit (CONVERGED_FRACTIONS). An experiment registered without
-    convergence figures of its own is held to the default fractions, never coarser."""
-    return CONVERGED_FRACTIONS.get(experiment, (DEFAULT_RAYLEIGH_FRACTION, DEFAULT_COLLISION_FRACTION))
+ContactClass = Literal["rolling", "no_rolling"]
+
+
+def contact_class(study: Study) -> ContactClass:
+    """"rolling" when any layer's contacts carry a rolling-resistance model, else "no_rolling"."""
+    return "rolling" if any(c.rolling_model != "off" for c in study.layer_contacts()) else "no_rolling"
+
+
+def converged_fractions(experiment: str, contacts: ContactClass = "rolling") -> tuple[float, float]:
+    """The experiment's converged limit for that contact class (CONVERGED_FRACTIONS). An
+    experiment registered without convergence figures of its own is held to the default
+    fractions, never coarser."""
+    limits = CONVERGED_FRACTIONS.get(experiment)
+    return limits[contacts] if limits else (DEFAULT_RAYLEIGH_FRACTION, DEFAULT_COLLISION_FRACTION)
 
 
 @dataclass(frozen=True)
@@ -209,6 +224,7 @@ class TimestepDecision:
     stable_limit_s: float
     converged_limit_s: float
     converged_fractions: tuple[float, float]
+    contact_class: str
     beyond_converged: bool
     mean_overlap_ratio: float
     peak_overlap_ratio: float
@@ -246,7 +262,8 @@ def decide_timestep(study: Study, experiment: str) -> TimestepDecision:
         t_r = min(t_r, rayleigh_time_s(r, g.density_kgm3, e, nu))
         t_h = min(t_h, hertz_collision_time_s(r, g.density_kgm3, e, nu, peak_ratio * r))
     limit = min(MAX_RAYLEIGH_FRACTION * t_r, MAX_COLLISION_FRACTION * t_h)
-    conv_r, conv_h = converged_fractions(experiment)
+    contacts = contact_class(study)
+    conv_r, conv_h = converged_fractions(experiment, contacts)
     converged = min(conv_r * t_r, conv_h * t_h)
     requested = (ts.rayleigh_fraction, ts.collision_fraction)
     use_r, use_h = requested if ts.allow_unconverged else (min(requested[0], conv_r), min(requested[1], conv_h))
@@ -262,7 +279,7 @@ def decide_timestep(study: Study, experiment: str) -> TimestepDecision:
         collision_time_s=t_h, collision_fraction=use_h,
         requested_fractions=requested, stable_limit_s=limit,
         held_at_converged=ts.mode == "auto" and dt < min(requested[0] * t_r, requested[1] * t_h) * (1 - 1e-9),
-        converged_limit_s=converged, converged_fractions=(conv_r, conv_h),
+        converged_limit_s=converged, converged_fractions=(conv_r, conv_h), contact_class=contacts,
         beyond_converged=dt > converged * (1 + 1e-9),
         mean_overlap_ratio=overlap_ratio(scale.reference_Pa, e, nu, coh), peak_overlap_ratio=peak_ratio,
         stress_reference_Pa=scale.reference_Pa, stress_peak_Pa=scale.peak_Pa, stress_basis=scale.basis,
@@ -326,7 +343,8 @@ def unconverged_reason(d: TimestepDecision, ts: Timestep) -> str:
         f"{field} gives the {d.experiment} a step of {d.dt_s:.4g} s ({d.dt_s / d.rayleigh_time_s:.3g} x its "
         f"Rayleigh time, {d.dt_s / d.collision_time_s:.3g} x its Hertz collision time), above "
         f"{d.converged_limit_s:.4g} s (the smaller of {conv_r:g} t_R and {conv_h:g} t_H): the coarsest "
-        f"{d.experiment} step whose halving was shown to move its results by less than 2 % (README, "
+        f"{d.experiment} step {'with' if d.contact_class == 'rolling' else 'without'} rolling resistance "
+        f"whose halving was shown to move its results by less than 2 % (README, "
         f"\"Convergence per experiment\")"
     )
 
