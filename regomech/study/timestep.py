@@ -101,9 +101,12 @@ MAX_COLLISION_FRACTION = 0.07
 #:   loop's base dig (N = 181) at 0.13363 t_R = 0.05 t_H;
 #: - testbed: the test-scale testbed (epsd2, two beds pooled) at 0.13240 t_R and the loop's base
 #:   testbed (no rolling, N = 263) at 0.13320 t_R, both at 0.05 t_H;
-#: - triaxial: no cell was measured coarser than the shipped cylinder (epsd2) at 0.08621 t_R and
-#:   the loop's base cell (no rolling) at 0.10537 t_R, both at 0.05 t_H (both with a quantity
-#:   still open at the lowest pressure; the soft rig, converged, at 0.077 t_R).
+#: - triaxial: not yet a converged limit for either class. No cell was measured coarser than the
+#:   loop's base cell (no rolling) at 0.10537 t_R = 0.05 t_H, and both it and the shipped
+#:   cylinder (epsd2, 0.08621 t_R = 0.05 t_H) have a quantity open at their lowest pressure (the
+#:   soft rig, converged, ran at 0.077 t_R). Holding rolling cells at the cylinder's 0.0863 would
+#:   cost light cells up to 74 % more steps for a limit that is not shown converged either, so
+#:   both classes take the base cell's 0.1054 until a cell ensemble closes.
 #: The fourth digit is rounded up: bench/step_coverage.py counts a step as covered by a stand-in
 #: that ran within 1 % of it.
 CONVERGED_FRACTIONS: dict[str, dict[str, tuple[float, float]]] = {
@@ -111,7 +114,7 @@ CONVERGED_FRACTIONS: dict[str, dict[str, tuple[float, float]]] = {
     "wheel": {"rolling": (0.1236, 0.05), "no_rolling": (0.1337, 0.05)},
     "time_scaling": {"rolling": (0.1236, 0.05), "no_rolling": (0.1337, 0.05)},
     "testbed": {"rolling": (0.1333, 0.05), "no_rolling": (0.1333, 0.05)},
-    "triaxial": {"rolling": (0.0863, 0.05), "no_rolling": (0.1054, 0.05)},
+    "triaxial": {"rolling": (0.1054, 0.05), "no_rolling": (0.1054, 0.05)},
 }
 
 Experiment = Literal["fill", "wheel", "time_scaling", "testbed", "triaxial"]
