@@ -227,7 +227,7 @@ class TimestepDecision:
     stable_limit_s: float
     converged_limit_s: float
     converged_fractions: tuple[float, float]
-    contact_class: str
+    contact_class: ContactClass
     beyond_converged: bool
     mean_overlap_ratio: float
     peak_overlap_ratio: float
