@@ -398,3 +398,47 @@ def test_crust_with_no_cohesion_to_the_soil_lifts_off_it(engine: Any, tmp_path: 
     assert rise > 0.7 * free and gap > 0.005, (rise, gap)
     rise_mean, gap_mean = _lift(engine, tmp_path, None)
     assert rise_mean < 0.001 and gap_mean < 0.001, (rise_mean, gap_mean)
+
+
+# ---------------------------------------------------------------- output effects on the bin vector
+@pytest.mark.parametrize("dataset", ["wheel_rig_torque", "triax_cohesion", "slip_plain"])
+def test_offset_outputs_on_the_vector_equal_their_frame_definition(dataset: str) -> None:
+    """An output effect that declares ``output_offsets`` is applied to the bin vector directly (the
+    loop's fits call it ~10^4 times a loop); the result is bit for bit what its ``apply_output``
+    gives through the frame, alone and in sequence with another, on every comparison kind."""
+    import dataclasses
+
+    from regomech.calibration.measured import load_measured
+    from regomech.calibration.points import comparison_for
+
+    comp = comparison_for(load_measured(MEASURED / f"{dataset}.toml"))
+    y = np.random.default_rng(7).normal(1.0, 0.3, comp.size)
+    offsetting = [e for e in fx.CATALOGUE.values() if e.output_offsets is not None]
+    assert {e.name for e in offsetting} >= {"rig_friction_torque", "sinkage_offset", "drawbar_pull_offset"}
+    for effects in ([e] for e in offsetting):
+        effects.append(offsetting[0])
+        outs = [(e, {p.name: 0.01 * (i + 1) + p.hi / 3 for p in e.params}) for i, e in enumerate(effects)]
+        by_frame = [(dataclasses.replace(e, output_offsets=None), v) for e, v in outs]
+        fast, slow = comp.apply_outputs(y, outs), comp.apply_outputs(y, by_frame)
+        assert np.array_equal(fast, slow), [e.name for e in effects]
+    touched = {c for e in offsetting for c in e.output_offsets({p.name: 1.0 for p in e.params})}  # type: ignore[misc]
+    rig = fx.CATALOGUE["rig_friction_torque"]
+    moved = comp.apply_outputs(y, [(rig, {"T_rig_Nm": 0.5})]) - y
+    for s in comp.series:  # the offset lands on its own channel only
+        assert np.allclose(moved[s.offset:s.offset + len(s.meas)], 0.5 if s.channel == "torque_Nm" else 0.0)
+    assert touched >= {"torque_Nm", "sinkage_m", "drawbar_pull_N"}
+
+
+def test_frame_round_trip_by_position_and_by_group_and_bin() -> None:
+    """``to_frame`` -> ``from_frame`` gives the vector back; a frame whose rows an effect reordered is
+    read by group and bin, to the same vector."""
+    from regomech.calibration.measured import load_measured
+    from regomech.calibration.points import comparison_for
+
+    for dataset in ("wheel_rig_torque", "triax_cohesion"):
+        comp = comparison_for(load_measured(MEASURED / f"{dataset}.toml"))
+        y = np.arange(comp.size, dtype=float) * 0.37
+        frame = comp.to_frame(y)
+        assert list(frame.columns[:3]) == ["group", "x", "bin"] and len(frame) == len(frame.drop_duplicates(["group", "bin"]))
+        assert np.array_equal(comp.from_frame(frame), y)
+        assert np.array_equal(comp.from_frame(frame.sample(frac=1.0, random_state=3)), y)

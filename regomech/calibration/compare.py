@@ -123,6 +123,17 @@ class _Series:
     offset: int  # position in the bin vector
 
 
+@dataclass(frozen=True)
+class _FrameLayout:
+    """The rows of :meth:`Comparison.to_frame`: its fixed columns and each series' row range."""
+
+    series_id: int
+    n_rows: int
+    columns: dict[str, np.ndarray]  # group, x, bin
+    channels: list[str]
+    rows: dict[tuple[float, str], tuple[int, int]]
+
+
 class Comparison:
     """Bins of a measurement, and the errors of any model output against them (see module doc)."""
 
@@ -194,24 +205,70 @@ class Comparison:
             y[s.offset:s.offset + len(s.meas)] = np.bincount(s.bin_of, weights=vals, minlength=len(s.meas)) / s.counts
         return y
 
-    def to_frame(self, y: np.ndarray) -> pd.DataFrame:
-        """Bin vector -> wide frame (group, bin, x, channels) for output effects."""
-        groups: dict[float, dict[str, Any]] = {}
+    def _layout(self) -> _FrameLayout:
+        """Where each series sits in :meth:`to_frame`'s rows (built once: the loop's fits and
+        bootstrap call :meth:`apply_outputs` some 10^4 times per loop)."""
+        lay = getattr(self, "_frame_layout", None)
+        if lay is not None and lay.series_id == id(self.series):
+            return lay
+        starts: dict[float, tuple[int, int]] = {}
+        cols: dict[str, list[np.ndarray]] = {"group": [], "x": [], "bin": []}
+        n = 0
         for s in self.series:
-            g = groups.setdefault(s.group, {"group": s.group, "x": s.centres, "bin": np.arange(len(s.centres))})
-            g[s.channel] = y[s.offset:s.offset + len(s.meas)]
-        return pd.concat([pd.DataFrame(g) for g in groups.values()], ignore_index=True)
+            if s.group not in starts:
+                m = len(s.centres)
+                starts[s.group] = (n, m)
+                cols["group"].append(np.full(m, s.group, dtype=float))
+                cols["x"].append(np.asarray(s.centres, dtype=float))
+                cols["bin"].append(np.arange(m))
+                n += m
+        rows = {(s.group, s.channel): (starts[s.group][0], starts[s.group][0] + len(s.meas)) for s in self.series}
+        lay = _FrameLayout(id(self.series), n, {k: np.concatenate(v) for k, v in cols.items()},
+                           list(dict.fromkeys(s.channel for s in self.series)), rows)
+        self._frame_layout = lay
+        return lay
+
+    def to_frame(self, y: np.ndarray) -> pd.DataFrame:
+        """Bin vector -> wide frame (group, x, bin, channels; a group's rows in bin order, the groups
+        in series order; NaN where a group lacks a channel) for output effects."""
+        lay = self._layout()
+        data: dict[str, np.ndarray] = dict(lay.columns)
+        for c in lay.channels:
+            data[c] = np.full(lay.n_rows, np.nan)
+        for s in self.series:
+            a, b = lay.rows[(s.group, s.channel)]
+            data[s.channel][a:b] = y[s.offset:s.offset + len(s.meas)]
+        return pd.DataFrame(data)
 
     def from_frame(self, frame: pd.DataFrame) -> np.ndarray:
+        """Frame -> bin vector. A frame with :meth:`to_frame`'s rows (what an output effect returns:
+        it changes values, not rows) is read by position; any other by group and bin."""
         y = np.empty(self.size)
+        lay = self._layout()
+        if (len(frame) == lay.n_rows and np.array_equal(frame["group"].to_numpy(), lay.columns["group"])
+                and np.array_equal(frame["bin"].to_numpy(), lay.columns["bin"])):
+            for s in self.series:
+                a, b = lay.rows[(s.group, s.channel)]
+                y[s.offset:s.offset + len(s.meas)] = frame[s.channel].to_numpy(dtype=float)[a:b]
+            return y
         for s in self.series:
             part = frame[frame["group"] == s.group].sort_values("bin")
             y[s.offset:s.offset + len(s.meas)] = part[s.channel].to_numpy(dtype=float)
         return y
 
     def apply_outputs(self, y: np.ndarray, outputs: Sequence[tuple[Effect, dict[str, float]]]) -> np.ndarray:
+        """The bin vector with the output effects applied in order: on the vector itself when every
+        one declares its ``output_offsets``, else through :meth:`to_frame` and ``Effect.output``."""
         if not outputs:
             return y
+        if all(e.output_offsets is not None for e, _ in outputs):
+            out = np.array(y, dtype=float)
+            for e, values in outputs:
+                offsets = e.output_offsets(values)  # type: ignore[misc]  # checked just above
+                for s in self.series:
+                    if s.channel in offsets:
+                        out[s.offset:s.offset + len(s.meas)] += float(offsets[s.channel])
+            return out
         frame = self.to_frame(y)
         for effect, values in outputs:
             frame = effect.output(frame, values)

@@ -106,7 +106,10 @@ class Effect:
     ``joint_design``: the parameters act only together (a crust needs a thickness and a cohesion),
     so :meth:`design_points` varies them together. ``separated_by``: the measurement that would tell
     the effect from the free parameters it trades against, said when the data cannot
-    (:func:`~regomech.calibration.attribution.confounded_with_free`).
+    (:func:`~regomech.calibration.attribution.confounded_with_free`). ``output_offsets(values) ->
+    {channel: offset}``: an output effect that adds constants to channels says so, and is applied to
+    the bin vector directly (the loop's fits and bootstrap apply outputs some 10^4 times per loop);
+    ``apply_output`` stays its definition, and tests/test_effects.py checks that the two agree.
     """
 
     name: str
@@ -121,6 +124,7 @@ class Effect:
     settings: Mapping[str, Any] = field(default_factory=dict)
     joint_design: bool = False
     separated_by: str = ""  # what would tell the effect from the free parameters it trades against
+    output_offsets: Callable[[Mapping[str, float]], Mapping[str, float]] | None = None
 
     def __post_init__(self) -> None:
         bad = [k for k in self.kinds if k not in MEASUREMENT_KINDS]
@@ -341,6 +345,7 @@ CATALOGUE: dict[str, Effect] = {
                 Param("T_rig_Nm", "N m", 0.0, 0.8, 0.0, "friction torque of the rig's drive", scale_channel="torque_Nm"),
             ),
             apply_output=rig_output,
+            output_offsets=lambda v: {"torque_Nm": float(v["T_rig_Nm"])},
             soil=False,
             not_for={"triaxial": "a triaxial cell has no drive torque"},
         ),
@@ -351,6 +356,7 @@ CATALOGUE: dict[str, Effect] = {
             params=(Param("offset_N", "N", -0.2, 0.2, 0.0, "drawbar-pull sensor offset", design=(0.5, 1.0),
                           scale_channel="drawbar_pull_N"),),
             apply_output=dp_offset_output,
+            output_offsets=lambda v: {"drawbar_pull_N": float(v["offset_N"])},
             soil=False,
             not_for={"wheel": "a wheel dig on an arm measures no drawbar pull", "triaxial": _NOT_THIS_RIG},
         ),
@@ -361,6 +367,7 @@ CATALOGUE: dict[str, Effect] = {
             params=(Param("offset_m", "m", -0.3, 0.3, 0.0, "sinkage zero offset", design=(0.5, 1.0),
                           scale_channel="sinkage_m"),),
             apply_output=sinkage_offset_output,
+            output_offsets=lambda v: {"sinkage_m": float(v["offset_m"])},
             soil=False,
             not_for={"triaxial": "a triaxial test has no sinkage"},
         ),
