@@ -260,7 +260,8 @@ class Evaluator:
         if ex.kind == "local":
             slots = max(1, self.jobs // max(min(c.ranks, self.jobs) for c in cases))
             progress = BatchProgress(len(cases), slots, self.log, lambda cid: case_wall_s(self.cache_dir, cid))
-            outcome = local.run_local(plan, self.cache_dir, jobs=self.jobs, retry_failed=False, on_event=progress)
+            outcome = local.run_local(plan, self.cache_dir, jobs=self.jobs, retry_failed=False, on_event=progress,
+                                      plots=False)
         else:
             settings = ex.slurm or SlurmSettings()
             progress = BatchProgress(len(cases), settings.max_parallel or len(cases), self.log,
@@ -277,7 +278,8 @@ class Evaluator:
                 poller.on_poll = lambda p: setattr(progress, "slots", max(1, p.max_running or len(cases)))
             with poller:
                 outcome = slurm_submit.run_slurm(plan, self.cache_dir, settings, retry_failed=False, wait=True,
-                                                 poll_s=ex.poll_s, timeout_s=ex.timeout_s, on_event=on_event)
+                                                 poll_s=ex.poll_s, timeout_s=ex.timeout_s, on_event=on_event,
+                                                 plots=False)
                 self._wait_for_earlier_slurm_tasks(plan, fresh)
         if ex.kind == "local":
             self._wait_for_earlier_slurm_tasks(plan, fresh)

@@ -218,7 +218,7 @@ def cmd_case(args: argparse.Namespace) -> int:
     from regomech.execution.runner import run_case
 
     _exit_on_sigterm()
-    rec = run_case(args.case_dir, bed_dir=args.bed_dir, force=args.force)
+    rec = run_case(args.case_dir, bed_dir=args.bed_dir, force=args.force, plots=not args.no_plots)
     print(f"case {args.case_dir.name}: {rec['state']}" + (f": {rec['reason']}" if rec.get("reason") else ""))
     if rec["state"] == "failed" and rec.get("excerpt"):
         print(rec["excerpt"], file=sys.stderr)
@@ -297,6 +297,8 @@ def add_subcommands(subparsers: Any) -> None:
     k.add_argument("case_dir", type=Path)
     k.add_argument("--bed-dir", type=Path, default=None, help="a finished shared fill (its fill/ directory)")
     k.add_argument("--force", action="store_true", help="run even if the case is complete")
+    k.add_argument("--no-plots", action="store_true",
+                   help="skip the steps' plots (the results are the same; the loop's cached runs are made so)")
     k.set_defaults(func=cmd_case)
 
     b = subparsers.add_parser("bed", help="fill one shared bed directory of a sweep (what each fill task runs)")

@@ -185,12 +185,14 @@ def run_local(
     on_event: EventCallback | None = None,
     python: str | None = None,
     poll_s: float = 0.1,
+    plots: bool = True,
 ) -> SweepOutcome:
     """Run the sweep on this machine: shared fills first, then their cases, in parallel.
 
     ``jobs`` is the number of core slots (default: the cores this process may use); a case
     with ``engine.ranks = n`` takes n slots (a case needing more than all of them runs alone).
-    Each bed and case runs as ``python -m regomech.cli.main bed|case DIR`` in this process group.
+    Each bed and case runs as ``python -m regomech.cli.main bed|case DIR`` in this process group
+    (``plots=False``: the cases with ``--no-plots``, as the loop's cached runs are made).
     """
     out_dir = Path(out_dir).absolute()
     slots = jobs if jobs is not None else available_cores()
@@ -274,7 +276,8 @@ def run_local(
                     if ready and fits(ready[0].ranks):
                         case = ready.pop(0)
                         cdir = case_dir(out_dir, case.case_id)
-                        args = cli_command(python, "case", str(cdir), "--bed-dir", str(bed_root(out_dir, case.fill_key) / "fill"))
+                        args = cli_command(python, "case", str(cdir), "--bed-dir", str(bed_root(out_dir, case.fill_key) / "fill"),
+                                           *(() if plots else ("--no-plots",)))
                         launch("case", case.case_id, case.ranks, args, cdir / RUNNER_LOG)
                         launched = True
                     elif beds_todo and fits(ranks_of[beds_todo[0]]):

@@ -130,8 +130,10 @@ def new_case_record(case: Case, cdir: Path, broot: Path | None) -> dict[str, Any
     return rec
 
 
-def run_case(cdir: Path, bed_dir: Path | None = None, engine: Engine | None = None, force: bool = False) -> dict[str, Any]:
-    """Run the case in ``cdir`` (its ``study.json``) and return its final ``case.json`` record.
+def run_case(cdir: Path, bed_dir: Path | None = None, engine: Engine | None = None, force: bool = False,
+             plots: bool = True) -> dict[str, Any]:
+    """Run the case in ``cdir`` (its ``study.json``) and return its final ``case.json`` record
+    (``plots=False``: without the steps' plots, as the loop's cached runs are made).
 
     With ``bed_dir`` (a finished shared fill) the fill is reused, otherwise it runs in
     ``cdir/fill``. A complete case is returned as it is unless ``force``. Engine and other
@@ -163,7 +165,7 @@ def run_case(cdir: Path, bed_dir: Path | None = None, engine: Engine | None = No
                 raise EngineError(f"shared bed {bed} is not filled{why}", excerpt=state.get("excerpt") or "")
             from regomech.experiments.pipeline import run_study
 
-            results = run_study(study, cdir, engine or Engine.from_config(study.engine), bed_dir=bed)
+            results = run_study(study, cdir, engine or Engine.from_config(study.engine), bed_dir=bed, plots=plots)
             write_json_atomic(cdir / SUMMARIES_JSON, results)
             outputs = {}
             for step in study.steps:

@@ -88,6 +88,7 @@ def submit_slurm(
     retry_failed: bool = False,
     python: str | None = None,
     on_event: EventCallback | None = None,
+    plots: bool = True,
 ) -> SweepOutcome:
     """Submit the work of a sweep as Slurm job arrays and return without waiting.
 
@@ -95,16 +96,17 @@ def submit_slurm(
     filled now form an array that depends on its fill task (``afterok``); cases whose bed is
     already filled form arrays without dependencies. Scripts, task lists, logs and
     ``submission.json`` are kept in ``STUDYDIR/slurm/<NNN>/``; each task runs
-    ``python -m regomech.cli.main bed|case DIR`` with this interpreter (absolute paths).
+    ``python -m regomech.cli.main bed|case DIR`` with this interpreter (absolute paths;
+    ``plots=False`` adds ``--no-plots`` to the cases).
     """
     out_dir = Path(out_dir).absolute()
     with study_lock(out_dir):
-        return _submit(plan, out_dir, settings, retry_failed, python, on_event)
+        return _submit(plan, out_dir, settings, retry_failed, python, on_event, plots)
 
 
 def _submit(
     plan: SweepPlan, out_dir: Path, settings: SlurmSettings, retry_failed: bool, python: str | None,
-    on_event: EventCallback | None,
+    on_event: EventCallback | None, plots: bool = True,
 ) -> SweepOutcome:
     """:func:`submit_slurm` for a caller holding the study lock."""
     from regomech.execution import slurm
@@ -159,7 +161,7 @@ def _submit(
         name = f"cases-{n:03d}-r{ranks}"
         lines = [
             _shell_line(python, "case", str(case_dir(out_dir, c.case_id)), "--bed-dir",
-                        str(bed_root(out_dir, c.fill_key) / "fill"))
+                        str(bed_root(out_dir, c.fill_key) / "fill"), *(() if plots else ("--no-plots",)))
             for c in cases
         ]
         before = {c.case_id: _attempts(case_dir(out_dir, c.case_id) / CASE_JSON) for c in cases}
@@ -223,15 +225,17 @@ def run_slurm(
     timeout_s: float | None = None,
     python: str | None = None,
     on_event: EventCallback | None = None,
+    plots: bool = True,
 ) -> SweepOutcome:
-    """Submit the sweep to Slurm and, with ``wait``, poll until every task ended."""
+    """Submit the sweep to Slurm and, with ``wait``, poll until every task ended (``plots``: as
+    :func:`submit_slurm`)."""
     from regomech.execution import slurm
 
     if not slurm.slurm_available():
         raise ExecutorError("Slurm is not available here: sinfo is missing or shows no node that can take jobs")
     out_dir = Path(out_dir).absolute()
     with study_lock(out_dir):
-        outcome = _submit(plan, out_dir, settings, retry_failed, python, on_event)
+        outcome = _submit(plan, out_dir, settings, retry_failed, python, on_event, plots)
         if not wait or not outcome.job_ids:
             return outcome
         states = slurm.wait(outcome.job_ids, poll_s=poll_s, timeout_s=timeout_s)

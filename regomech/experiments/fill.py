@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy.spatial import cKDTree
 
 from regomech.study.soil import ClumpShape, Grains, clump_sphere_offsets
 from regomech.study.models import Study
@@ -212,6 +211,8 @@ def solid_fraction_field(
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     xyz = atoms[["x_m", "y_m", "z_m"]].to_numpy()
     rad = atoms["radius_m"].to_numpy()
+    from scipy.spatial import cKDTree  # here, not at the top: a case process that only reads its bed skips scipy
+
     tree = cKDTree(xyz)
     k = min(8, len(xyz))
     d, idx = tree.query(pts, k=k, distance_upper_bound=float(rad.max()))

@@ -86,6 +86,7 @@ def run_study(
     progress_factory: ProgressFactory | None = None,
     bed_dir: Path | None = None,
     resume: bool = False,
+    plots: bool = True,
 ) -> dict[str, Any]:
     """Run the study's steps in order; return each step's summary by name.
 
@@ -93,6 +94,7 @@ def run_study(
     a sweep) the fill is not run again and the other steps start from its restart. With
     ``resume``, steps that finished earlier in ``out_dir`` for this same study are kept
     (each finished step leaves ``<step>/step_done.json``), so a killed run continues.
+    ``plots=False`` skips the steps' plots (the results are the same).
     """
     out_dir = Path(out_dir)
     check_study_geometry(study)  # a bad STL or a wheel too large for the bed fails before the fill
@@ -124,7 +126,7 @@ def run_study(
             results[name] = earlier
             continue
         with _outputs_expected(out_dir / name):
-            results[name] = experiments.get(name).run(study, out_dir, engine, progress(name), Path(bed_dir))
+            results[name] = experiments.get(name).run(study, out_dir, engine, progress(name), Path(bed_dir), plots=plots)
         _mark_done(out_dir, name, study, results[name])
     return results
 

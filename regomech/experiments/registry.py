@@ -12,7 +12,9 @@ do for write-input / execute / read-results:
 - ``render(study, out_dir, ranks, bed_dir) -> list[Path]``: write its decks, run nothing;
 - ``run(study, out_dir, engine, progress, bed_dir) -> dict``: write inputs, run the engine
   (``regomech.engine.liggghts.Engine``), read the results; returns the summary it also writes to
-  ``out_dir/<summary_file>``.
+  ``out_dir/<summary_file>``. A ``run`` that also takes the keyword ``plots`` is told when its
+  plots are not wanted (the loop's cached runs: pictures nobody opens, 5-10 % of a small run);
+  one without it makes them always.
 
 Adding an experiment is one module, its templates, its tests and one :func:`register` call
 (below for the shipped ones; a plugin or a test may register its own). Registration order is
@@ -21,6 +23,7 @@ the pipeline order.
 from __future__ import annotations
 
 import importlib
+import inspect
 import json
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -57,8 +60,11 @@ class Experiment:
         return list(self.implementation().render(study, Path(out_dir), ranks, Path(bed_dir)))
 
     def run(self, study: Any, out_dir: Path, engine: Any, progress: Callable[[int, int], None] | None,
-            bed_dir: Path) -> dict[str, Any]:
-        return dict(self.implementation().run(study, Path(out_dir), engine, progress, Path(bed_dir)))
+            bed_dir: Path, *, plots: bool = True) -> dict[str, Any]:
+        impl = self.implementation().run
+        if not plots and "plots" in inspect.signature(impl).parameters:
+            return dict(impl(study, Path(out_dir), engine, progress, Path(bed_dir), plots=False))
+        return dict(impl(study, Path(out_dir), engine, progress, Path(bed_dir)))
 
     def read_summary(self, run_dir: Path) -> dict[str, Any]:
         """The summary this experiment left in ``run_dir`` (raises OSError/ValueError if absent)."""

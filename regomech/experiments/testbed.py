@@ -514,7 +514,8 @@ def render_png(run_dir: Path, path: Path) -> Path:
                         azimuth=30, elevation=25, opacity=0.6)
 
 
-def analyse(study: Study, plan: TestbedPlan, run_dir: Path, bed: dict[str, Any], wall_s: float | None) -> dict[str, Any]:
+def analyse(study: Study, plan: TestbedPlan, run_dir: Path, bed: dict[str, Any], wall_s: float | None,
+            *, plots: bool = True) -> dict[str, Any]:
     """Time series, steady.json and plots from a finished run; raise after writing them if
     the slide never settled or grains were lost."""
     markers = parse_screen(run_dir / "screen.txt")
@@ -527,8 +528,9 @@ def analyse(study: Study, plan: TestbedPlan, run_dir: Path, bed: dict[str, Any],
     summary["n_grains"] = int(bed["n_grains"])
     summary["lost_grains"] = lost
     write_text_atomic(run_dir / "timeseries.csv", ts.to_csv(index=False, float_format="%.10g"))
-    plot_testbed(ts, summary, run_dir / "testbed.png")
-    if study.testbed.render:
+    if plots:
+        plot_testbed(ts, summary, run_dir / "testbed.png")
+    if study.testbed.render and plots:
         try:
             render_png(run_dir, run_dir / "render.png")
         except Exception as err:  # a picture, not a result: keep the run
@@ -553,8 +555,10 @@ def analyse(study: Study, plan: TestbedPlan, run_dir: Path, bed: dict[str, Any],
     return summary
 
 
-def run(study: Study, out_dir: Path, engine: Engine, progress: ProgressCallback | None, bed_dir: Path) -> dict[str, Any]:
-    """Settle the wheel under its load on the bed in ``bed_dir``, then drive it at the set slip."""
+def run(study: Study, out_dir: Path, engine: Engine, progress: ProgressCallback | None, bed_dir: Path,
+        *, plots: bool = True) -> dict[str, Any]:
+    """Settle the wheel under its load on the bed in ``bed_dir``, then drive it at the set slip
+    (``plots``: False for the loop's cached runs)."""
     bed = load_bed(bed_dir)
     run_dir = Path(out_dir) / STEP_DIR
     plan = plan_testbed(study, bed, engine.ranks)
@@ -567,6 +571,6 @@ def run(study: Study, out_dir: Path, engine: Engine, progress: ProgressCallback 
         progress=progress,
         inputs={"study": study.model_dump(mode="json"), "step": STEP_DIR, "bed_dir": str(bed_dir)},
     )
-    return analyse(study, plan, run_dir, bed, result.wall_s)
+    return analyse(study, plan, run_dir, bed, result.wall_s, plots=plots)
 
 

@@ -257,16 +257,18 @@ def _finished(run_dir: Path, study: Study) -> dict[str, Any] | None:
     return rec.get("summary") if rec.get("study_hash") == study.param_hash() else None
 
 
-def run(study: Study, out_dir: Path, engine: Engine, progress: ProgressCallback | None, bed_dir: Path) -> dict[str, Any]:
+def run(study: Study, out_dir: Path, engine: Engine, progress: ProgressCallback | None, bed_dir: Path,
+        *, plots: bool = True) -> dict[str, Any]:
     """Every run of the step, then the comparison. A run finished earlier for the same scaled study
-    (its ``run_done.json``) is read back, not run again, so a killed comparison resumes."""
+    (its ``run_done.json``) is read back, not run again, so a killed comparison resumes.
+    ``plots``: False for the loop's cached runs."""
     plan = _runs(study)
     runs = {}
     for label, (factor, s) in plan.items():
         run_dir = _dir(out_dir, label)
         summary = _finished(run_dir, s)
         if summary is None:
-            summary = wheel_step.run(s, run_dir, engine, progress, bed_dir)
+            summary = wheel_step.run(s, run_dir, engine, progress, bed_dir, plots=plots)
             write_json_atomic(run_dir / RUN_DONE, {"study_hash": s.param_hash(), "summary": summary})
         runs[label] = {**summary, "factor": factor}
     series = {lab: pd.read_csv(_dir(out_dir, lab) / "wheel" / "timeseries.csv") for lab in runs}
@@ -275,6 +277,7 @@ def run(study: Study, out_dir: Path, engine: Engine, progress: ProgressCallback 
     base = Path(out_dir) / "time_scaling"
     bins.to_csv(base / "per_angle.csv", index=False, float_format="%.10g")
     write_json_atomic(base / "comparison.json", comparison)
-    plot(comparison, base / "comparison.png")
-    plot_per_angle(bins, base / "per_angle.png")
+    if plots:
+        plot(comparison, base / "comparison.png")
+        plot_per_angle(bins, base / "per_angle.png")
     return comparison

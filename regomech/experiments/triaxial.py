@@ -493,8 +493,11 @@ def run(
     engine: Engine,
     progress: ProgressCallback | None = None,
     bed_dir: Path | None = None,
+    *,
+    plots: bool = True,
 ) -> dict[str, Any]:
-    """Run every confining pressure (sequentially), then write curves, strength and plots.
+    """Run every confining pressure (sequentially), then write curves, strength and (unless
+    ``plots`` is False: the loop's cached runs) the plots.
 
     Raises EngineError naming sigma3 when grains are lost or the mean lateral stress during
     shear leaves ``sigma3 (1 +- lateral_stress_band)``; ``curves.csv`` is written first.
@@ -522,7 +525,8 @@ def run(
         reports.append(rep)
     all_curves = pd.concat(curves, ignore_index=True)
     write_text_atomic(base / "curves.csv", all_curves.to_csv(index=False, float_format="%.15g"))
-    plot_stress_strain(all_curves, base / "stress_strain.png")
+    if plots:
+        plot_stress_strain(all_curves, base / "stress_strain.png")
 
     problems = []
     for rep in reports:
@@ -564,7 +568,8 @@ def run(
     cohesion = study.triaxial.cohesion
     summary = strength_summary(all_curves, cohesion=cohesion)
     states = extract_states(all_curves)
-    plot_mohr_circles(states, fit_states(states, "peak", cohesion), base / "mohr_coulomb.png")
+    if plots:
+        plot_mohr_circles(states, fit_states(states, "peak", cohesion), base / "mohr_coulomb.png")
     out: dict[str, Any] = {
         "friction_angle_peak_deg": summary["peak"]["friction_angle_deg"],
         "cohesion_peak_Pa": summary["peak"]["cohesion_Pa"],

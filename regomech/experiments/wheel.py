@@ -440,9 +440,11 @@ def render_scene(dump: Path, final_stls: list[Path], fallback_stl: Path, path: P
 
 
 def run(
-    study: Study, out_dir: Path, engine: Engine, progress: ProgressCallback | None, bed_dir: Path
+    study: Study, out_dir: Path, engine: Engine, progress: ProgressCallback | None, bed_dir: Path,
+    *, plots: bool = True,
 ) -> dict[str, Any]:
-    """Dig the wheel into the bed in ``bed_dir``; write timeseries.csv, summary.json and plots."""
+    """Dig the wheel into the bed in ``bed_dir``; write timeseries.csv, summary.json and (unless
+    ``plots`` is False: the loop's cached runs) the plots."""
     bed = load_bed(bed_dir)
     run_dir = Path(out_dir) / "wheel"
     plan = plan_wheel(study, bed, engine.ranks)
@@ -454,7 +456,7 @@ def run(
         progress=progress,
         inputs={"study": study.model_dump(mode="json"), "step": "wheel", "bed_dir": str(bed_dir)},
     )
-    return analyse(study, plan, run_dir, bed, width, result.wall_s, bed_dir)
+    return analyse(study, plan, run_dir, bed, width, result.wall_s, bed_dir, plots=plots)
 
 
 def _start_step(screen: Path) -> int:
@@ -477,6 +479,8 @@ def analyse(
     width_m: float,
     wall_s: float | None,
     bed_dir: Path | None = None,
+    *,
+    plots: bool = True,
 ) -> dict[str, Any]:
     start = _start_step(run_dir / "screen.txt")
     raw = read_fix_print(run_dir / TIMESERIES_RAW, expect=TIMESERIES_COLUMNS)
@@ -503,10 +507,11 @@ def analyse(
     if bed_dir is not None:
         summary["wall_influence"] = wall_influence(bed_dir, run_dir, study)
     write_text_atomic(run_dir / "timeseries.csv", ts.to_csv(index=False, float_format="%.10g"))
-    plot_torque_sinkage(ts, run_dir / "torque_sinkage.png")
-    plot_against_angle({study.name: ts}, run_dir / "torque_sinkage_angle.png")
+    if plots:
+        plot_torque_sinkage(ts, run_dir / "torque_sinkage.png")
+        plot_against_angle({study.name: ts}, run_dir / "torque_sinkage_angle.png")
     write_text_atomic(run_dir / "angle_bins.csv", angle_bins(ts, ANGLE_BINS_PER_REVOLUTION).to_csv(index=False, float_format="%.8g"))
-    if study.wheel.render:
+    if study.wheel.render and plots:
         try:
             render_png(run_dir, run_dir / "render.png")
         except Exception as err:  # rendering is a picture, not a result: keep the run
