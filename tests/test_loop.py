@@ -312,6 +312,10 @@ def test_repeated_loop_is_served_from_the_cache(rig: dict[str, Any], evaluator: 
     assert again["_runs_this_loop"] == 0
     assert again["final_error"] == pytest.approx(rig["final_error"])
     assert added(again) == added(rig)
+    cases = sorted((evaluator.cache_dir / "cases").glob("c-*"))  # the loop's runs: results, no plots
+    assert cases and all((c / "wheel" / "timeseries.csv").is_file() or (c / "triaxial" / "curves.csv").is_file()
+                         for c in cases)
+    assert next((p for c in cases for p in c.rglob("*.png")), None) is None
 
 
 @pytest.mark.engine

@@ -75,6 +75,13 @@ def test_slurm_batch_matches_the_local_one(cluster: None, engine: Any, tmp_path:
         assert np.isfinite(ea["total"]) and eb["total"] == pytest.approx(ea["total"], rel=1e-12)
     assert list(Path(tmp_path / "slurm" / "slurm").glob("*/submission.json"))
     assert not (tmp_path / "local" / "slurm").exists()
+    # the loop's runs are made without plots, through either executor; their results are all there
+    for where in ("local", "slurm"):
+        for o in (local if where == "local" else slurm):
+            cdir = tmp_path / where / "cases" / o.case_id
+            assert (cdir / "triaxial" / "curves.csv").is_file() and next(cdir.rglob("*.png"), None) is None
+    tasks = [t.read_text() for t in (tmp_path / "slurm" / "slurm").glob("*/cases-*.txt")]
+    assert tasks and all(line.endswith("--no-plots") for t in tasks for line in t.splitlines() if " case " in line)
     # one progress line per run, the first with an ETA, and each run's core-hours under its role
     runs = [ln for ln in lines if ln.startswith("  run ")]
     assert len(runs) == 2 and runs[0].startswith("  run 1/2 done (c-") and "batch ETA" in runs[0]
