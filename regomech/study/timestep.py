@@ -109,10 +109,11 @@ MAX_COLLISION_FRACTION = 0.07
 #:   both classes take the base cell's 0.1054 until a cell ensemble closes.
 #: The fourth digit is rounded up: bench/step_coverage.py counts a step as covered by a stand-in
 #: that ran within 1 % of it.
+_WHEEL_DIG_FRACTIONS: dict[str, tuple[float, float]] = {"rolling": (0.1236, 0.05), "no_rolling": (0.1337, 0.05)}
 CONVERGED_FRACTIONS: dict[str, dict[str, tuple[float, float]]] = {
     "fill": {"rolling": (0.25, 0.05), "no_rolling": (0.25, 0.05)},
-    "wheel": {"rolling": (0.1236, 0.05), "no_rolling": (0.1337, 0.05)},
-    "time_scaling": {"rolling": (0.1236, 0.05), "no_rolling": (0.1337, 0.05)},
+    "wheel": _WHEEL_DIG_FRACTIONS,
+    "time_scaling": _WHEEL_DIG_FRACTIONS,  # its runs are wheel digs at scaled rates: the dig's limit
     "testbed": {"rolling": (0.1333, 0.05), "no_rolling": (0.1333, 0.05)},
     "triaxial": {"rolling": (0.1054, 0.05), "no_rolling": (0.1054, 0.05)},
 }
