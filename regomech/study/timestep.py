@@ -101,12 +101,11 @@ MAX_COLLISION_FRACTION = 0.07
 #:   loop's base dig (N = 181) at 0.13363 t_R = 0.05 t_H;
 #: - testbed: the test-scale testbed (epsd2, two beds pooled) at 0.13240 t_R and the loop's base
 #:   testbed (no rolling, N = 263) at 0.13320 t_R, both at 0.05 t_H;
-#: - triaxial: not yet a converged limit for either class. No cell was measured coarser than the
-#:   loop's base cell (no rolling) at 0.10537 t_R = 0.05 t_H, and both it and the shipped
-#:   cylinder (epsd2, 0.08621 t_R = 0.05 t_H) have a quantity open at their lowest pressure (the
-#:   soft rig, converged, ran at 0.077 t_R). Holding rolling cells at the cylinder's 0.0863 would
-#:   cost light cells up to 74 % more steps for a limit that is not shown converged either, so
-#:   both classes take the base cell's 0.1054 until a cell ensemble closes.
+#: - triaxial, no rolling: the loop's base cell at 0.10537 t_R = 0.05 t_H (N = 321 pairs, every
+#:   quantity within). With rolling: not yet a converged limit. The shipped cylinder (epsd2,
+#:   0.08621 t_R = 0.05 t_H) has peak q and q at 5 % open at 5 kPa; holding rolling cells at its
+#:   0.0863 would cost light cells up to 74 % more steps for a limit not shown converged either,
+#:   so they take the base cell's 0.1054 until a rolling cell ensemble closes.
 #: The fourth digit is rounded up: bench/step_coverage.py counts a step as covered by a stand-in
 #: that ran within 1 % of it.
 _WHEEL_DIG_FRACTIONS: dict[str, tuple[float, float]] = {"rolling": (0.1236, 0.05), "no_rolling": (0.1337, 0.05)}
