@@ -415,8 +415,8 @@ def test_offset_outputs_on_the_vector_equal_their_frame_definition(dataset: str)
     y = np.random.default_rng(7).normal(1.0, 0.3, comp.size)
     offsetting = [e for e in fx.CATALOGUE.values() if e.output_offsets is not None]
     assert {e.name for e in offsetting} >= {"rig_friction_torque", "sinkage_offset", "drawbar_pull_offset"}
-    for effects in ([e] for e in offsetting):
-        effects.append(offsetting[0])
+    for e in offsetting:
+        effects = [e, offsetting[0]]
         outs = [(e, {p.name: 0.01 * (i + 1) + p.hi / 3 for p in e.params}) for i, e in enumerate(effects)]
         by_frame = [(dataclasses.replace(e, output_offsets=None), v) for e, v in outs]
         fast, slow = comp.apply_outputs(y, outs), comp.apply_outputs(y, by_frame)

@@ -1,6 +1,7 @@
 """Aligning model output with a measurement, and comparing them: binned errors, noise and likelihood."""
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -127,7 +128,6 @@ class _Series:
 class _FrameLayout:
     """The rows of :meth:`Comparison.to_frame`: its fixed columns and each series' row range."""
 
-    series_id: int
     n_rows: int
     columns: dict[str, np.ndarray]  # group, x, bin
     channels: list[str]
@@ -205,12 +205,11 @@ class Comparison:
             y[s.offset:s.offset + len(s.meas)] = np.bincount(s.bin_of, weights=vals, minlength=len(s.meas)) / s.counts
         return y
 
+    @functools.cached_property
     def _layout(self) -> _FrameLayout:
         """Where each series sits in :meth:`to_frame`'s rows (built once: the loop's fits and
-        bootstrap call :meth:`apply_outputs` some 10^4 times per loop)."""
-        lay = getattr(self, "_frame_layout", None)
-        if lay is not None and lay.series_id == id(self.series):
-            return lay
+        bootstrap call :meth:`apply_outputs` some 10^4 times per loop; the series are fixed at
+        construction)."""
         starts: dict[float, tuple[int, int]] = {}
         cols: dict[str, list[np.ndarray]] = {"group": [], "x": [], "bin": []}
         n = 0
@@ -223,15 +222,13 @@ class Comparison:
                 cols["bin"].append(np.arange(m))
                 n += m
         rows = {(s.group, s.channel): (starts[s.group][0], starts[s.group][0] + len(s.meas)) for s in self.series}
-        lay = _FrameLayout(id(self.series), n, {k: np.concatenate(v) for k, v in cols.items()},
-                           list(dict.fromkeys(s.channel for s in self.series)), rows)
-        self._frame_layout = lay
-        return lay
+        return _FrameLayout(n, {k: np.concatenate(v) for k, v in cols.items()},
+                            list(dict.fromkeys(s.channel for s in self.series)), rows)
 
     def to_frame(self, y: np.ndarray) -> pd.DataFrame:
         """Bin vector -> wide frame (group, x, bin, channels; a group's rows in bin order, the groups
         in series order; NaN where a group lacks a channel) for output effects."""
-        lay = self._layout()
+        lay = self._layout
         data: dict[str, np.ndarray] = dict(lay.columns)
         for c in lay.channels:
             data[c] = np.full(lay.n_rows, np.nan)
@@ -244,7 +241,7 @@ class Comparison:
         """Frame -> bin vector. A frame with :meth:`to_frame`'s rows (what an output effect returns:
         it changes values, not rows) is read by position; any other by group and bin."""
         y = np.empty(self.size)
-        lay = self._layout()
+        lay = self._layout
         if (len(frame) == lay.n_rows and np.array_equal(frame["group"].to_numpy(), lay.columns["group"])
                 and np.array_equal(frame["bin"].to_numpy(), lay.columns["bin"])):
             for s in self.series:

@@ -150,6 +150,12 @@ def cli_command(python: str, *args: str) -> list[str]:
     return [python, "-m", "regomech.cli.main", *args]
 
 
+def case_arguments(out_dir: Path, case: Case, plots: bool = True) -> list[str]:
+    """``case DIR --bed-dir BED [--no-plots]``: what each executor runs for one case."""
+    return ["case", str(case_dir(out_dir, case.case_id)), "--bed-dir", str(bed_root(out_dir, case.fill_key) / "fill"),
+            *(() if plots else ("--no-plots",))]
+
+
 def _child_env() -> dict[str, str]:
     env = dict(os.environ)
     root = _package_root()
@@ -276,8 +282,7 @@ def run_local(
                     if ready and fits(ready[0].ranks):
                         case = ready.pop(0)
                         cdir = case_dir(out_dir, case.case_id)
-                        args = cli_command(python, "case", str(cdir), "--bed-dir", str(bed_root(out_dir, case.fill_key) / "fill"),
-                                           *(() if plots else ("--no-plots",)))
+                        args = cli_command(python, *case_arguments(out_dir, case, plots))
                         launch("case", case.case_id, case.ranks, args, cdir / RUNNER_LOG)
                         launched = True
                     elif beds_todo and fits(ranks_of[beds_todo[0]]):

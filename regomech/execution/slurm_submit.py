@@ -26,7 +26,9 @@ from regomech.execution.layout import (
     now_iso,
     read_record,
 )
-from regomech.execution.local import SweepOutcome, _fail_dependants, _final_states, _shell_line, select_work
+from regomech.execution.local import (
+    SweepOutcome, _fail_dependants, _final_states, _shell_line, case_arguments, select_work,
+)
 from regomech.execution.locks import LOCK_NAME, _mark, study_lock
 from regomech.execution.runner import prepare
 from regomech.execution.status import bed_done
@@ -159,11 +161,7 @@ def _submit(
         groups.setdefault((bed_task.get(case.fill_key), case.ranks), []).append(case)
     for n, ((dep, ranks), cases) in enumerate(groups.items(), start=1):
         name = f"cases-{n:03d}-r{ranks}"
-        lines = [
-            _shell_line(python, "case", str(case_dir(out_dir, c.case_id)), "--bed-dir",
-                        str(bed_root(out_dir, c.fill_key) / "fill"), *(() if plots else ("--no-plots",)))
-            for c in cases
-        ]
+        lines = [_shell_line(python, *case_arguments(out_dir, c, plots)) for c in cases]
         before = {c.case_id: _attempts(case_dir(out_dir, c.case_id) / CASE_JSON) for c in cases}
         job = submit_array(name, lines, ranks, "cases", [dep] if dep else [])
         record["cases"].append({"job": job, "script": f"{name}.sbatch", "dependency": dep, "tasks": [c.case_id for c in cases]})
